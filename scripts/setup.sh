@@ -11,8 +11,10 @@ fi
 stamp=.venv/.qgc-installed
 want="$(cat requirements.txt requirements-dev.txt setup.py | sha256sum | cut -d' ' -f1)"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-  .venv/bin/python -m pip install -q --disable-pip-version-check -r requirements-dev.txt
-  .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps -e .
+  .venv/bin/python -m pip install -q --disable-pip-version-check -r requirements-dev.txt 2>&1 \
+    | { grep -v "^WARNING: Location 'file:" || true; }
+  .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps -e . 2>&1 \
+    | { grep -v "^WARNING: Location 'file:" || true; }
   echo "$want" > "$stamp"
 fi
 .venv/bin/python -c "import rclpy, numpy, scipy, pymavlink, rosbags, quad_geometric_control" \
