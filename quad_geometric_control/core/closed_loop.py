@@ -1,0 +1,149 @@
+"""Offline closed loop: guidance → position control → attitude control → mixer → LGVI.
+
+This is the exact sequence the ROS graph runs in lockstep (DESIGN §4), one stage per
+node, so that a graph run must equal :func:`run_closed_loop` of the same scenario to
+round-off. At each control instant t_k = k h (k = 0 … N):
+
+    ref_k    = with_heading(trajectory.sample(t_k))         guidance
+    target_k = position.update(state_k, ref_k)              eq. (17)–(21), Ω_d, Ω̇_d
+    f_k      = thrust_magnitude(φ̄_c, R_k)                   eq. (18)
+    τ_k      = attitude.update(state_k, target_k)           eq. (32)
+    ω̄_k      = mixer.mix(f_k, τ_k)                          eq. (44), saturated
+    state_k+1 = lgvi.step(state_k, K ω̄_k²)                  eq. (45)
+
+The command at t_N is computed and logged but not integrated. Every signal of the
+paper's Figures 2–5 is logged (see :class:`Log`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .attitude_control import FiniteTimeAttitudeController, attitude_errors
+from .lgvi import LGVI
+from .metrics import compute_metrics
+from .mixer import Mixer
+from .params import Scenario
+from .position_control import PositionController, thrust_magnitude
+from .so3 import matrix_from_quat_wxyz, principal_angle
+from .trajectory import trajectory_from_config
+from .types import FlatOutput, RigidBodyState
+
+__all__ = ['Stages', 'build_stages', 'with_heading', 'initial_state', 'run_closed_loop',
+           'LOG_FIELDS']
+
+
+def with_heading(ref: FlatOutput, default_yaw: float) -> FlatOutput:
+    """The reference guidance publishes: a heading is always present (default if none)."""
+    if ref.yaw is not None:
+        return ref
+    return replace(ref, yaw=float(default_yaw), yaw_rate=0.0, yaw_acc=0.0)
+
+
+@dataclass
+class Stages:
+    """The five stages of one vehicle, each a plain core object."""
+
+    trajectory: object
+    position: PositionController
+    attitude: FiniteTimeAttitudeController
+    mixer: Mixer
+    plant: LGVI
+    default_yaw: float
+
+    def control(self, state: RigidBodyState):
+        """Guidance + position + attitude + mixer at ``state.t``. Returns
+        (ref, target, f, tau, mix)."""
+        ref = with_heading(self.trajectory.sample(state.t), self.default_yaw)
+        target = self.position.update(state, ref)
+        gm = self.position.gains
+        f = thrust_magnitude(target.phi_c, state.R, gm.f_min, gm.f_max)
+        tau = self.attitude.update(state, target)
+        mix = self.mixer.mix(f, tau)
+        return ref, target, f, tau, mix
+
+
+def build_stages(sc: Scenario, trajectory=None, attitude=None) -> Stages:
+    """Stages for a scenario; ``trajectory`` / ``attitude`` override the configured ones
+    (e.g. a baseline attitude law with the same ``update(state, target)`` contract)."""
+    veh = sc.vehicle
+    traj = trajectory if trajectory is not None else trajectory_from_config(sc.trajectory)
+    pos = PositionController(veh.mass, veh.g, sc.position, sc.sim.h)
+    att = attitude if attitude is not None else FiniteTimeAttitudeController(veh.J, sc.attitude)
+    mixer = Mixer(veh.rotor)
+    plant = LGVI(veh.mass, veh.J, sc.sim.h, g=veh.g, method=sc.sim.integrator)
+    return Stages(traj, pos, att, mixer, plant, sc.position.default_yaw)
+
+
+def initial_state(sc: Scenario) -> RigidBodyState:
+    """b(0), v(0), R(0), Ω(0) of the scenario, core frame."""
+    sm = sc.sim
+    return RigidBodyState(R=matrix_from_quat_wxyz(sm.quat0_wxyz), b=np.array(sm.b0, float),
+                          v=np.array(sm.v0, float), Omega=np.array(sm.Omega0, float), t=0.0)
+
+
+LOG_FIELDS = {
+    # name: shape per sample (all core frame, SI)
+    't': (), 'b': (3,), 'v': (3,), 'R': (3, 3), 'Omega': (3,),
+    'b_d': (3,), 'v_d': (3,), 'a_d': (3,), 'yaw_d': (),
+    'R_d': (3, 3), 'Omega_d': (3,), 'dOmega_d': (3,), 'phi_c': (3,),
+    'f_cmd': (), 'tau_cmd': (3,), 'f_applied': (), 'tau_applied': (3,),
+    'rotor_speed': (4,), 'omega_sq_unsat': (4,), 'saturated': (),
+    'Phi': (), 'omega_err': (3,), 'pos_err': (3,), 'vel_err': (3,), 's_d_branch': (),
+}
+
+
+def run_closed_loop(sc: Scenario, stages: Stages | None = None, progress=None,
+                    disturbance=None):
+    """Run a scenario offline. Returns (log dict of arrays with N+1 rows, metrics dict).
+
+    ``progress``: optional callable(k, N) for a progress bar. ``disturbance``: optional
+    callable(t, state) -> (force_ned (3,), torque_frd (3,)) added in the plant.
+    """
+    st = stages if stages is not None else build_stages(sc)
+    N = sc.sim.steps
+    h = sc.sim.h
+    log = {k: np.zeros((N + 1,) + s) for k, s in LOG_FIELDS.items()}
+    state = initial_state(sc)
+    for k in range(N + 1):
+        state = replace(state, t=k * h)  # exact instants, no accumulated round-off
+        ref, target, f, tau, mix = st.control(state)
+        Q, omega = attitude_errors(state.R, state.Omega, target.R_d, target.Omega_d)
+        row = {
+            't': state.t, 'b': state.b, 'v': state.v, 'R': state.R, 'Omega': state.Omega,
+            'b_d': ref.b, 'v_d': ref.v, 'a_d': ref.a, 'yaw_d': ref.yaw,
+            'R_d': target.R_d, 'Omega_d': target.Omega_d, 'dOmega_d': target.dOmega_d,
+            'phi_c': target.phi_c, 'f_cmd': f, 'tau_cmd': tau, 'f_applied': mix.f,
+            'tau_applied': mix.tau, 'rotor_speed': mix.omega,
+            'omega_sq_unsat': mix.omega_sq_unsat, 'saturated': float(mix.saturated),
+            'Phi': principal_angle(Q), 'omega_err': omega, 'pos_err': state.b - ref.b,
+            'vel_err': state.v - ref.v, 's_d_branch': target.s_d_branch,
+        }
+        for name, val in row.items():
+            log[name][k] = val
+        if progress is not None:
+            progress(k, N)
+        if k == N:
+            break
+        fe, te = (None, None) if disturbance is None else disturbance(state.t, state)
+        state = st.plant.step(state, mix.f, mix.tau, force_ext_ned=fe, torque_ext_frd=te)
+        if not (np.all(np.isfinite(state.b)) and np.all(np.isfinite(state.R))):
+            raise FloatingPointError(f'closed loop diverged at t = {state.t:.3f} s (non-finite)')
+    metrics = metrics_from_log(log, h, N)
+    return log, metrics
+
+
+def metrics_from_log(log: dict, h: float, steps: int) -> dict:
+    """DESIGN §8 metrics of a closed-loop log (same function the bag analysis uses)."""
+    return compute_metrics(
+        t=log['t'], pos_err=np.linalg.norm(log['pos_err'], axis=1), Phi=log['Phi'],
+        f_cmd=log['f_cmd'], tau_cmd=log['tau_cmd'], omega_sq_unsat=log['omega_sq_unsat'],
+        h=h, steps=steps, f_applied=log['f_applied'], tau_applied=log['tau_applied'],
+        saturated=log['saturated'], omega_err=log['omega_err'])
+
+
+def realtime_factor(elapsed_s: float, sc: Scenario) -> float:
+    """Simulated time over wall time."""
+    return sc.sim.T / elapsed_s if elapsed_s > 0 else math.inf

@@ -1,0 +1,92 @@
+"""Flight metrics shared by ``qgc-sim``, ``qgc-bringup`` and ``qgc-analyze`` (DESIGN §8).
+
+All inputs are per-sample arrays in the core frame (NED/FRD, SI), sampled at the control
+instants t_0 … t_N (N = steps; the command at t_N is computed but never integrated).
+
+Keys (exactly as DESIGN.md §8 defines them):
+
+* ``max_thrust_N`` — max commanded thrust f (eq. 18 output, before the mixer).
+* ``max_torque_Nm`` — max ‖τ‖ of the commanded torque (eq. 32 output).
+* ``final_position_error_m`` — ‖b − b_d‖ at the last sample.
+* ``rms_position_error_m`` — RMS of ‖b − b_d‖ over the last half of the run (t ≥ T/2).
+* ``max_attitude_error_after_transient_deg`` — max Φ for t ≥ ``transient_s`` (reported;
+  min(1 s, T/2)).
+* ``t_position_1cm_s`` / ``t_attitude_0p1deg_s`` — first time after which ‖b̃‖ < 1 cm /
+  Φ < 0.1° for the rest of the run (null if never).
+* ``min_rotor_speed_sq`` / ``max_rotor_speed_sq`` — extremes of ω̄² = K⁻¹[f, τ] (eq. 44
+  applied to the command, before saturation; negative means infeasible).
+* ``steps``, ``h_s``, ``T_s``.
+
+Extra keys: applied (post-mixer) thrust/torque extremes, saturated fraction, RMS/max
+attitude and angular-velocity errors.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+REQUIRED_KEYS = (
+    'max_thrust_N', 'max_torque_Nm', 'final_position_error_m', 'rms_position_error_m',
+    'max_attitude_error_after_transient_deg', 't_position_1cm_s', 't_attitude_0p1deg_s',
+    'min_rotor_speed_sq', 'max_rotor_speed_sq', 'steps', 'h_s', 'T_s',
+)
+
+
+def settle_time(t, err, threshold):
+    """First time after which ``err < threshold`` holds for every later sample, or None."""
+    t = np.asarray(t, dtype=float)
+    bad = np.nonzero(~(np.asarray(err, dtype=float) < threshold))[0]
+    if bad.size == 0:
+        return float(t[0])
+    last_bad = int(bad[-1])
+    if last_bad == len(t) - 1:
+        return None
+    return float(t[last_bad + 1])
+
+
+def compute_metrics(t, pos_err, Phi, f_cmd, tau_cmd, omega_sq_unsat, h, steps,
+                    f_applied=None, tau_applied=None, saturated=None, omega_err=None) -> dict:
+    """Metrics dict from per-sample arrays.
+
+    t (N+1,) s; pos_err (N+1,) m, ‖b − b_d‖; Phi (N+1,) rad; f_cmd (N+1,) N;
+    tau_cmd (N+1, 3) N·m; omega_sq_unsat (N+1, 4) rad²/s²; h s; steps N.
+    """
+    t = np.asarray(t, dtype=float)
+    pos_err = np.asarray(pos_err, dtype=float)
+    Phi = np.asarray(Phi, dtype=float)
+    T = float(steps * h)
+    half = t >= t[0] + 0.5 * T - 1e-9
+    transient = min(1.0, 0.5 * T)
+    after = t >= t[0] + transient - 1e-9
+    tau_n = np.linalg.norm(np.asarray(tau_cmd, dtype=float), axis=1)
+    w2 = np.asarray(omega_sq_unsat, dtype=float)
+    m = {
+        'max_thrust_N': float(np.max(f_cmd)),
+        'max_torque_Nm': float(np.max(tau_n)),
+        'final_position_error_m': float(pos_err[-1]),
+        'rms_position_error_m': float(math.sqrt(np.mean(pos_err[half] ** 2))),
+        'max_attitude_error_after_transient_deg': float(np.degrees(np.max(Phi[after]))),
+        't_position_1cm_s': settle_time(t, pos_err, 0.01),
+        't_attitude_0p1deg_s': settle_time(t, Phi, math.radians(0.1)),
+        'min_rotor_speed_sq': float(np.min(w2)),
+        'max_rotor_speed_sq': float(np.max(w2)),
+        'steps': int(steps),
+        'h_s': float(h),
+        'T_s': T,
+        'transient_s': transient,
+        'final_attitude_error_deg': float(np.degrees(Phi[-1])),
+        'rms_attitude_error_last_half_deg': float(np.degrees(math.sqrt(np.mean(Phi[half] ** 2)))),
+        'infeasible_rotor_fraction': float(np.mean(np.any(w2 < 0.0, axis=1))),
+    }
+    if f_applied is not None:
+        m['max_thrust_applied_N'] = float(np.max(f_applied))
+        m['min_thrust_applied_N'] = float(np.min(f_applied))
+    if tau_applied is not None:
+        m['max_torque_applied_Nm'] = float(np.max(np.linalg.norm(tau_applied, axis=1)))
+    if saturated is not None:
+        m['saturated_fraction'] = float(np.mean(saturated))
+    if omega_err is not None:
+        oe = np.linalg.norm(np.asarray(omega_err, dtype=float), axis=1)
+        m['max_angular_velocity_error_after_transient_rad_s'] = float(np.max(oe[after]))
+    return m

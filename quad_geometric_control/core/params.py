@@ -1,0 +1,372 @@
+"""Parameters: one schema for YAML files and ROS nodes, validated frozen dataclasses.
+
+A scenario file is a ROS 2 parameter file (``--ros-args --params-file``):
+
+    /**:                      # shared by every node: vehicle, step, sim time
+      ros__parameters:
+        vehicle: {mass: 4.34, inertia_diag: [...], ...}
+        h: 0.01
+    guidance:          {ros__parameters: {trajectory: {type: helix, ...}}}
+    position_control:  {ros__parameters: {P_diag: [...], ...}}
+    attitude_control:  {ros__parameters: {K: [...], ...}}
+    simulator:         {ros__parameters: {initial: {...}, duration: 5.0, ...}}
+
+Nested keys are the dotted ROS parameter names (``vehicle.mass``). :data:`SCHEMA` lists
+every parameter once — name, default, unit, description, whether it is read-only — and
+both the offline runner (:func:`load_scenario`) and the nodes (``ros/params.py``)
+declare and validate from it, so the two worlds cannot disagree.
+
+All values are in the core frame (NED inertial, FRD body, SI); names say so (``_ned``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from .attitude_control import AttitudeGains
+from .mixer import RotorParams
+from .position_control import OMEGA_D_METHODS, S_D_METHODS, PositionGains
+
+__all__ = [
+    'ParamSpec', 'SCHEMA', 'NODE_GROUPS', 'VehicleParams', 'SimParams', 'Scenario',
+    'load_scenario', 'scenario_from_flat', 'flatten', 'read_param_file', 'ParameterError',
+]
+
+
+class ParameterError(ValueError):
+    """A parameter is missing, malformed or out of range; the message names it."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    default: Any
+    description: str
+    unit: str = ''
+    read_only: bool = False
+    min: float | None = None
+    max: float | None = None
+    choices: tuple | None = None
+    length: int | None = None
+
+
+_S = ParamSpec
+# Groups: 'shared' lives under /** (every node reads it); the others under one node each.
+SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
+    'shared': (
+        _S('vehicle.mass', 4.34, 'vehicle mass m', 'kg', True, 1e-6),
+        _S('vehicle.inertia_diag', [0.0820, 0.0845, 0.1377],
+           'diagonal of J (paper prints 0.820, a typo for 0.0820: NOTES item 1)', 'kg m^2',
+           True, 1e-9, length=3),
+        _S('vehicle.gravity', 9.81, 'gravitational acceleration g', 'm/s^2', True, 0.0),
+        _S('vehicle.k_f', 2.5e-5, 'rotor thrust coefficient k_f (f_i = k_f w_i^2)',
+           'N s^2/rad^2', True, 1e-12),
+        _S('vehicle.c_tauf', 8.004e-4, 'torque-to-thrust ratio k_tau/k_f (Lee et al.)', 'm',
+           True, 1e-12),
+        _S('vehicle.arm_length', 0.315, 'rotor arm length D (eq. 44)', 'm', True, 1e-6),
+        _S('vehicle.rotor_speed_min', 100.0, 'lowest rotor speed (idle)', 'rad/s', True, 0.0),
+        _S('vehicle.rotor_speed_max', 1000.0, 'highest rotor speed', 'rad/s', True, 1e-6),
+        _S('h', 0.01, 'control and integration step h', 's', True, 1e-6, 1.0),
+    ),
+    'guidance': (
+        _S('trajectory.type', 'helix', 'helix | circle | lemniscate | hover | waypoints',
+           choices=('helix', 'circle', 'lemniscate', 'hover', 'waypoints')),
+        _S('trajectory.radius_x', 0.4, 'helix x amplitude (paper 0.4)', 'm'),
+        _S('trajectory.radius_y', 0.6, 'helix y amplitude (paper 0.6)', 'm'),
+        _S('trajectory.omega', math.pi, 'helix/circle angular rate (paper pi)', 'rad/s'),
+        _S('trajectory.climb_rate', 0.4, 'helix rate along +z NED (paper 0.4, i.e. down)', 'm/s'),
+        _S('trajectory.center_ned', [0.0, 0.0, 0.0], 'circle/lemniscate/hover centre', 'm',
+           length=3),
+        _S('trajectory.radius', 1.0, 'circle radius / lemniscate size', 'm', min=0.0),
+        _S('trajectory.points_ned', [0.0] * 0, 'waypoints flattened [x1,y1,z1,x2,...] NED',
+           'm'),
+        _S('trajectory.times', [0.0] * 0, 'waypoint times (empty: allocate from limits)', 's'),
+        _S('trajectory.yaws', [0.0] * 0, 'waypoint headings NED (empty: none)', 'rad'),
+        _S('trajectory.order', 'snap', 'minimum snap or jerk', choices=('snap', 'jerk')),
+        _S('v_max', 2.0, 'speed limit for time allocation and Path validation', 'm/s', min=1e-6),
+        _S('a_max', 3.0, 'acceleration limit for time allocation and validation', 'm/s^2',
+           min=1e-6),
+        _S('default_yaw', 0.0, 'heading when the plan has none (NED)', 'rad'),
+    ),
+    'position_control': (
+        _S('P_diag', [38.0, 38.0, 38.0], 'diagonal of P (eq. 17)', 'N/m', min=0.0, length=3),
+        _S('L_v_diag', [25.0, 25.0, 25.0], 'diagonal of L_v (eq. 17)', 'N s/m', min=0.0, length=3),
+        _S('s_d.method', 'prop1', 's_d choice: prop1 (eq. 22), prop2 (eq. 25), heading',
+           choices=S_D_METHODS),
+        _S('s_d.mu', 4.0, 'mu of Prop. 1 (> 3; paper leaves it open, NOTES item 8)', '', min=3.0),
+        _S('s_d.switch', 0.2, 'switch s_d to its fallback below this |r3d x s_d|', '', min=0.0),
+        _S('s_d.return', 0.4, 'return to the primary s_d above this |r3d x s_d|', '', min=0.0),
+        _S('omega_d.method', 'analytic', 'Omega_d, dOmega_d: analytic or finite_difference '
+           '(eq. 45)', choices=OMEGA_D_METHODS),
+        _S('thrust_margin', 1.0, 'fraction of the rotors\' collective thrust range used', '',
+           min=0.0, max=1.0),
+    ),
+    'attitude_control': (
+        _S('K', [1.2, 1.1, 1.0], 'diagonal of K, k1 > k2 > k3 >= 1 (Lemma 2; NOTES 8)', '',
+           min=1.0, length=3),
+        _S('L_Omega_diag', [3.5, 3.5, 3.5], 'diagonal of L_Omega (Theorem 1)', 'N m s/rad',
+           min=0.0, length=3),
+        _S('k_p', 4.5, 'k_p (Theorem 1)', 'N m', min=0.0),
+        _S('kappa', 0.04, 'kappa, a gain (paper 0.04; NOTES item 7)', '1/s', min=0.0),
+        _S('p', 4.0 / 3.0, 'p: (1, 2) for Theorem 1, or the paper\'s literal 0.75 (NOTES 6)',
+           '', min=0.5, max=2.0),
+        _S('eps', 0.0, 'regularisation epsilon of the fractional powers (NOTES item 13)', '',
+           min=0.0),
+    ),
+    'simulator': (
+        _S('integrator', 'implicit', 'LGVI rotational update: implicit (Newton) or explicit '
+           '(paper F = exp(h Omega^))', choices=('implicit', 'explicit')),
+        _S('duration', 5.0, 'simulated time T', 's', min=0.0),
+        _S('initial.position_ned', [1.0, 0.0, 0.0], 'b(0)', 'm', length=3),
+        _S('initial.velocity_ned', [0.0, 0.0, 0.0], 'v(0)', 'm/s', length=3),
+        _S('initial.quat_wxyz', [1.0, 0.0, 0.0, 0.0], 'R(0) as a quaternion, FRD->NED', '',
+           length=4),
+        _S('initial.omega_frd', [0.0, 0.0, 0.0], 'Omega(0)', 'rad/s', length=3),
+    ),
+}
+
+NODE_GROUPS = tuple(k for k in SCHEMA if k != 'shared')
+
+
+def _spec_index() -> dict[str, tuple[str, ParamSpec]]:
+    out = {}
+    for group, specs in SCHEMA.items():
+        for s in specs:
+            out[s.name] = (group, s)
+    return out
+
+
+_INDEX = _spec_index()
+
+
+def flatten(d: dict, prefix: str = '') -> dict[str, Any]:
+    """{'a': {'b': 1}} → {'a.b': 1}, as ROS 2 turns nested YAML into parameter names."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f'{prefix}{k}'
+        if isinstance(v, dict):
+            out.update(flatten(v, key + '.'))
+        else:
+            out[key] = v
+    return out
+
+
+def read_param_file(path) -> dict[str, dict[str, Any]]:
+    """Read a ROS 2 parameter file into {group: {dotted name: value}}.
+
+    Groups are '/**' (stored as 'shared') and node names. Raises ParameterError with the
+    file name for malformed files.
+    """
+    path = Path(path)
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ParameterError(f'{path}: cannot read parameter file: {exc}') from exc
+    if not isinstance(doc, dict):
+        raise ParameterError(f'{path}: expected a mapping of node names, got {type(doc).__name__}')
+    out: dict[str, dict[str, Any]] = {}
+    for node, body in doc.items():
+        if not isinstance(body, dict) or 'ros__parameters' not in body:
+            raise ParameterError(f'{path}: block {node!r} must contain ros__parameters')
+        group = 'shared' if node in ('/**', '**') else str(node).lstrip('/').split('/')[-1]
+        out.setdefault(group, {}).update(flatten(body['ros__parameters'] or {}))
+    return out
+
+
+def validate_value(name: str, value: Any) -> Any:
+    """Check one parameter against its spec; return it normalised (lists of floats)."""
+    if name not in _INDEX:
+        raise ParameterError(f'unknown parameter {name!r}')
+    _, spec = _INDEX[name]
+    if spec.choices is not None:
+        if value not in spec.choices:
+            raise ParameterError(f'{name}: must be one of {list(spec.choices)}, got {value!r}')
+        return value
+    if isinstance(spec.default, str):
+        if not isinstance(value, str):
+            raise ParameterError(f'{name}: must be a string, got {value!r}')
+        return value
+    if isinstance(spec.default, list):
+        if not isinstance(value, (list, tuple)):
+            raise ParameterError(f'{name}: must be a list of numbers, got {value!r}')
+        vals = []
+        for i, x in enumerate(value):
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                raise ParameterError(f'{name}[{i}]: must be a number, got {x!r}')
+            vals.append(_check_number(f'{name}[{i}]', float(x), spec))
+        if spec.length is not None and len(vals) != spec.length:
+            raise ParameterError(f'{name}: must have {spec.length} elements, got {len(vals)}')
+        return vals
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ParameterError(f'{name}: must be a number, got {value!r}')
+    return _check_number(name, float(value), spec)
+
+
+def _check_number(name: str, x: float, spec: ParamSpec) -> float:
+    if not math.isfinite(x):
+        raise ParameterError(f'{name}: must be finite, got {x}')
+    if spec.min is not None and x < spec.min:
+        raise ParameterError(f'{name}: must be >= {spec.min}, got {x}')
+    if spec.max is not None and x > spec.max:
+        raise ParameterError(f'{name}: must be <= {spec.max}, got {x}')
+    return x
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Mass m (kg), inertia J (3,3) kg·m² FRD, gravity g (m/s²), rotors."""
+
+    mass: float = 4.34
+    J: np.ndarray = field(default_factory=lambda: np.diag([0.0820, 0.0845, 0.1377]))
+    g: float = 9.81
+    rotor: RotorParams = RotorParams()
+
+    def __post_init__(self):
+        if not (math.isfinite(self.mass) and self.mass > 0.0):
+            raise ParameterError(f'vehicle.mass: must be positive and finite, got {self.mass}')
+        J = np.asarray(self.J, dtype=float)
+        if J.shape != (3, 3) or not np.all(np.isfinite(J)):
+            raise ParameterError('vehicle.inertia: must be a finite 3x3 matrix')
+        if not np.allclose(J, J.T) or np.linalg.eigvalsh(J).min() <= 0.0:
+            raise ParameterError(f'vehicle.inertia: must be symmetric positive definite, got '
+                                 f'{J.tolist()}')
+        if self.rotor.omega_max <= self.rotor.omega_min:
+            raise ParameterError('vehicle.rotor_speed_max: must exceed vehicle.rotor_speed_min')
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Step h (s), duration T (s), LGVI method, initial state (core frame)."""
+
+    h: float = 0.01
+    T: float = 5.0
+    integrator: str = 'implicit'
+    b0: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))
+    v0: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    quat0_wxyz: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    Omega0: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.T / self.h))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything a closed-loop run needs; built by :func:`load_scenario`."""
+
+    name: str
+    vehicle: VehicleParams
+    position: PositionGains
+    attitude: AttitudeGains
+    sim: SimParams
+    trajectory: dict
+    guidance: dict
+    flat: dict  # the validated flat parameters, by group
+
+
+def _pd_diag(name: str, diag) -> np.ndarray:
+    d = np.asarray(diag, dtype=float)
+    if np.any(d <= 0.0):
+        raise ParameterError(f'{name}: gain must be positive definite (all > 0), got {d.tolist()}')
+    return np.diag(d)
+
+
+def validated_groups(raw: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Defaults from SCHEMA overlaid with ``raw`` ({group: {name: value}}), validated.
+
+    Shared parameters may appear in any block (ROS merges them); a parameter in the
+    wrong block, or one the schema does not know, is an error naming it.
+    """
+    out = {g: {s.name: s.default for s in specs} for g, specs in SCHEMA.items()}
+    for group, values in raw.items():
+        for name, value in values.items():
+            if name == 'use_sim_time':
+                continue
+            if name not in _INDEX:
+                raise ParameterError(f'{group}: unknown parameter {name!r}')
+            home, _ = _INDEX[name]
+            if home not in ('shared', group) and group != 'shared':
+                raise ParameterError(f'{name}: belongs to node {home!r}, found under {group!r}')
+            out[home][name] = validate_value(name, value)
+    return out
+
+
+def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario') -> Scenario:
+    """Build the dataclasses from validated flat groups (see :func:`validated_groups`)."""
+    sh, pc, ac, sm, gd = (groups['shared'], groups['position_control'],
+                          groups['attitude_control'], groups['simulator'], groups['guidance'])
+    rotor = RotorParams(k_f=sh['vehicle.k_f'], c_tauf=sh['vehicle.c_tauf'],
+                        D=sh['vehicle.arm_length'], omega_min=sh['vehicle.rotor_speed_min'],
+                        omega_max=sh['vehicle.rotor_speed_max'])
+    J = np.diag(sh['vehicle.inertia_diag'])
+    if np.any(np.diag(J) <= 0.0):
+        raise ParameterError('vehicle.inertia_diag: must be positive')
+    vehicle = VehicleParams(mass=sh['vehicle.mass'], J=J, g=sh['vehicle.gravity'], rotor=rotor)
+    margin = pc['thrust_margin']
+    f_lo, f_hi = rotor.thrust_min, rotor.thrust_max
+    position = PositionGains(
+        P=_pd_diag('P_diag', pc['P_diag']), L_v=_pd_diag('L_v_diag', pc['L_v_diag']),
+        f_min=f_lo, f_max=f_lo + margin * (f_hi - f_lo),
+        s_d_method=pc['s_d.method'], mu=pc['s_d.mu'], s_d_switch=pc['s_d.switch'],
+        s_d_return=pc['s_d.return'], omega_d_method=pc['omega_d.method'],
+        default_yaw=gd['default_yaw'])
+    if position.s_d_return <= position.s_d_switch:
+        raise ParameterError('s_d.return: must exceed s_d.switch (hysteresis)')
+    K = tuple(ac['K'])
+    if not (K[0] > K[1] > K[2] >= 1.0):
+        raise ParameterError(f'K: must satisfy k1 > k2 > k3 >= 1 (Lemma 2), got {list(K)}')
+    attitude = AttitudeGains(K=K, L_Omega=_pd_diag('L_Omega_diag', ac['L_Omega_diag']),
+                             k_p=ac['k_p'], kappa=ac['kappa'], p=ac['p'], eps=ac['eps'])
+    if attitude.kappa <= 0.0 or attitude.k_p <= 0.0:
+        raise ParameterError('kappa, k_p: must be positive')
+    q0 = np.asarray(sm['initial.quat_wxyz'], dtype=float)
+    if not np.linalg.norm(q0) > 0.0:
+        raise ParameterError('initial.quat_wxyz: must be a non-zero quaternion')
+    sim = SimParams(h=sh['h'], T=sm['duration'], integrator=sm['integrator'],
+                    b0=np.asarray(sm['initial.position_ned']),
+                    v0=np.asarray(sm['initial.velocity_ned']),
+                    quat0_wxyz=q0 / np.linalg.norm(q0),
+                    Omega0=np.asarray(sm['initial.omega_frd']))
+    traj = trajectory_config(gd)
+    return Scenario(name=name, vehicle=vehicle, position=position, attitude=attitude, sim=sim,
+                    trajectory=traj, guidance=dict(gd), flat=groups)
+
+
+def trajectory_config(gd: dict[str, Any]) -> dict:
+    """Guidance parameters → the dict that ``trajectory.trajectory_from_config`` takes."""
+    typ = gd['trajectory.type']
+    if typ == 'helix':
+        return {'type': 'helix', 'radius_x': gd['trajectory.radius_x'],
+                'radius_y': gd['trajectory.radius_y'], 'omega': gd['trajectory.omega'],
+                'climb_rate': gd['trajectory.climb_rate']}
+    if typ == 'circle':
+        return {'type': 'circle', 'center': gd['trajectory.center_ned'],
+                'radius': gd['trajectory.radius'], 'omega': gd['trajectory.omega']}
+    if typ == 'lemniscate':
+        return {'type': 'lemniscate', 'center': gd['trajectory.center_ned'],
+                'a': gd['trajectory.radius'], 'omega': gd['trajectory.omega']}
+    if typ == 'hover':
+        return {'type': 'hover', 'point': gd['trajectory.center_ned']}
+    pts = gd['trajectory.points_ned']
+    if len(pts) % 3 != 0 or len(pts) < 6:
+        raise ParameterError('trajectory.points_ned: needs at least two waypoints, flattened '
+                             f'as [x1, y1, z1, x2, ...]; got {len(pts)} numbers')
+    cfg = {'type': 'waypoints', 'points': np.reshape(pts, (-1, 3)).tolist(),
+           'v_max': gd['v_max'], 'a_max': gd['a_max'], 'order': gd['trajectory.order']}
+    if gd['trajectory.times']:
+        cfg['times'] = list(gd['trajectory.times'])
+    if gd['trajectory.yaws']:
+        cfg['yaws'] = list(gd['trajectory.yaws'])
+    return cfg
+
+
+def load_scenario(path) -> Scenario:
+    """Read and validate a scenario (ROS 2 parameter file). Errors name the field."""
+    groups = validated_groups(read_param_file(path))
+    return scenario_from_flat(groups, name=Path(path).stem)

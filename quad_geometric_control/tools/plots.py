@@ -1,0 +1,107 @@
+"""The paper's Figures 2–5 (and rotor speeds) from a flight log, as PNG files.
+
+The log is the dict of arrays of ``core.closed_loop.LOG_FIELDS`` (core frame, NED/FRD);
+``qgc-sim`` passes the offline log, ``qgc-analyze`` the same dict rebuilt from a bag.
+Plots show the core frame the paper uses (z down), labelled so.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+FIGURES = ('fig2_path_3d.png', 'fig3_attitude_error.png', 'fig4_position_velocity_error.png',
+           'fig5_thrust_torque.png', 'rotor_speeds.png')
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def write_figures(log: dict, out_dir, title: str = '', waypoints_ned=None) -> list[Path]:
+    """Write the five figures into ``out_dir``; return their paths."""
+    plt = _plt()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t = log['t']
+    paths = []
+
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection='3d')
+    ax.plot(*log['b_d'].T, 'k--', lw=1, label='desired $b_d$')
+    ax.plot(*log['b'].T, 'C0', lw=1.5, label='vehicle $b$')
+    ax.scatter(*log['b'][0], color='C3', label='start')
+    if waypoints_ned is not None and len(waypoints_ned):
+        w = np.asarray(waypoints_ned)
+        ax.scatter(w[:, 0], w[:, 1], w[:, 2], color='C2', marker='^', s=40, label='waypoints')
+    ax.set_xlabel('x north [m]')
+    ax.set_ylabel('y east [m]')
+    ax.set_zlabel('z down [m]')
+    ax.invert_zaxis()
+    ax.legend(loc='upper left')
+    ax.set_title(f'Fig. 2 — trajectory {title}')
+    paths.append(_save(fig, out / FIGURES[0], plt))
+
+    fig, axs = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    axs[0].semilogy(t, np.maximum(np.degrees(log['Phi']), 1e-12))
+    axs[0].set_ylabel(r'$\Phi$ [deg]')
+    axs[0].set_title(f'Fig. 3 — attitude error and angular velocity error {title}')
+    axs[0].grid(True, which='both', alpha=0.3)
+    for i, c in enumerate('xyz'):
+        axs[1].plot(t, log['omega_err'][:, i], label=rf'$\omega_{c}$')
+    axs[1].set_ylabel(r'$\omega = \Omega - Q^T\Omega_d$ [rad/s]')
+    axs[1].set_xlabel('t [s]')
+    axs[1].legend()
+    axs[1].grid(True, alpha=0.3)
+    paths.append(_save(fig, out / FIGURES[1], plt))
+
+    fig, axs = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for i, c in enumerate(('x', 'y', 'z')):
+        axs[0].plot(t, log['pos_err'][:, i], label=rf'$\tilde b_{c}$')
+        axs[1].plot(t, log['vel_err'][:, i], label=rf'$\tilde v_{c}$')
+    axs[0].set_ylabel('position error [m] (NED)')
+    axs[1].set_ylabel('velocity error [m/s] (NED)')
+    axs[1].set_xlabel('t [s]')
+    axs[0].set_title(f'Fig. 4 — position and velocity tracking errors {title}')
+    for a in axs:
+        a.legend()
+        a.grid(True, alpha=0.3)
+    paths.append(_save(fig, out / FIGURES[2], plt))
+
+    fig, axs = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    axs[0].plot(t, log['f_cmd'], label='commanded f (eq. 18)')
+    axs[0].plot(t, log['f_applied'], '--', label='produced by rotors')
+    axs[0].set_ylabel('thrust f [N]')
+    axs[0].legend()
+    for i in range(3):
+        axs[1].plot(t, log['tau_cmd'][:, i], label=rf'$\tau_{i + 1}$ cmd')
+        axs[1].plot(t, log['tau_applied'][:, i], '--', color=f'C{i}', lw=0.8,
+                    label=rf'$\tau_{i + 1}$ produced')
+    axs[1].set_ylabel('torque [N m] (FRD)')
+    axs[1].set_xlabel('t [s]')
+    axs[1].legend(ncol=2, fontsize=8)
+    axs[0].set_title(f'Fig. 5 — thrust and torques {title}')
+    for a in axs:
+        a.grid(True, alpha=0.3)
+    paths.append(_save(fig, out / FIGURES[3], plt))
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for i in range(4):
+        ax.plot(t, log['rotor_speed'][:, i], label=f'rotor {i + 1}')
+    ax.set_ylabel('rotor speed [rad/s]')
+    ax.set_xlabel('t [s]')
+    ax.set_title(f'Rotor speeds (eq. 44, saturated) {title}')
+    ax.legend()
+    ax.grid(True, alpha=0.3)
+    paths.append(_save(fig, out / FIGURES[4], plt))
+    return paths
+
+
+def _save(fig, path: Path, plt) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
