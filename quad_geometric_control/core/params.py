@@ -127,6 +127,15 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('initial.quat_wxyz', [1.0, 0.0, 0.0, 0.0], 'R(0) as a quaternion, FRD->NED', '',
            length=4),
         _S('initial.omega_frd', [0.0, 0.0, 0.0], 'Omega(0)', 'rad/s', length=3),
+        _S('mode', 'lockstep', 'lockstep (wait for each rotor command) or free_running '
+           '(step on the wall clock, hold the last command)',
+           choices=('lockstep', 'free_running')),
+        _S('retry_s', 0.2, 'lockstep: re-publish odom of the waiting step after this wall time',
+           's', min=1e-3),
+        _S('warn_after_s', 5.0, 'lockstep: warn when a rotor command is this late (wall)', 's',
+           min=0.0),
+        _S('exit_at_end', True, 'exit after the last step of duration (0 = run forever)'),
+        _S('stats_file', '', 'write run statistics (speed, latency) as JSON here on exit'),
     ),
 }
 
@@ -186,6 +195,10 @@ def validate_value(name: str, value: Any) -> Any:
     if spec.choices is not None:
         if value not in spec.choices:
             raise ParameterError(f'{name}: must be one of {list(spec.choices)}, got {value!r}')
+        return value
+    if isinstance(spec.default, bool):
+        if not isinstance(value, bool):
+            raise ParameterError(f'{name}: must be true or false, got {value!r}')
         return value
     if isinstance(spec.default, str):
         if not isinstance(value, str):
@@ -358,9 +371,11 @@ def trajectory_config(gd: dict[str, Any]) -> dict:
         raise ParameterError('trajectory.points_ned: needs at least two waypoints, flattened '
                              f'as [x1, y1, z1, x2, ...]; got {len(pts)} numbers')
     cfg = {'type': 'waypoints', 'points': np.reshape(pts, (-1, 3)).tolist(),
-           'v_max': gd['v_max'], 'a_max': gd['a_max'], 'order': gd['trajectory.order']}
+           'order': gd['trajectory.order']}
     if gd['trajectory.times']:
         cfg['times'] = list(gd['trajectory.times'])
+    else:
+        cfg.update(v_max=gd['v_max'], a_max=gd['a_max'])
     if gd['trajectory.yaws']:
         cfg['yaws'] = list(gd['trajectory.yaws'])
     return cfg

@@ -1,0 +1,131 @@
+"""Waypoint guidance with replanning (paper §2.2, eq. 2–3), no ROS.
+
+:class:`Guidance` holds the plan being flown. ``sample(t)`` gives the reference at t
+with a heading always present. ``replan(...)`` builds a new plan from waypoints that
+starts at the *current reference state* — position, velocity, acceleration and jerk at
+t_now are the new plan's start conditions — so the reference stays continuous up to
+jerk. A plan that cannot be flown raises :class:`PlanRejected` naming the reason, and
+the current plan stays in force (STYLE habit 9).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .trajectory import HoverTrajectory, WaypointTrajectory
+from .types import FlatOutput
+
+# Slack on the speed/acceleration limits when checking a plan with given times: the
+# sampled maximum of a polynomial may exceed a limit that its knots satisfy by a hair.
+LIMIT_SLACK = 1.05
+# A waypoint this close to the current reference is taken as "the start" and dropped.
+SAME_POINT_M = 1e-6
+
+
+class PlanRejected(ValueError):
+    """A waypoint list that guidance will not fly; the message gives the reason."""
+
+
+class Guidance:
+    """The plan in force plus replanning.
+
+    trajectory : the initial plan (any core trajectory: helix, hover, waypoints, ...).
+    v_max, a_max : limits (m/s, m/s²) for time allocation and for checking given times.
+    default_yaw : heading (NED, rad) when the plan carries none.
+    order : 'snap' or 'jerk' for replanned waypoint trajectories.
+    """
+
+    def __init__(self, trajectory, v_max: float, a_max: float, default_yaw: float = 0.0,
+                 order: str = 'snap'):
+        self.trajectory = trajectory
+        self.v_max = float(v_max)
+        self.a_max = float(a_max)
+        self.default_yaw = float(default_yaw)
+        self.order = order
+        self.plans = 1
+
+    def sample(self, t: float) -> FlatOutput:
+        """Reference at t (NED), heading filled in (plan's, else held default)."""
+        ref = self.trajectory.sample(t)
+        if ref.yaw is None:
+            return FlatOutput(t=ref.t, b=ref.b, v=ref.v, a=ref.a, j=ref.j, s=ref.s,
+                              yaw=self.default_yaw, yaw_rate=0.0, yaw_acc=0.0)
+        return ref
+
+    def replan(self, points_ned, times_s, yaws_ned, t_now: float):
+        """Replace the plan by one through ``points_ned`` starting from the reference at
+        ``t_now``. ``times_s`` absolute arrival times (s) or None (allocate from the
+        limits); ``yaws_ned`` headings (rad) or None (hold the current heading).
+
+        Returns the new trajectory; raises PlanRejected (plan unchanged) otherwise.
+        """
+        pts = np.asarray(points_ned, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
+            raise PlanRejected(f'waypoints: need an (n, 3) array of points, got shape {pts.shape}')
+        if not np.all(np.isfinite(pts)):
+            raise PlanRejected('waypoints: positions must be finite')
+        now = self.sample(t_now)
+        start_derivs = (now.v, now.a, now.j)
+        if times_s is not None:
+            ts = np.asarray(times_s, dtype=float)
+            if not np.all(np.isfinite(ts)):
+                raise PlanRejected('waypoints: times must be finite')
+            if ts[0] <= t_now:
+                raise PlanRejected(f'waypoints: first arrival time {ts[0]:.3f} s is not in the '
+                                   f'future (now {t_now:.3f} s)')
+            bad = np.nonzero(np.diff(ts) <= 0.0)[0]
+            if bad.size:
+                i = int(bad[0]) + 1
+                raise PlanRejected(f'waypoints: times must increase; poses[{i}] at {ts[i]:.3f} s '
+                                   f'is not after poses[{i - 1}] at {ts[i - 1]:.3f} s')
+        keep_yaw = yaws_ned is None
+        yaw_now = now.yaw
+        yaws = None if keep_yaw else np.asarray(yaws_ned, dtype=float)
+        # the plan starts where the reference is now
+        all_pts = np.vstack([now.b, pts])
+        if np.linalg.norm(pts[0] - now.b) < SAME_POINT_M:
+            all_pts = np.vstack([now.b, pts[1:]]) if len(pts) > 1 else None
+            if times_s is not None:
+                ts = ts[1:]
+            if yaws is not None:
+                yaws = yaws[1:]
+            if all_pts is None:
+                raise PlanRejected('waypoints: the only waypoint is where the vehicle already is')
+        all_yaws = None
+        start_yaw = None
+        if yaws is not None:
+            # unwrap relative to the current heading: the shortest turn
+            seq = np.unwrap(np.concatenate([[yaw_now], yaws]))
+            all_yaws = seq
+            start_yaw = (now.yaw_rate, now.yaw_acc)
+        try:
+            if times_s is None:
+                traj = WaypointTrajectory.from_limits(
+                    all_pts, self.v_max, self.a_max, t0=t_now, yaws=all_yaws, order=self.order,
+                    start_derivs=start_derivs, start_yaw_derivs=start_yaw)
+            else:
+                traj = WaypointTrajectory(np.concatenate([[t_now], ts]), all_pts, yaws=all_yaws,
+                                          order=self.order, start_derivs=start_derivs,
+                                          start_yaw_derivs=start_yaw)
+                v, a = traj.max_speed_accel()
+                if v > self.v_max * LIMIT_SLACK:
+                    raise PlanRejected(f'waypoints: the timed plan needs {v:.2f} m/s, beyond '
+                                       f'v_max = {self.v_max:g} m/s')
+                if a > self.a_max * LIMIT_SLACK:
+                    raise PlanRejected(f'waypoints: the timed plan needs {a:.2f} m/s², beyond '
+                                       f'a_max = {self.a_max:g} m/s²')
+        except PlanRejected:
+            raise
+        except ValueError as exc:
+            raise PlanRejected(f'waypoints: {exc}') from None
+        if keep_yaw and not math.isclose(yaw_now, self.default_yaw):
+            self.default_yaw = float(yaw_now)  # hold the heading we are flying
+        self.trajectory = traj
+        self.plans += 1
+        return traj
+
+
+def hover_plan(point_ned, yaw=None) -> HoverTrajectory:
+    """A plan that holds a point (for guidance that waits for waypoints)."""
+    return HoverTrajectory(point_ned, yaw=yaw)

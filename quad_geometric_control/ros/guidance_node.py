@@ -1,0 +1,104 @@
+"""Guidance node: waypoints / analytic plan → ``reference`` at every odometry stamp.
+
+Subscribes ``odom`` (nav_msgs/Odometry) and ``waypoints`` (nav_msgs/Path, latched).
+Publishes ``reference`` (MultiDOFJointTrajectory; see ros/conversions.py), ``planned_path``
+(nav_msgs/Path, the plan sampled for RViz/Foxglove) and ``waypoint_markers``
+(visualization_msgs/MarkerArray). The reference for stamp t_k is published when odom t_k
+arrives, so in lockstep every stage works on the same instant.
+"""
+from __future__ import annotations
+
+import numpy as np
+from nav_msgs.msg import Odometry, Path
+from visualization_msgs.msg import Marker, MarkerArray
+
+from ..core.guidance import Guidance, PlanRejected, hover_plan
+from ..core.trajectory import trajectory_from_config
+from . import conversions as cv
+from . import qos
+from .node_base import QgcNode, StampCache, run_node
+
+PLANNED_PATH_SAMPLES = 200
+ANALYTIC_PREVIEW_S = 10.0  # how much of an endless analytic plan planned_path shows
+
+
+class GuidanceNode(QgcNode):
+    def __init__(self, **kwargs):
+        super().__init__('guidance', 'guidance', **kwargs)
+        self.guidance = self._make_guidance()
+        self._cache = StampCache()
+        self._last_odom_ns: int | None = None
+        self._last_odom_wall: float | None = None
+        self.pub_ref = self.create_publisher(cv.MultiDOFJointTrajectory, 'reference', qos.STATE)
+        self.pub_path = self.create_publisher(Path, 'planned_path', qos.LATCHED)
+        self.pub_markers = self.create_publisher(MarkerArray, 'waypoint_markers', qos.LATCHED)
+        self.create_subscription(Odometry, 'odom', self._on_odom, qos.STATE)
+        self.create_subscription(Path, 'waypoints', self._on_waypoints, qos.LATCHED)
+        self.start_watchdog(2.0, lambda: self._last_odom_wall, 'odom')
+        self._publish_plan(t0=0.0)
+        self.get_logger().info(f'guidance ready: plan {self.scenario.trajectory["type"]}')
+
+    def _make_guidance(self) -> Guidance:
+        gd = self.scenario.guidance
+        traj = trajectory_from_config(self.scenario.trajectory)
+        return Guidance(traj, gd['v_max'], gd['a_max'], gd['default_yaw'],
+                        gd['trajectory.order'])
+
+    def on_scenario_changed(self) -> None:
+        gd = self.scenario.guidance
+        self.guidance.v_max, self.guidance.a_max = gd['v_max'], gd['a_max']
+
+    # -- callbacks ----------------------------------------------------------------------
+    def _on_odom(self, msg: Odometry) -> None:
+        t_ns = cv.stamp_ns(msg.header.stamp)
+        self._last_odom_wall = self.wall_now()
+        cached = self._cache.hit(t_ns)
+        if cached is None:
+            self._last_odom_ns = t_ns
+            ref = self.guidance.sample(cv.ns_to_s(t_ns))
+            cached = cv.reference_msg(ref, t_ns)
+            self._cache.store(t_ns, cached)
+        self.pub_ref.publish(cached)
+
+    def _on_waypoints(self, msg: Path) -> None:
+        t_now = (cv.ns_to_s(self._last_odom_ns) if self._last_odom_ns is not None
+                 else self.get_clock().now().nanoseconds * 1e-9)
+        try:
+            pts, times, yaws = cv.waypoints_from_path(msg)
+            traj = self.guidance.replan(pts, times, yaws, t_now)
+        except (cv.MessageError, PlanRejected) as exc:
+            self.get_logger().error(f'waypoints rejected, current plan keeps flying: {exc}')
+            return
+        self.get_logger().info(
+            f'new plan #{self.guidance.plans}: {len(pts)} waypoints, t = {traj.t_start:.2f} .. '
+            f'{traj.t_end:.2f} s' + (' (times allocated)' if times is None else ''))
+        self._publish_plan(t0=t_now, waypoints=pts)
+
+    # -- visualisation ------------------------------------------------------------------
+    def _publish_plan(self, t0: float, waypoints=None) -> None:
+        traj = self.guidance.trajectory
+        t_end = traj.t_end if np.isfinite(traj.t_end) else t0 + ANALYTIC_PREVIEW_S
+        ts = np.linspace(max(t0, traj.t_start), t_end, PLANNED_PATH_SAMPLES)
+        s = traj.sample_many(ts)
+        stamp = self.get_clock().now().nanoseconds
+        self.pub_path.publish(cv.path_msg(s['b'], stamp_ns_=stamp))
+        markers = MarkerArray()
+        for i, p in enumerate([] if waypoints is None else waypoints):
+            m = Marker()
+            m.header.frame_id = cv.WORLD_FRAME
+            m.ns, m.id, m.type, m.action = 'waypoints', i, Marker.SPHERE, Marker.ADD
+            e = cv.frames.enu_from_ned(p)
+            m.pose.position.x, m.pose.position.y, m.pose.position.z = map(float, e)
+            m.pose.orientation.w = 1.0
+            m.scale.x = m.scale.y = m.scale.z = 0.1
+            m.color.g, m.color.a = 1.0, 1.0
+            markers.markers.append(m)
+        self.pub_markers.publish(markers)
+
+
+def main(args=None):
+    return run_node(GuidanceNode, args)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,48 @@
+"""Rotor mixing node, eq. (44) with priority saturation (core/mixer.py).
+
+Subscribes ``wrench_cmd`` (WrenchStamped, base_link FLU); publishes ``rotor_cmd``
+(sensor_msgs/JointState: rotor_1..rotor_4, velocity = ω̄_i rad/s, effort = rotor thrust
+k_f ω̄_i² N) with the same stamp. Logs (throttled) when the command had to be saturated.
+"""
+from __future__ import annotations
+
+from geometry_msgs.msg import WrenchStamped
+from sensor_msgs.msg import JointState
+
+from ..core.mixer import Mixer
+from . import conversions as cv
+from . import qos
+from .node_base import QgcNode, run_node
+
+
+class MixerNode(QgcNode):
+    def __init__(self, **kwargs):
+        super().__init__('mixer', None, **kwargs)
+        self.mixer = Mixer(self.scenario.vehicle.rotor)
+        self.saturated_count = 0
+        self.pub = self.create_publisher(JointState, 'rotor_cmd', qos.STATE)
+        self.create_subscription(WrenchStamped, 'wrench_cmd', self._on_wrench, qos.STATE)
+
+    def _on_wrench(self, msg: WrenchStamped) -> None:
+        try:
+            f, tau = cv.wrench_from_msg(msg)
+        except cv.MessageError as exc:
+            self.get_logger().error(f'wrench_cmd ignored: {exc}', throttle_duration_sec=1.0)
+            return
+        res = self.mixer.mix(f, tau)
+        if res.saturated:
+            self.saturated_count += 1
+            self.get_logger().warning(
+                f'rotor saturation: asked f={f:.2f} N tau={tau.round(3).tolist()} N m, '
+                f'gave f={res.f:.2f} N tau={res.tau.round(3).tolist()} N m',
+                throttle_duration_sec=2.0)
+        thrust = self.mixer.rotor.k_f * res.omega_sq
+        self.pub.publish(cv.rotor_msg(res.omega, cv.stamp_ns(msg.header.stamp), thrust))
+
+
+def main(args=None):
+    return run_node(MixerNode, args)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,195 @@
+"""What every node of the package shares: parameters from the core schema, the
+lockstep de-duplication cache, the stale-input watchdog and a portable ``main()``.
+
+Nodes stay thin: declare parameters, convert messages, call core, publish.
+"""
+from __future__ import annotations
+
+import signal
+import sys
+from typing import Callable
+
+import rclpy
+from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
+                                SetParametersResult)
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from ..core.params import (SCHEMA, ParameterError, Scenario, scenario_from_flat,
+                           validate_value, validated_groups)
+
+# Wall-clock period of the stale-input watchdog. Steady time on purpose: when the
+# simulator stops, /clock stops too and a sim-time timer would never fire.
+WATCHDOG_PERIOD_S = 0.5
+
+
+def _descriptor(spec) -> ParameterDescriptor:
+    desc = spec.description + (f' [{spec.unit}]' if spec.unit else '')
+    d = ParameterDescriptor(description=desc, read_only=spec.read_only)
+    if isinstance(spec.default, bool):
+        d.type = ParameterType.PARAMETER_BOOL
+    elif isinstance(spec.default, str):
+        d.type = ParameterType.PARAMETER_STRING
+        if spec.choices:
+            d.additional_constraints = 'one of: ' + ', '.join(spec.choices)
+    elif isinstance(spec.default, list):
+        d.type = ParameterType.PARAMETER_DOUBLE_ARRAY
+    else:
+        d.type = ParameterType.PARAMETER_DOUBLE
+        if spec.min is not None or spec.max is not None:
+            lo = spec.min if spec.min is not None else -1e300
+            hi = spec.max if spec.max is not None else 1e300
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo),
+                                                         to_value=float(hi), step=0.0)]
+    return d
+
+
+class QgcNode(Node):
+    """Base class: declares the shared parameters and the node's own group from the
+    core schema, validates them (on start and on every set), and builds the
+    :class:`Scenario` the core stages are made from (``self.scenario``)."""
+
+    def __init__(self, node_name: str, group: str | None, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self._groups = ['shared'] + ([group] if group else [])
+        for g in self._groups:
+            for spec in SCHEMA[g]:
+                default = spec.default
+                if isinstance(default, list) and not default:
+                    self.declare_parameter(spec.name, Parameter.Type.DOUBLE_ARRAY,
+                                           _descriptor(spec))
+                else:
+                    self.declare_parameter(spec.name, default, _descriptor(spec))
+        self.scenario = self._build_scenario(self._current_values())
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._stale_logged = False
+
+    # -- parameters -------------------------------------------------------------------
+    def _current_values(self, overrides: dict | None = None) -> dict:
+        vals: dict = {}
+        for g in self._groups:
+            vals[g] = {}
+            for spec in SCHEMA[g]:
+                v = self.get_parameter(spec.name).value
+                vals[g][spec.name] = [] if v is None else (list(v) if isinstance(
+                    v, (list, tuple)) or hasattr(v, 'tolist') else v)
+        for name, v in (overrides or {}).items():
+            for g in self._groups:
+                if name in vals[g]:
+                    vals[g][name] = v
+        return vals
+
+    def _build_scenario(self, vals: dict) -> Scenario:
+        return scenario_from_flat(validated_groups(vals), name=self.get_name())
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """Validate a parameter change against the schema, then rebuild the stage."""
+        overrides = {}
+        try:
+            for p in params:
+                if p.name == 'use_sim_time':
+                    continue
+                value = list(p.value) if isinstance(p.value, (list, tuple)) else p.value
+                overrides[p.name] = validate_value(p.name, value)
+            scenario = self._build_scenario(self._current_values(overrides))
+        except ParameterError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        if overrides:
+            self.scenario = scenario
+            self.on_scenario_changed()
+            self.get_logger().info(f'parameters changed: {sorted(overrides)}; stage rebuilt')
+        return SetParametersResult(successful=True)
+
+    def on_scenario_changed(self) -> None:
+        """Rebuild core stages from ``self.scenario`` (override in nodes with state)."""
+
+    # -- watchdog ---------------------------------------------------------------------
+    def start_watchdog(self, timeout_s: float, last_input_wall: Callable[[], float | None],
+                       what: str) -> None:
+        """Warn (once per outage) when ``what`` has not arrived for ``timeout_s`` of wall
+        time; the node then publishes nothing until it returns (it is event-driven)."""
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._steady = steady
+
+        def check():
+            last = last_input_wall()
+            now = steady.now().nanoseconds * 1e-9
+            if last is None:
+                return
+            if now - last > timeout_s:
+                if not self._stale_logged:
+                    self.get_logger().warning(
+                        f'{what} stale: nothing for {now - last:.2f} s; holding, publishing no '
+                        'commands until it returns')
+                    self._stale_logged = True
+            elif self._stale_logged:
+                self.get_logger().info(f'{what} is back')
+                self._stale_logged = False
+
+        self.create_timer(WATCHDOG_PERIOD_S, check, clock=steady)
+
+    def wall_now(self) -> float:
+        return Clock(clock_type=ClockType.STEADY_TIME).now().nanoseconds * 1e-9
+
+
+class StampCache:
+    """Lockstep de-duplication: the output for the last input stamp.
+
+    The simulator re-publishes odom for the current step until the rotor command for it
+    arrives (a subscriber may not have matched yet at start-up). A stateful stage must
+    not advance twice on the same stamp, so a repeated stamp re-publishes the cached
+    output instead of recomputing.
+    """
+
+    def __init__(self):
+        self.stamp_ns: int | None = None
+        self.msg = None
+
+    def hit(self, stamp_ns: int):
+        return self.msg if stamp_ns == self.stamp_ns else None
+
+    def store(self, stamp_ns: int, msg) -> None:
+        self.stamp_ns, self.msg = stamp_ns, msg
+
+
+def make_executor(kind: str = 'events'):
+    """'events' (rclpy's EventsExecutor: fastest here, measured) or 'single'."""
+    if kind == 'events':
+        try:
+            from rclpy.experimental import EventsExecutor
+            return EventsExecutor()
+        except ImportError:  # older rclpy
+            pass
+    return SingleThreadedExecutor()
+
+
+def run_node(factory: Callable[..., Node], args=None, executor_kind: str | None = None) -> int:
+    """Portable main(): init, spin, clean shutdown on SIGINT/SIGTERM/external shutdown."""
+    import os
+    rclpy.init(args=args)
+    # SIGTERM (what bring-up and process managers send) shuts down like SIGINT does.
+    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    node = None
+    kind = executor_kind or os.environ.get('QGC_EXECUTOR', 'events')
+    try:
+        node = factory()
+        executor = make_executor(kind)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ParameterError as exc:
+        print(f'[{getattr(node, "get_name", lambda: "node")()}] parameter error: {exc}',
+              file=sys.stderr)
+        return 2
+    finally:
+        if node is not None:
+            try:
+                node.on_shutdown()
+            except AttributeError:
+                pass
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

@@ -1,0 +1,25 @@
+"""The QoS profiles of the graph, named once (STYLE habit 5).
+
+* ``STATE`` — odom, reference, attitude_target, wrench_cmd, rotor_cmd: reliable, so
+  that lockstep never loses a step; a short history so a slow subscriber does not stall
+  the publisher.
+* ``LATCHED`` — waypoints, planned_path, markers: reliable + transient local, so a
+  late-joining guidance node (or RViz) still gets the last plan. ``ros2 topic pub``
+  needs ``--qos-durability transient_local --qos-reliability reliable`` to match.
+* ``CLOCK`` — /clock publisher; rclpy's time source subscribes best-effort, depth 1.
+* ``SENSOR`` — the best-effort profile for a user's own odometry source (not used by
+  our nodes by default).
+"""
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                       qos_profile_sensor_data)
+
+STATE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                   reliability=ReliabilityPolicy.RELIABLE,
+                   durability=DurabilityPolicy.VOLATILE)
+LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                     reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+CLOCK = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                   reliability=ReliabilityPolicy.RELIABLE,
+                   durability=DurabilityPolicy.VOLATILE)
+SENSOR = qos_profile_sensor_data
