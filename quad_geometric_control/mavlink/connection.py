@@ -108,6 +108,7 @@ class CommandHandle:
     result: CommandResult | None = None
     resolved_at: float | None = None
     result_param2: int = 0
+    in_progress: bool = False
     callbacks: list = field(default_factory=list, repr=False)
 
     @property
@@ -183,6 +184,8 @@ class MavlinkLink:
     heartbeat_period_s : our HEARTBEAT period (MAVLink: 1 Hz).
     timesync_period_s : TIMESYNC request period (0 disables requests; we always answer).
     command_timeout_s, command_retries : ACK wait per transmission, and re-sends.
+    command_in_progress_timeout_s : after an IN_PROGRESS ack, wait this long for the final
+        ack (without re-sending, which would restart a long-running command).
     vehicle_timeout_s : the vehicle counts as lost after this long without its HEARTBEAT
         (PX4 uses 3 s for its own link-connected check).
     stream_rates_hz : message name → rate requested with MAV_CMD_SET_MESSAGE_INTERVAL when
@@ -203,6 +206,7 @@ class MavlinkLink:
                  target_system: int | None = None, target_component: int | None = None,
                  heartbeat_period_s: float = 1.0, timesync_period_s: float = 1.0,
                  command_timeout_s: float = 0.5, command_retries: int = 3,
+                 command_in_progress_timeout_s: float = 5.0,
                  vehicle_timeout_s: float = 3.0,
                  stream_rates_hz: dict | None = None,
                  telemetry_source: str = 'odometry',
@@ -220,6 +224,7 @@ class MavlinkLink:
                 raise ValueError(f'{name} must be None or an integer in [1, 255], got {val!r}')
         for name, val in (('heartbeat_period_s', heartbeat_period_s),
                           ('command_timeout_s', command_timeout_s),
+                          ('command_in_progress_timeout_s', command_in_progress_timeout_s),
                           ('vehicle_timeout_s', vehicle_timeout_s)):
             if not (math.isfinite(val) and val > 0.0):
                 raise ValueError(f'{name} must be finite and > 0 (s), got {val!r}')
@@ -250,6 +255,7 @@ class MavlinkLink:
         self.timesync_period_s = float(timesync_period_s)
         self.command_timeout_s = float(command_timeout_s)
         self.command_retries = command_retries
+        self.command_in_progress_timeout_s = float(command_in_progress_timeout_s)
         self.vehicle_timeout_s = float(vehicle_timeout_s)
         self.stream_rates_hz = dict(stream_rates_hz) if stream_rates_hz else {}
         self.telemetry_source = telemetry_source
@@ -526,7 +532,7 @@ class MavlinkLink:
         for q in list(self._queues.values()):
             if q and not q[0].done and now >= q[0].deadline:
                 h = q[0]
-                if h.attempts <= self.command_retries:
+                if h.attempts <= self.command_retries and not h.in_progress:
                     self._log.debug('%s: no ACK after %.2f s, re-sending (attempt %d)',
                                     h.name, self.command_timeout_s, h.attempts + 1)
                     self._transmit(h)
@@ -607,7 +613,8 @@ class MavlinkLink:
         h = q[0]
         result = CommandResult.from_mav_result(msg.result)
         if result == CommandResult.IN_PROGRESS:
-            h.deadline = self._now + self.command_timeout_s * (1 + self.command_retries)
+            h.in_progress = True
+            h.deadline = self._now + self.command_in_progress_timeout_s
             return
         h.result_param2 = int(getattr(msg, 'result_param2', 0))
         self._resolve(h, result)

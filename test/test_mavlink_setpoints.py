@@ -1,0 +1,182 @@
+"""Setpoint builders, the thrust model, telemetry → core state, and PX4 mode packing."""
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import common as common2
+from scipy.spatial.transform import Rotation
+
+from quad_geometric_control.core.so3 import matrix_from_quat_wxyz
+from quad_geometric_control.mavlink import px4
+from quad_geometric_control.mavlink.setpoints import (
+    TelemetryError, ThrustModel, attitude_thrust_setpoint, body_rates_thrust_setpoint,
+    state_from_local_position_attitude, state_from_odometry)
+
+M, G = 4.34, 9.81
+NAN21 = [float('nan')] * 21
+
+
+def roundtrip(msg):
+    """Pack and re-parse (float32 on the wire)."""
+    return common2.MAVLink(None).parse_buffer(msg.pack(common2.MAVLink(None, 1, 1)))[0]
+
+
+# ----------------------------------------------------------------------- thrust model
+def test_hover_model_is_linear_model_with_f_max_from_hover():
+    hov = ThrustModel.from_hover_thrust(0.4, M, G)
+    lin = ThrustModel.linear(M * G / 0.4)
+    for f in np.linspace(0.0, lin.f_max, 11):
+        assert hov.normalise(f).value == pytest.approx(lin.normalise(f).value, rel=1e-12)
+    assert hov.normalise(M * G) == (pytest.approx(0.4), False)
+    assert hov.force(0.4) == pytest.approx(M * G)
+
+
+def test_thrust_clamped_and_saturation_reported():
+    tm = ThrustModel.linear(50.0)
+    assert tm.normalise(25.0) == (0.5, False)
+    assert tm.normalise(60.0) == (1.0, True)
+    assert tm.normalise(-1.0) == (0.0, True)
+    assert tm.normalise(50.0) == (1.0, False)
+    assert tm.force(2.0) == 50.0 and tm.force(-0.1) == 0.0 and tm.force(float('nan')) == 0.0
+    with pytest.raises(ValueError, match='finite'):
+        tm.normalise(float('nan'))
+
+
+@pytest.mark.parametrize('kwargs,match', [(dict(f_max=0.0), 'f_max'), (dict(f_max=-1.0), 'f_max'),
+                                          (dict(f_max=10.0, kind='cubic'), 'kind')])
+def test_thrust_model_validation(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ThrustModel(**kwargs)
+    with pytest.raises(ValueError, match='hover_thrust'):
+        ThrustModel.from_hover_thrust(1.0, M)
+
+
+# ----------------------------------------------------------------------- setpoints
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(
+    lambda q: sum(x * x for x in q) > 1e-3))
+def test_attitude_quaternion_roundtrip_gives_R_d(q):
+    R_d = matrix_from_quat_wxyz(q)
+    sp = attitude_thrust_setpoint(R_d, 20.0, ThrustModel.linear(40.0), target_system=1,
+                                  target_component=1, time_boot_ms=0)
+    m = roundtrip(sp.message)
+    assert m.q[0] >= 0.0
+    ref = Rotation.from_quat([m.q[1], m.q[2], m.q[3], m.q[0]]).as_matrix()   # scipy: x,y,z,w
+    np.testing.assert_allclose(ref, R_d, atol=2e-6)
+
+
+def test_setpoint_builders_reject_bad_input():
+    tm = ThrustModel.linear(40.0)
+    kw = dict(target_system=1, target_component=1, time_boot_ms=0)
+    with pytest.raises(ValueError, match='R_d'):
+        attitude_thrust_setpoint(2.0 * np.eye(3), 10.0, tm, **kw)
+    with pytest.raises(ValueError, match='R_d'):
+        attitude_thrust_setpoint(np.diag([1.0, 1.0, -1.0]), 10.0, tm, **kw)   # reflection
+    with pytest.raises(ValueError, match='finite'):
+        attitude_thrust_setpoint(np.eye(3), float('inf'), tm, **kw)
+    with pytest.raises(ValueError, match='Omega_d_frd'):
+        body_rates_thrust_setpoint([0.0, float('nan'), 0.0], 10.0, tm, **kw)
+    with pytest.raises(ValueError, match='target_system'):
+        body_rates_thrust_setpoint([0, 0, 0], 10.0, tm, target_system=256, target_component=1,
+                                   time_boot_ms=0)
+
+
+# ----------------------------------------------------------------------- telemetry
+def _pose():
+    """Vehicle heading east (yaw 90°), pitched nose-up 10°, flying north at 2 m/s, climbing."""
+    R = Rotation.from_euler('ZYX', [90.0, 10.0, 0.0], degrees=True).as_matrix()
+    b = np.array([3.0, -1.0, -5.0])
+    v = np.array([2.0, 0.0, -0.5])
+    Omega = np.array([0.05, -0.1, 0.2])
+    return R, b, v, Omega
+
+
+def _odometry(R, b, vel, Omega, child, q=None, frame=common2.MAV_FRAME_LOCAL_NED, quality=100):
+    qq = Rotation.from_matrix(R).as_quat()
+    q = [qq[3], qq[0], qq[1], qq[2]] if q is None else q
+    return common2.MAVLink_odometry_message(
+        12_345_678, frame, child, *b, q, *vel, *Omega, NAN21, NAN21,
+        estimator_type=common2.MAV_ESTIMATOR_TYPE_AUTOPILOT, quality=quality)
+
+
+def test_known_ned_frd_odometry_decodes_to_the_right_state():
+    R, b, v, Omega = _pose()
+    # body x points east and up 10°: the attitude really is what the text says
+    np.testing.assert_allclose(R[:, 0], [0.0, math.cos(math.radians(10)), -math.sin(math.radians(10))],
+                               atol=1e-12)
+    ned = state_from_odometry(roundtrip(_odometry(R, b, v, Omega, common2.MAV_FRAME_LOCAL_NED)))
+    frd = state_from_odometry(roundtrip(_odometry(R, b, R.T @ v, Omega, common2.MAV_FRAME_BODY_FRD)))
+    for s in (ned, frd):
+        np.testing.assert_allclose(s.R, R, atol=2e-6)
+        np.testing.assert_allclose(s.b, b, atol=1e-6)
+        np.testing.assert_allclose(s.v, v, atol=2e-6)
+        np.testing.assert_allclose(s.Omega, Omega, atol=1e-7)
+        assert s.t == pytest.approx(12.345678)
+    # the body-frame velocity really is different from the NED one
+    assert np.linalg.norm(R.T @ v - v) > 1.0
+
+
+@pytest.mark.parametrize('change,match', [
+    (dict(q=[float('nan'), 0, 0, 0]), 'ODOMETRY.q'),
+    (dict(q=[0.0, 0.0, 0.0, 0.0]), 'unit quaternion'),
+    (dict(q=[2.0, 0.0, 0.0, 0.0]), 'unit quaternion'),
+    (dict(frame=common2.MAV_FRAME_BODY_FRD), 'frame_id'),
+    (dict(frame=4), 'frame_id'),                       # MAV_FRAME_LOCAL_ENU
+    (dict(child=common2.MAV_FRAME_BODY_NED), 'child_frame_id'),
+    (dict(quality=-1), 'quality'),
+])
+def test_malformed_odometry_rejected(change, match):
+    R, b, v, Omega = _pose()
+    kw = dict(child=common2.MAV_FRAME_LOCAL_NED)
+    kw.update(change)
+    child = kw.pop('child')
+    with pytest.raises(TelemetryError, match=match):
+        state_from_odometry(roundtrip(_odometry(R, b, v, Omega, child, **kw)))
+
+
+def test_nan_velocity_rejected():
+    R, b, v, Omega = _pose()
+    with pytest.raises(TelemetryError, match='velocity'):
+        state_from_odometry(_odometry(R, b, [np.nan, 0, 0], Omega, common2.MAV_FRAME_LOCAL_NED))
+
+
+def test_local_position_plus_attitude_quaternion():
+    R, b, v, Omega = _pose()
+    qq = Rotation.from_matrix(R).as_quat()
+    attq = roundtrip(common2.MAVLink_attitude_quaternion_message(
+        5000, qq[3], qq[0], qq[1], qq[2], *Omega, [0, 0, 0, 0]))
+    lpos = roundtrip(common2.MAVLink_local_position_ned_message(4990, *b, *v))
+    s = state_from_local_position_attitude(lpos, attq)
+    np.testing.assert_allclose(s.R, R, atol=2e-6)
+    np.testing.assert_allclose(s.b, b, atol=1e-6)
+    np.testing.assert_allclose(s.v, v, atol=1e-6)
+    np.testing.assert_allclose(s.Omega, Omega, atol=1e-7)
+    assert s.t == 5.0
+    stale = common2.MAVLink_local_position_ned_message(4000, *b, *v)
+    with pytest.raises(TelemetryError, match='apart'):
+        state_from_local_position_attitude(stale, attq)
+
+
+# ----------------------------------------------------------------------- PX4 modes
+def test_custom_mode_packing_matches_px4_union():
+    # union px4_custom_mode { struct { uint16 reserved; uint8 main_mode; uint8 sub_mode; }; uint32 data; }
+    import struct
+    for main, sub in [(6, 0), (4, 3), (4, 6), (3, 0)]:
+        data = struct.unpack('<I', struct.pack('<HBB', 0, main, sub))[0]
+        assert px4.pack_custom_mode(main, sub) == data
+        assert px4.unpack_custom_mode(data) == (main, sub)
+    assert px4.OFFBOARD.custom_mode == 0x00060000
+    assert px4.HOLD.name == 'AUTO.LOITER' and px4.OFFBOARD.name == 'OFFBOARD'
+    with pytest.raises(ValueError):
+        px4.pack_custom_mode(256)
+
+
+def test_decode_heartbeat():
+    hb = common2.MAVLink_heartbeat_message(2, 12, 1 | 128, px4.OFFBOARD.custom_mode, 4, 3)
+    d = px4.decode_heartbeat(roundtrip(hb))
+    assert d.armed and d.in_offboard and d.mode == px4.OFFBOARD
+    d2 = px4.decode_heartbeat(roundtrip(common2.MAVLink_heartbeat_message(
+        2, 12, 1, px4.HOLD.custom_mode, 3, 3)))
+    assert not d2.armed and not d2.in_offboard and d2.mode == px4.HOLD
