@@ -196,6 +196,9 @@ class MavlinkLink:
         it); when given, outgoing packets are signed and unsigned/wrongly signed incoming
         packets are rejected.
     signing_link_id : link id in our signatures.
+    datagram : the transport delivers whole datagrams (UDP, the in-memory pipes): bytes
+        of an incomplete frame left at the end of a datagram are dropped instead of being
+        joined to the next one. Default: True for ``udp…`` URLs and injected connections.
     clock : monotonic time source (s) used when ``poll()`` gets no ``now``.
     logger : ``logging.Logger``; default this module's logger.
     """
@@ -211,7 +214,7 @@ class MavlinkLink:
                  stream_rates_hz: dict | None = None,
                  telemetry_source: str = 'odometry',
                  signing_key: bytes | None = None, signing_key_file: str | None = None,
-                 signing_link_id: int = 0,
+                 signing_link_id: int = 0, datagram: bool | None = None,
                  clock: Callable[[], float] = time.monotonic,
                  logger: logging.Logger | None = None):
         if url is None and connection is None:
@@ -262,6 +265,9 @@ class MavlinkLink:
         self._signing_key = signing_key
         self._signing_key_file = signing_key_file
         self._signing_link_id = signing_link_id
+        if datagram is None:
+            datagram = connection is not None or (url is not None and url.startswith('udp'))
+        self.datagram = bool(datagram)
         self._clock = clock
         self._log = logger or _log
         self._factory = connection_factory
@@ -324,10 +330,10 @@ class MavlinkLink:
 
     def close(self) -> None:
         """Close the transport; pending commands resolve as ABORTED."""
-        for q in self._queues.values():
-            for h in q:
-                self._resolve(h, CommandResult.ABORTED)
+        pending = [h for q in self._queues.values() for h in q]
         self._queues.clear()
+        for h in pending:
+            self._resolve(h, CommandResult.ABORTED)
         if self._conn is not None:
             try:
                 self._conn.close()
@@ -408,6 +414,8 @@ class MavlinkLink:
             self._mav.buf_index = 0
             self._log.debug('parser error, buffer reset: %s', exc)
             return 0
+        if self.datagram and messages.discard_partial_frame(self._mav):
+            self.stats.rx_bad += 1
         n = 0
         for msg in msgs:
             mtype = msg.get_type()

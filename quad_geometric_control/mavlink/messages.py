@@ -20,7 +20,7 @@ from . import px4
 
 __all__ = [
     'mavlink2', 'heartbeat_onboard', 'command_long', 'arm_disarm', 'do_set_mode',
-    'set_message_interval', 'timesync', 'message_id',
+    'set_message_interval', 'timesync', 'message_id', 'discard_partial_frame',
 ]
 
 #: MAV_COMP_ID_ONBOARD_COMPUTER: the component id a companion computer uses.
@@ -111,3 +111,18 @@ def timesync(tc1: int, ts1: int):
     """TIMESYNC: a request has ``tc1 = 0`` and ``ts1 = sender's time`` (ns); the answer
     carries ``tc1 = responder's time`` and echoes ``ts1``."""
     return mavlink2.MAVLink_timesync_message(int(tc1), int(ts1))
+
+
+def discard_partial_frame(mav) -> int:
+    """Drop the bytes a pymavlink parser holds of an incomplete frame; returns how many.
+
+    For datagram transports (UDP): a datagram carries whole MAVLink packets, so bytes left
+    over at its end are garbage. Without this, a junk datagram that starts with a frame
+    marker and a large length would swallow the next, valid, datagram.
+    """
+    left = len(mav.buf) - mav.buf_index
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+    mav.have_prefix_error = False
+    return left

@@ -64,7 +64,7 @@ import numpy as np
 from ..core.so3 import matrix_from_quat_wxyz, quat_wxyz_from_matrix
 from ..core.types import RigidBodyState
 from . import px4
-from .messages import mavlink2, message_id
+from .messages import discard_partial_frame, mavlink2, message_id
 from .setpoints import ThrustModel
 from .signing import apply_signing, load_signing_key
 
@@ -107,7 +107,7 @@ class InnerLoopGains:
     att_p: tuple = (6.5, 6.5, 2.8)
     rate_max: tuple = (math.radians(220.0), math.radians(220.0), math.radians(200.0))
     rate_p: tuple = (20.0, 20.0, 12.0)
-    rate_i: tuple = (20.0, 20.0, 10.0)
+    rate_i: tuple = (4.0, 4.0, 2.0)
     rate_i_limit: tuple = (0.3, 0.3, 0.3)
     tau_max: tuple = (6.0, 6.0, 2.0)
 
@@ -467,6 +467,8 @@ class VehicleEndpoint:
             self._mav.buf = bytearray()
             self._mav.buf_index = 0
             return
+        if discard_partial_frame(self._mav):       # UDP: a datagram holds whole packets
+            self.stats.rx_bad += 1
         for msg in msgs:
             mtype = msg.get_type()
             if mtype == 'BAD_DATA':
