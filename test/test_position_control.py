@@ -1,0 +1,349 @@
+"""Tests of the position / desired-attitude stage, eq. (17)–(25) (core/position_control.py).
+
+Physics checked:
+
+* eq. (17)–(19): the control force, its sign on a_d (eq. 14's typo, NOTES.md item 2), the
+  thrust projection and its clamps, the thrust direction;
+* R_d of eq. (20)–(21) is a proper rotation with R_d e3 = r3d and no NaN, for every s_d
+  method (prop1, prop2, heading), on a 20k-point Fibonacci sphere and at the directions
+  where the primary s_d is parallel to r3d (NOTES.md items 4–5; the exact Prop. 1 zeros
+  are found by root-finding), and the selected transverse vector is never near-parallel;
+* Prop. 1's claim holds below 90° of tilt (|r3d × s_d| ≥ 0.68 for μ = 4, NOTES item 4);
+* the hysteresis switch: one switch per excursion while r3d oscillates about the
+  threshold, against chatter at every crossing without hysteresis;
+* analytic Ω_d, Ω̇_d agree with central differences of R_d(t) along a closed-loop
+  trajectory, and the finite-difference mode is eq. (45) literally (log map / h, warm
+  start), lagging the analytic Ω_d by h/2.
+"""
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from quad_geometric_control.core.closed_loop import run_closed_loop
+from quad_geometric_control.core.params import (
+    read_param_file, scenario_from_flat, validated_groups)
+from quad_geometric_control.core.position_control import (
+    A2, A2B, PositionController, PositionGains, control_force, thrust_magnitude,
+    transverse_vector)
+from quad_geometric_control.core.types import FlatOutput, RigidBodyState
+
+CONFIG = Path(__file__).resolve().parents[1] / 'config'
+M, G = 4.34, 9.81
+E1, E2, E3 = np.eye(3)
+ONES = np.ones(3)
+
+
+def _fibonacci_sphere(n):
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(1.0 - z * z)
+    th = math.pi * (1.0 + math.sqrt(5.0)) * i
+    return np.column_stack([r * np.cos(th), r * np.sin(th), z])
+
+
+def _hover_state(R=None, t=0.0):
+    z = np.zeros(3)
+    return RigidBodyState(R=np.eye(3) if R is None else R, b=z, v=z, Omega=z, t=t)
+
+
+def _ref_for_direction(r3d, t=0.0, yaw=0.3):
+    """A reference whose φ̄_c (zero tracking error) is m g r3d: a_d = g e3 − g r3d."""
+    return FlatOutput(t=t, b=np.zeros(3), v=np.zeros(3), a=G * E3 - G * np.asarray(r3d),
+                      yaw=yaw)
+
+
+def _primary_norm(method, r3d, mu=4.0, yaw=0.3):
+    s, _, _ = transverse_vector(method, 0, r3d, np.zeros(3), np.zeros(3), mu, yaw, 0.0, 0.0)
+    return float(np.linalg.norm(np.cross(r3d, s)))
+
+
+def _prop1_zeros(mu=4.0):
+    """The exact zeros of r3d × (𝟙 × r3d + μ e1) on the sphere, by root-finding from
+    NOTES.md item 4's approximate points."""
+    def res(x):
+        r = x / np.linalg.norm(x)
+        return np.cross(r, np.cross(ONES, r) + mu * E1)
+    zeros = []
+    for x0 in ([0.940, 0.296, -0.171], [-0.940, 0.171, -0.296]):
+        sol = least_squares(res, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        zeros.append(sol.x / np.linalg.norm(sol.x))
+    return zeros
+
+
+PROP2_ZERO = np.array([1.0, -1.0, 1.0]) / math.sqrt(3.0)
+# NOTES.md items 4-5 as printed (the ± pairs), plus the Prop. 2 zeros
+NOTES_DIRECTIONS = [np.array(v) / np.linalg.norm(v) for v in (
+    [0.940, 0.171, -0.296], [-0.940, -0.171, 0.296], [0.940, 0.296, -0.171],
+    [-0.940, -0.296, 0.171], [-0.940, 0.171, -0.296])] + [PROP2_ZERO, -PROP2_ZERO]
+
+
+def _check_Rd(R_d, r3d, tol=1e-12):
+    assert np.all(np.isfinite(R_d))
+    assert np.max(np.abs(R_d.T @ R_d - np.eye(3))) < tol
+    assert np.linalg.det(R_d) == pytest.approx(1.0, abs=tol)
+    np.testing.assert_allclose(R_d @ E3, r3d, rtol=0, atol=tol)
+
+
+# ------------------------------------------------------------------ eq. (17)–(19)
+def test_control_force_eq17_and_thrust_eq18():
+    P, Lv = np.diag([38.0, 30.0, 20.0]), np.diag([25.0, 20.0, 15.0])
+    bt, vt, ad = np.array([0.1, -0.2, 0.3]), np.array([0.5, 0.1, -0.4]), np.array([1.0, 2.0, -3.0])
+    phi = control_force(M, G, P, Lv, bt, vt, ad)
+    # hand-computed: m g e3 + P b̃ + L_v ṽ − m a_d
+    np.testing.assert_allclose(phi, [3.8 + 12.5 - 4.34, -6.0 + 2.0 - 8.68,
+                                     M * G + 6.0 - 6.0 + 13.02], rtol=1e-14)
+    # hover: φ̄_c = m g e3 down (NED), thrust m g
+    phi0 = control_force(M, G, P, Lv, np.zeros(3), np.zeros(3), np.zeros(3))
+    np.testing.assert_allclose(phi0, [0.0, 0.0, M * G])
+    assert thrust_magnitude(phi0, np.eye(3), 0.0, math.inf) == pytest.approx(M * G)
+    # a vehicle below its target (b̃_z > 0 in NED) is pushed up: more thrust
+    assert control_force(M, G, P, Lv, np.array([0, 0, 0.1]), np.zeros(3), np.zeros(3))[2] > M * G
+    # f = (R e3)·φ̄_c: tilted 60° the projection halves; the clamps apply
+    R60 = Rotation.from_rotvec([math.radians(60.0), 0.0, 0.0]).as_matrix()
+    assert thrust_magnitude(phi0, R60, 0.0, math.inf) == pytest.approx(0.5 * M * G)
+    assert thrust_magnitude(phi0, R60, 30.0, math.inf) == 30.0
+    assert thrust_magnitude(phi0, np.eye(3), 0.0, 40.0) == 40.0
+    upside_down = np.diag([1.0, -1.0, -1.0])
+    assert thrust_magnitude(phi0, upside_down, 1.0, 100.0) == 1.0  # never negative
+
+
+def test_update_points_R_d_along_phi_and_scales_back_to_f_max():
+    pc = PositionController(M, G, PositionGains(f_max=50.0), 0.01)
+    ref = FlatOutput(t=0.0, b=np.zeros(3), v=np.zeros(3), a=np.array([-30.0, 0.0, -20.0]))
+    tg = pc.update(_hover_state(), ref)
+    raw = M * G * E3 - M * ref.a
+    assert np.linalg.norm(raw) > 50.0
+    np.testing.assert_allclose(tg.phi_c, 50.0 * raw / np.linalg.norm(raw), rtol=1e-14)
+    _check_Rd(tg.R_d, raw / np.linalg.norm(raw))
+    assert tg.f <= 50.0
+
+
+def test_zero_force_keeps_hover_direction_without_nan():
+    """φ̄_c = 0 (free fall demanded): r3d is undefined (eq. 19); the stage keeps e3."""
+    for method in ('analytic', 'finite_difference'):
+        pc = PositionController(M, G, PositionGains(omega_d_method=method), 0.01)
+        ref = FlatOutput(t=0.0, b=np.zeros(3), v=np.zeros(3), a=G * E3)
+        tg = pc.update(_hover_state(), ref)
+        _check_Rd(tg.R_d, E3)
+        assert np.all(np.isfinite(tg.Omega_d)) and np.all(np.isfinite(tg.dOmega_d))
+
+
+# ------------------------------------------------------------------ R_d on the sphere
+@pytest.fixture(scope='module')
+def sphere():
+    return _fibonacci_sphere(20000)
+
+
+def _s_d_batch(method, branch, r3, mu=4.0, yaw=0.3):
+    """Eq. (22), eq. (25) and the heading b1d, restated for (N, 3) arrays, per branch."""
+    if method == 'prop1':
+        e = np.where(branch[:, None] == 0, E1, E2)
+        return np.cross(ONES, r3) + mu * e
+    if method == 'prop2':
+        return np.where(branch[:, None] == 0, r3 @ A2.T, r3 @ A2B.T)
+    psi = yaw + 0.5 * math.pi * branch
+    return np.column_stack([np.cos(psi), np.sin(psi), np.zeros_like(psi)])
+
+
+@pytest.mark.parametrize('method', ['prop1', 'prop2', 'heading'])
+def test_R_d_proper_rotation_on_dense_sphere(sphere, method):
+    """One controller walks the whole sphere (its branch state carries over, so every
+    point is met in whichever branch the previous one left)."""
+    gains = PositionGains(s_d_method=method, omega_d_method='finite_difference')
+    pc = PositionController(M, G, gains, 0.01)
+    st = _hover_state()
+    out = [pc.update(st, _ref_for_direction(r3d)) for r3d in sphere]
+    R = np.array([tg.R_d for tg in out])
+    branch = np.array([tg.s_d_branch for tg in out])
+    assert np.all(np.isfinite(R)) and all(np.all(np.isfinite(tg.Omega_d)) for tg in out)
+    assert np.max(np.abs(np.transpose(R, (0, 2, 1)) @ R - np.eye(3))) < 1e-12
+    assert np.max(np.abs(np.linalg.det(R) - 1.0)) < 1e-12
+    assert np.max(np.abs(R[:, :, 2] - sphere)) < 1e-12
+    # R_d is eq. (20)-(21) with the branch's s_d: r2d ∥ r3d × s_d
+    c = np.cross(sphere, _s_d_batch(method, branch, sphere))
+    sel = np.linalg.norm(c, axis=1)
+    np.testing.assert_allclose(R[:, :, 1], c / sel[:, None], atol=1e-12)
+    # the transverse vector in use is never close to parallel to r3d
+    assert sel.min() > 0.15, sel.min()
+    assert pc.switches > 0 and 0 < branch.sum() < 0.05 * len(branch)
+
+
+@pytest.mark.parametrize('method', ['prop1', 'prop2', 'heading'])
+@pytest.mark.parametrize('omega_d', ['analytic', 'finite_difference'])
+def test_R_d_at_the_bad_directions(method, omega_d):
+    zeros = _prop1_zeros()
+    for z in zeros:  # NOTES.md item 4: Prop. 1 really has exact zeros (claim is false)
+        assert _primary_norm('prop1', z) < 1e-14
+        assert z[2] < 0.0          # beyond horizontal: tilt > 90° from hover (r3d = e3)
+    assert _primary_norm('prop2', PROP2_ZERO) < 1e-15
+    assert math.degrees(math.acos(PROP2_ZERO @ E3)) == pytest.approx(54.7356, abs=1e-3)
+    heading_zero = np.array([math.cos(0.3), math.sin(0.3), 0.0])   # r3d = b1d
+    assert _primary_norm('heading', heading_zero) < 1e-15
+    rng = np.random.default_rng(4)
+    directions = NOTES_DIRECTIONS + zeros + [-z for z in zeros] + [heading_zero, -heading_zero]
+    for d in directions:
+        for r3d in [d] + [d + 1e-6 * rng.normal(size=3) for _ in range(3)]:
+            r3d = r3d / np.linalg.norm(r3d)
+            pc = PositionController(M, G, PositionGains(s_d_method=method, omega_d_method=omega_d),
+                                    0.01)
+            tg = pc.update(_hover_state(), _ref_for_direction(r3d))
+            _check_Rd(tg.R_d, r3d)
+            assert np.all(np.isfinite(tg.Omega_d)) and np.all(np.isfinite(tg.dOmega_d))
+            if _primary_norm(method, r3d) < 0.2:
+                assert tg.s_d_branch == 1   # the fallback took over
+
+
+def test_prop1_safe_below_90_degrees_of_tilt(sphere):
+    """NOTES.md item 4: for μ = 4, |r3d × s_d| ≥ 0.68 below 90° of tilt, ≥ 2.7 below 60°
+    (checked on the core's transverse_vector at a sample, on the batch form everywhere)."""
+    zero = np.zeros(len(sphere), dtype=int)
+    n1 = np.linalg.norm(np.cross(sphere, _s_d_batch('prop1', zero, sphere)), axis=1)
+    for r in sphere[::997]:
+        assert _primary_norm('prop1', r) == pytest.approx(
+            np.linalg.norm(np.cross(r, _s_d_batch('prop1', np.zeros(1, int), r[None])[0])))
+    assert n1[sphere[:, 2] >= 0.0].min() >= 0.68
+    assert n1[sphere[:, 2] >= 0.5].min() >= 2.7
+    assert n1.min() < 0.05                      # and it does vanish beyond horizontal
+    # while Prop. 2's zero sits at 54.7° of tilt, inside ordinary manoeuvres (item 5)
+    n2 = np.linalg.norm(np.cross(sphere, _s_d_batch('prop2', zero, sphere)), axis=1)
+    assert n2[sphere[:, 2] >= 0.5].min() < 0.05
+
+
+# ------------------------------------------------------------------ hysteresis
+def _path_to_prop2_zero(lam):
+    r = (1.0 - lam) * E3 + lam * PROP2_ZERO
+    return r / np.linalg.norm(r)
+
+
+def _lam_at(norm_value):
+    """λ along e3 → Prop. 2's zero where |A2 r3d| = norm_value (bisection; monotone)."""
+    lo, hi = 0.0, 1.0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        if np.linalg.norm(A2 @ _path_to_prop2_zero(mid)) > norm_value:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+@pytest.mark.parametrize('return_threshold, expect_switches', [(0.4, 2), (0.2 + 1e-9, None)])
+def test_hysteresis_switches_once_per_excursion(return_threshold, expect_switches):
+    """r3d oscillates (40 periods) about the switching threshold |A2 r3d| = 0.2 between
+    0.15 and 0.3, then returns to hover. With hysteresis (return at 0.4): one switch in,
+    one switch out. Without (return ≈ switch): a switch at nearly every crossing."""
+    gains = PositionGains(s_d_method='prop2', s_d_switch=0.2, s_d_return=return_threshold)
+    pc = PositionController(M, G, gains, 0.01)
+    lam_hi, lam_lo = _lam_at(0.15), _lam_at(0.3)
+    ts = np.arange(0.0, 8.0, 0.01)
+    lam = np.where(ts < 0.5, ts / 0.5 * lam_lo, 0.5 * (lam_hi + lam_lo)
+                   + 0.5 * (lam_hi - lam_lo) * np.sin(2 * math.pi * 5.0 * (ts - 0.5)))
+    lam = np.where(ts > 7.5, lam_lo * (8.0 - ts) / 0.5, lam)   # back to hover
+    branches, n0 = [], []
+    for t, l in zip(ts, lam):
+        r3d = _path_to_prop2_zero(l)
+        tg = pc.update(_hover_state(t=t), _ref_for_direction(r3d, t=t))
+        _check_Rd(tg.R_d, r3d)
+        branches.append(tg.s_d_branch)
+        n0.append(np.linalg.norm(A2 @ r3d))
+    n0 = np.array(n0)
+    crossings = int(np.sum(np.diff(np.sign(n0 - 0.2)) != 0))
+    assert crossings >= 70                    # r3d really crosses the threshold often
+    assert max(n0[(ts > 0.5) & (ts < 7.5)]) < 0.4
+    if expect_switches is not None:
+        assert pc.switches == expect_switches
+        assert branches[-1] == 0 and max(branches) == 1
+    else:
+        assert pc.switches >= 0.9 * crossings
+
+
+def test_fallbacks_are_transverse_where_primaries_vanish():
+    """Each fallback is far from parallel at its primary's zero (the switch helps)."""
+    for method, zero in (('prop2', PROP2_ZERO), ('prop1', _prop1_zeros()[0]),
+                         ('prop1', _prop1_zeros()[1]),
+                         ('heading', np.array([math.cos(0.3), math.sin(0.3), 0.0]))):
+        s, _, _ = transverse_vector(method, 1, zero, np.zeros(3), np.zeros(3), 4.0, 0.3, 0, 0)
+        assert np.linalg.norm(np.cross(zero, s)) > 0.9
+    # Prop. 2's fallback A2b is orthogonal to r3d as well, and vanishes 70.5° away
+    r = np.array([-1.0, 1.0, 1.0]) / math.sqrt(3.0)
+    assert np.linalg.norm(A2B @ r) < 1e-15
+    assert math.degrees(math.acos(abs(r @ PROP2_ZERO))) == pytest.approx(70.53, abs=0.01)
+
+
+# --------------------------------------------------------- Ω_d, Ω̇_d along a closed loop
+def _scenario(**groups):
+    raw = read_param_file(CONFIG / 'paper_helix.yaml')
+    for grp, vals in groups.items():
+        raw.setdefault(grp, {}).update(vals)
+    return scenario_from_flat(validated_groups(raw), name='test')
+
+
+def _helix_run(h, T=1.0):
+    """The paper's helix with a heading s_d (smooth yaw demand), analytic Ω_d."""
+    sc = _scenario(shared={'h': h},
+                   position_control={'s_d.method': 'heading', 'omega_d.method': 'analytic'},
+                   simulator={'integrator': 'implicit', 'duration': T})
+    log, _ = run_closed_loop(sc)
+    return sc, log
+
+
+@pytest.fixture(scope='module')
+def smooth_run():
+    return _helix_run(1e-3)
+
+
+def test_analytic_Omega_d_is_the_limit_of_finite_differences_of_R_d(smooth_run):
+    """Central differences of the sampled R_d(t_k) (and of Ω_d) differ from the analytic
+    Ω_d (Ω̇_d) by 0.3 % of their size at h = 1 ms and by half that at 0.5 ms: first order
+    in h, the one-step mismatch of the sampled plant (b_{k+1} = b_k + h v_k) against the
+    continuous model the analytic derivatives differentiate. The limit is the analytic."""
+    errs = []
+    for sc, log in (smooth_run, _helix_run(5e-4)):
+        h = sc.sim.h
+        Rd, Wd, dWd, t = log['R_d'], log['Omega_d'], log['dOmega_d'], log['t']
+        k = np.arange(int(0.2 / h), len(t) - 1)          # after the first transient
+        rel = Rotation.from_matrix(np.transpose(Rd[k - 1], (0, 2, 1)) @ Rd[k + 1])
+        Wd_fd = rel.as_rotvec() / (2 * h)                 # body-frame central difference
+        dWd_fd = (Wd[k + 1] - Wd[k - 1]) / (2 * h)
+        scale = np.max(np.linalg.norm(Wd[k], axis=1))
+        dscale = np.max(np.linalg.norm(dWd[k], axis=1))
+        assert scale > 1.0 and dscale > 1.0               # R_d really moves
+        errs.append((np.max(np.linalg.norm(Wd_fd - Wd[k], axis=1)) / scale,
+                     np.max(np.linalg.norm(dWd_fd - dWd[k], axis=1)) / dscale))
+    (e1, d1), (e2, d2) = errs
+    assert e1 < 5e-3 and d1 < 2e-2, errs
+    assert e1 / e2 == pytest.approx(2.0, rel=0.15), errs
+    assert d1 / d2 == pytest.approx(2.0, rel=0.25), errs
+
+
+def test_finite_difference_mode_is_eq45_literally(smooth_run):
+    """Fed the same states, the 'finite_difference' stage returns
+    Ω_d,k = log(R_d,k−1ᵀR_d,k)^∨/h and Ω̇_d,k = (Ω_d,k − Ω_d,k−1)/h (warm start: zeros on
+    the first sample, Ω̇_d = 0 on the second)."""
+    sc, log = smooth_run
+    h = sc.sim.h
+    gains = PositionGains(P=sc.position.P, L_v=sc.position.L_v, f_min=sc.position.f_min,
+                          f_max=sc.position.f_max, s_d_method='heading',
+                          omega_d_method='finite_difference')
+    pc = PositionController(sc.vehicle.mass, sc.vehicle.g, gains, h)
+    n = 600
+    Rd, Wd, dWd = [], [], []
+    for k in range(n):
+        st = RigidBodyState(R=log['R'][k], b=log['b'][k], v=log['v'][k],
+                            Omega=log['Omega'][k], t=log['t'][k])
+        ref = FlatOutput(t=log['t'][k], b=log['b_d'][k], v=log['v_d'][k], a=log['a_d'][k],
+                         yaw=float(log['yaw_d'][k]))
+        tg = pc.update(st, ref)
+        Rd.append(tg.R_d)
+        Wd.append(tg.Omega_d)
+        dWd.append(tg.dOmega_d)
+    Rd, Wd, dWd = np.array(Rd), np.array(Wd), np.array(dWd)
+    np.testing.assert_allclose(Rd, log['R_d'][:n], atol=1e-12)   # same R_d either way
+    assert np.all(Wd[0] == 0.0) and np.all(dWd[:2] == 0.0)
+    lit = Rotation.from_matrix(np.transpose(Rd[:-1], (0, 2, 1)) @ Rd[1:]).as_rotvec() / h
+    np.testing.assert_allclose(Wd[1:], lit, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(dWd[2:], (Wd[2:] - Wd[1:-1]) / h, rtol=0, atol=1e-9)
