@@ -40,6 +40,7 @@ class Autopilot:
 def make(**kw):
     near, far = memory_pipe()
     kw.setdefault('timesync_period_s', 0.0)
+    kw.setdefault('stream_rates_hz', {})
     link = MavlinkLink(None, connection=near, **kw).open(now=0.0)
     return link, Autopilot(far)
 
@@ -146,16 +147,19 @@ def test_in_progress_extends_deadline():
     assert h.accepted
 
 
-def test_same_command_id_is_queued_not_interleaved():
-    link, ap = make(stream_rates_hz={'ODOMETRY': 50.0, 'ATTITUDE_QUATERNION': 50.0})
+def test_default_streams_requested_on_discovery_one_at_a_time():
+    link, ap = make(stream_rates_hz=None)           # defaults: three streams at 50 Hz
     ap.heartbeat()
-    link.poll(0.0)                                  # discovery requests both streams
-    first = ap.received('COMMAND_LONG')
-    assert [(m.command, m.param1) for m in first] == [(511, 331.0)]
-    ap.ack(511, 0)
-    link.poll(0.1)
-    second = ap.received('COMMAND_LONG')
-    assert [(m.command, m.param1, m.param2) for m in second] == [(511, 31.0, 20000.0)]
+    link.poll(0.0)
+    got = []
+    for k in range(4):
+        sent = ap.received('COMMAND_LONG')
+        assert len(sent) <= 1                       # same command id: never interleaved
+        got += [(m.command, m.param1, m.param2) for m in sent]
+        for m in sent:
+            ap.ack(511, 0)
+        link.poll(0.1 * (k + 1))
+    assert got == [(511, 331.0, 20000.0), (511, 31.0, 20000.0), (511, 32.0, 20000.0)]
 
 
 def test_random_bytes_do_not_break_the_link():

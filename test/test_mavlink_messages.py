@@ -135,7 +135,7 @@ def test_body_rates_setpoint_bytes():
 def _link_with_vehicle():
     """A link that has discovered a vehicle over an in-memory pipe; returns (link, far end)."""
     near, far = memory_pipe()
-    link = MavlinkLink(None, connection=near, timesync_period_s=0.0).open(now=0.0)
+    link = MavlinkLink(None, connection=near, timesync_period_s=0.0, stream_rates_hz={}).open(now=0.0)
     vmav = common2.MAVLink(far, srcSystem=1, srcComponent=1)
     vmav.send(common2.MAVLink_heartbeat_message(2, 12, 1, px4.HOLD.custom_mode, 3, 3))
     link.poll(0.0)

@@ -66,9 +66,11 @@ def test_offboard_refused_without_setpoints_then_accepted():
     veh, comp = make()
     comp.send(M.do_set_mode(1, 1, px4.MAIN_MODE_OFFBOARD))
     veh.step()
-    assert comp.acks() == [(176, common2.MAV_RESULT_TEMPORARILY_REJECTED)]
+    msgs = comp.received()
+    assert [(m.command, m.result) for m in msgs if m.get_type() == 'COMMAND_ACK'] == \
+        [(176, common2.MAV_RESULT_TEMPORARILY_REJECTED)]
     assert veh.mode == px4.HOLD
-    assert any(b'Offboard' in m.text for m in comp.received('STATUSTEXT')) or True
+    assert any('no offboard signal' in m.text for m in msgs if m.get_type() == 'STATUSTEXT')
     stream(veh, comp, 0.5, lambda: sp_attitude(veh))
     comp.received()
     comp.send(M.do_set_mode(1, 1, px4.MAIN_MODE_OFFBOARD))

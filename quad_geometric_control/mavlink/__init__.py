@@ -1,0 +1,19 @@
+"""PX4 offboard control over MAVLink (pymavlink), usable without ROS.
+
+Modules
+-------
+px4               PX4 facts: custom modes and their packing, COM_OF_LOSS_T, stream rates.
+messages          builders of the companion's outgoing messages (COMMAND_LONG, HEARTBEAT, ...).
+setpoints         SET_ATTITUDE_TARGET (attitude or body rates + thrust), ThrustModel,
+                  ODOMETRY / LOCAL_POSITION_NED + ATTITUDE_QUATERNION → RigidBodyState.
+connection        MavlinkLink: non-blocking link (discovery, heartbeat, commands, TIMESYNC,
+                  telemetry, signing).
+offboard          OffboardController: start-up and supervision state machine.
+timesync, signing helpers.
+vehicle_endpoint  VehicleEndpoint: a PX4-like test vehicle around the LGVI plant (a fixture,
+                  not PX4); ``python -m quad_geometric_control.mavlink.vehicle_endpoint``.
+testing           in-memory transports and free-port helper for tests.
+
+Submodules are imported explicitly (``from quad_geometric_control.mavlink.connection
+import MavlinkLink``); importing this package imports nothing else.
+"""

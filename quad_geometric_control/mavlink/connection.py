@@ -188,8 +188,9 @@ class MavlinkLink:
         ack (without re-sending, which would restart a long-running command).
     vehicle_timeout_s : the vehicle counts as lost after this long without its HEARTBEAT
         (PX4 uses 3 s for its own link-connected check).
-    stream_rates_hz : message name → rate requested with MAV_CMD_SET_MESSAGE_INTERVAL when
-        the vehicle is discovered (None: request nothing).
+    stream_rates_hz : message name → rate (Hz) requested with MAV_CMD_SET_MESSAGE_INTERVAL
+        when the vehicle is discovered. None (default): ODOMETRY, ATTITUDE_QUATERNION and
+        LOCAL_POSITION_NED at 50 Hz; ``{}``: request nothing (keep PX4's onboard rates).
     telemetry_source : ``'odometry'``, ``'local_position_attitude'`` or ``'any'``: which
         messages produce :class:`TelemetrySample` s.
     signing_key, signing_key_file : a 32-byte MAVLink 2 signing key (or a file holding
@@ -240,7 +241,9 @@ class MavlinkLink:
                              f"or 'any', got {telemetry_source!r}")
         if signing_key is not None and signing_key_file is not None:
             raise ValueError('give signing_key or signing_key_file, not both')
-        if stream_rates_hz is not None:
+        if stream_rates_hz is None:
+            stream_rates_hz = DEFAULT_STREAM_RATES_HZ
+        else:
             for name, rate in stream_rates_hz.items():
                 messages.message_id(name)  # raises on an unknown name
                 if rate is not None and not (math.isfinite(rate) and rate >= 0.0):
@@ -260,7 +263,7 @@ class MavlinkLink:
         self.command_retries = command_retries
         self.command_in_progress_timeout_s = float(command_in_progress_timeout_s)
         self.vehicle_timeout_s = float(vehicle_timeout_s)
-        self.stream_rates_hz = dict(stream_rates_hz) if stream_rates_hz else {}
+        self.stream_rates_hz = dict(stream_rates_hz)
         self.telemetry_source = telemetry_source
         self._signing_key = signing_key
         self._signing_key_file = signing_key_file

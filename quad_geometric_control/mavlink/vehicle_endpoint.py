@@ -611,7 +611,7 @@ class VehicleEndpoint:
             target = px4.LAND
         elif main in _MANUAL_MODES or main == px4.MAIN_MODE_AUTO:
             self._statustext(mavlink2.MAV_SEVERITY_CRITICAL,
-                             f'Switching to {px4.FlightMode(main, sub).name} is currently not possible')
+                             f'{px4.FlightMode(main, sub).name} mode not available')
             return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
         else:
             # PX4: no mode branch matches (e.g. the packed word cast to uint8 = 0), the
@@ -619,7 +619,7 @@ class VehicleEndpoint:
             return mavlink2.MAV_RESULT_ACCEPTED
         if target == px4.OFFBOARD and not self.offboard_available():
             self._statustext(mavlink2.MAV_SEVERITY_CRITICAL,
-                             'Switching to Offboard is currently not possible: no offboard signal')
+                             'Offboard mode not available: no offboard signal')
             return mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
         self._enter_mode(target, 'DO_SET_MODE')
         return mavlink2.MAV_RESULT_ACCEPTED
@@ -668,7 +668,7 @@ class VehicleEndpoint:
         if self.mode == px4.OFFBOARD and not self.offboard_available():
             action = px4.HOLD if cfg.offboard_loss_action == 'hold' else px4.LAND
             self._statustext(mavlink2.MAV_SEVERITY_CRITICAL,
-                             f'Failsafe: no offboard signal, switching to {action.name}')
+                             f'Failsafe: offboard lost, switching to {action.name}')
             self._log.warning('vehicle: offboard signal lost for %.2f s (> COM_OF_LOSS_T)',
                               self.t - self.last_setpoint_time)
             self._enter_mode(action, 'offboard loss')
@@ -831,6 +831,7 @@ class VehicleEndpoint:
             self.mode.custom_mode, status, 3)
 
     def _statustext(self, severity: int, text: str) -> None:
+        # STATUSTEXT.text is char[50]; keep messages within one chunk
         self._log.info('vehicle STATUSTEXT: %s', text)
         self._send(mavlink2.MAVLink_statustext_message(severity, text.encode()[:50]))
 
