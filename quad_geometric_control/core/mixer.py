@@ -105,6 +105,10 @@ class Mixer:
         """Rotor speeds for the wrench [f, τ] (eq. 44), saturated by priority."""
         Ki = self.K_inv
         u_cmd = np.array([f, tau[0], tau[1], tau[2]], dtype=float)
+        if not math.isfinite(float(u_cmd.sum())):
+            # NaN passes every comparison below and would reach the rotors
+            name = 'f' if not math.isfinite(u_cmd[0]) else 'tau'
+            raise ValueError(f'mixer: {name} must be finite, got f = {f}, tau = {list(tau)}')
         w_unsat = Ki @ u_cmd
         lo, hi = self.u_min, self.u_max
         if np.all(w_unsat >= lo) and np.all(w_unsat <= hi):
