@@ -121,7 +121,8 @@ class OffboardConfig:
             raise ValueError(f'setpoint_max_age_s must be None or > 0 (s), got {self.setpoint_max_age_s!r}')
         order = tuple(self.order)
         if sorted(order) != ['arm', 'offboard']:
-            raise ValueError(f"order must be ('offboard', 'arm') or ('arm', 'offboard'), got {self.order!r}")
+            raise ValueError("order must be ('offboard', 'arm') or ('arm', 'offboard'), "
+                             f'got {self.order!r}')
         object.__setattr__(self, 'order', order)
         if not (isinstance(self.step_attempts, int) and self.step_attempts >= 1):
             raise ValueError(f'step_attempts must be an integer >= 1, got {self.step_attempts!r}')

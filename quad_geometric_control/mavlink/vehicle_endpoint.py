@@ -226,7 +226,8 @@ class VehicleConfig:
         if len(self.J) != 3 or not all(math.isfinite(x) and x > 0 for x in self.J):
             raise ValueError(f'VehicleConfig.J must be 3 positive inertias (kg m^2), got {self.J!r}')
         if self.offboard_loss_action not in ('hold', 'land'):
-            raise ValueError(f"offboard_loss_action must be 'hold' or 'land', got {self.offboard_loss_action!r}")
+            raise ValueError("offboard_loss_action must be 'hold' or 'land', "
+                             f'got {self.offboard_loss_action!r}')
         if self.odometry_velocity_frame not in ('local_ned', 'body_frd'):
             raise ValueError("odometry_velocity_frame must be 'local_ned' or 'body_frd', "
                              f'got {self.odometry_velocity_frame!r}')
