@@ -235,4 +235,14 @@ class FiniteTimeAttitudeController:
 
     def update(self, state: RigidBodyState, target: AttitudeTarget) -> np.ndarray:
         Q, omega = attitude_errors(state.R, state.Omega, target.R_d, target.Omega_d)
-        return finite_time_torque(Q, omega, target.Omega_d, target.dOmega_d, self.J, self.gains)
+        tau = finite_time_torque(Q, omega, target.Omega_d, target.dOmega_d, self.J, self.gains)
+        if not math.isfinite(float(tau.sum())):
+            # name the bad input rather than send NaN to the rotors
+            state.check_finite('state')
+            for name in ('R_d', 'Omega_d', 'dOmega_d'):
+                val = np.asarray(getattr(target, name), dtype=float)
+                if not np.all(np.isfinite(val)):
+                    raise ValueError(f'target.{name} must be finite, got {val.tolist()}')
+            raise ValueError(f'attitude torque is not finite ({tau.tolist()}) for finite '
+                             'inputs (overflow?)')
+        return tau

@@ -145,6 +145,20 @@ def desired_attitude(r3, dr3, ddr3, s, ds, dds):
     return R_d, dR_d, ddR_d
 
 
+def _raise_non_finite(state: RigidBodyState, ref: FlatOutput):
+    """Raise ValueError naming the first non-finite input field (state or reference)."""
+    state.check_finite('state')
+    for name in ('b', 'v', 'a', 'j', 's'):
+        val = np.asarray(getattr(ref, name), dtype=float)
+        if not np.all(np.isfinite(val)):
+            raise ValueError(f'ref.{name} must be finite, got {val.tolist()}')
+    for name in ('t', 'yaw', 'yaw_rate', 'yaw_acc'):
+        val = getattr(ref, name)
+        if val is not None and not math.isfinite(val):
+            raise ValueError(f'ref.{name} must be finite, got {val}')
+    raise ValueError('position stage: non-finite output from finite inputs (overflow?)')
+
+
 class PositionController:
     """Stateful stage: ``update(state, ref) -> AttitudeTarget``.
 
@@ -203,6 +217,8 @@ class PositionController:
         v_t = state.v - ref.v
         phi = control_force(m, g, self.P, self.L_v, b_t, v_t, ref.a)
         n_phi = math.sqrt(float(phi @ phi))
+        if not math.isfinite(n_phi):  # else NaN would fall through to the φ̄_c = 0 branch
+            _raise_non_finite(state, ref)
         if n_phi > gm.f_max:
             phi = phi * (gm.f_max / n_phi)
             n_phi = gm.f_max
@@ -241,6 +257,8 @@ class PositionController:
             dOmega_d = vee(0.5 * (dW - dW.T))
         else:
             Omega_d, dOmega_d = self._finite_difference(R_d)
+        if not math.isfinite(f + float(R_d.sum() + Omega_d.sum() + dOmega_d.sum())):
+            _raise_non_finite(state, ref)
         self._prev_t = t
         return AttitudeTarget(R_d=R_d, Omega_d=Omega_d, dOmega_d=dOmega_d, phi_c=phi,
                               f=f, t=t, s_d_branch=self.branch)
