@@ -5,7 +5,6 @@ Nodes stay thin: declare parameters, convert messages, call core, publish.
 """
 from __future__ import annotations
 
-import signal
 import sys
 from typing import Callable
 
@@ -13,6 +12,7 @@ import rclpy
 from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
                                 SetParametersResult)
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -72,7 +72,10 @@ class QgcNode(Node):
         for g in self._groups:
             vals[g] = {}
             for spec in SCHEMA[g]:
-                v = self.get_parameter(spec.name).value
+                try:
+                    v = self.get_parameter(spec.name).value
+                except ParameterUninitializedException:  # typed, no default ([] lists)
+                    v = None
                 vals[g][spec.name] = [] if v is None else (list(v) if isinstance(
                     v, (list, tuple)) or hasattr(v, 'tolist') else v)
         for name, v in (overrides or {}).items():
@@ -168,11 +171,11 @@ def make_executor(kind: str = 'events'):
 def run_node(factory: Callable[..., Node], args=None, executor_kind: str | None = None) -> int:
     """Portable main(): init, spin, clean shutdown on SIGINT/SIGTERM/external shutdown."""
     import os
+    # rclpy's default signal handling (SignalHandlerOptions.ALL) turns SIGINT and SIGTERM
+    # into a context shutdown, which ends spin() with ExternalShutdownException.
     rclpy.init(args=args)
-    # SIGTERM (what bring-up and process managers send) shuts down like SIGINT does.
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
     node = None
-    kind = executor_kind or os.environ.get('QGC_EXECUTOR', 'events')
+    kind = executor_kind or os.environ.get('QGC_EXECUTOR', 'single')
     try:
         node = factory()
         executor = make_executor(kind)

@@ -1,0 +1,210 @@
+"""LGVI simulator node: the plant, and the owner of time in simulation.
+
+Publishes ``/clock`` (rosgraph_msgs/Clock) and ``odom`` (nav_msgs/Odometry, ENU/FLU);
+subscribes ``rotor_cmd`` (sensor_msgs/JointState). Rotor speeds become the wrench
+u = K ω̄² (eq. 44) and the state advances by the LGVI (eq. 45, core/lgvi.py).
+
+Modes (parameter ``mode``):
+
+* ``lockstep`` (default): publish /clock and odom stamped t_k, wait for the rotor_cmd
+  stamped t_k, integrate to t_k+1, repeat. The run is deterministic and as fast as the
+  graph allows, and equals ``core.closed_loop`` to round-off. While waiting, odom t_k is
+  re-published every ``retry_s`` (a subscriber may not have matched yet at start-up; the
+  stages answer a repeated stamp from their cache), and a warning is logged once the
+  command is ``warn_after_s`` late — the simulator holds, it does not crash.
+* ``free_running``: step on the wall clock every h, applying the newest rotor command
+  (zero-order hold). Measures the odom → rotor_cmd latency of the chain.
+
+With ``duration`` > 0 the run ends after the command for t_N (N = duration/h) arrives (or
+at t_N in free-running mode); with ``exit_at_end`` the node then exits, so a bring-up can
+stop the graph. ``stats_file`` receives a JSON summary on exit.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+
+import numpy as np
+from nav_msgs.msg import Odometry
+from rclpy.clock import Clock, ClockType
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import JointState
+
+from ..core.closed_loop import initial_state
+from ..core.lgvi import LGVI
+from ..core.mixer import Mixer
+from . import conversions as cv
+from . import qos
+from .node_base import QgcNode, run_node
+
+
+class SimulatorNode(QgcNode):
+    def __init__(self, **kwargs):
+        super().__init__('simulator', 'simulator', **kwargs)
+        sc = self.scenario
+        sm = sc.flat['simulator']
+        self.mode = sm['mode']
+        self.h_ns = int(round(sc.sim.h * 1e9))
+        self.N = sc.sim.steps if sc.sim.T > 0 else None
+        self.plant = LGVI(sc.vehicle.mass, sc.vehicle.J, sc.sim.h, g=sc.vehicle.g,
+                          method=sc.sim.integrator)
+        self.mixer = Mixer(sc.vehicle.rotor)
+        self.state = initial_state(sc)
+        self.k = 0
+        self.done = False
+        self.retry_s = sm['retry_s']
+        self.warn_after_s = sm['warn_after_s']
+        self.exit_at_end = sm['exit_at_end']
+        self.stats_file = sm['stats_file']
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._published_wall = {}   # k -> wall time odom k was first published
+        self.latencies_s = []
+        self._last_cmd = None       # free-running: newest rotor speeds
+        self._late_warned = False
+        self._t_start_wall = None
+        self._t_end_wall = None
+
+        self.pub_clock = self.create_publisher(ClockMsg, '/clock', qos.CLOCK)
+        self.pub_odom = self.create_publisher(Odometry, 'odom', qos.STATE)
+        self.create_subscription(JointState, 'rotor_cmd', self._on_rotor_cmd, qos.STATE)
+        if self.mode == 'lockstep':
+            self.create_timer(self.retry_s, self._retry, clock=self._steady)
+            self._publish_state()
+        else:
+            self.create_timer(sc.sim.h, self._free_tick, clock=self._steady)
+        self.get_logger().info(
+            f'simulator ready: {self.mode}, h = {sc.sim.h} s, '
+            f'{"endless" if self.N is None else f"{self.N} steps"}, LGVI {sc.sim.integrator}')
+
+    # -- time and publishing ------------------------------------------------------------
+    def t_ns(self, k: int) -> int:
+        return k * self.h_ns
+
+    def _wall(self) -> float:
+        return self._steady.now().nanoseconds * 1e-9
+
+    def _publish_state(self) -> None:
+        t_ns = self.t_ns(self.k)
+        clock = ClockMsg()
+        clock.clock = cv.time_msg(t_ns)
+        self.pub_clock.publish(clock)
+        self.pub_odom.publish(cv.odom_from_state(self.state, t_ns))
+        now = self._wall()
+        self._published_wall.setdefault(self.k, now)
+        if self._t_start_wall is None:
+            self._t_start_wall = now
+
+    def _step(self, omega) -> None:
+        f, tau = self.mixer.wrench_from_omega_sq(np.square(omega))
+        self.state = self.plant.step(self.state, f, tau)
+        self.k += 1
+        self.state = replace(self.state, t=cv.ns_to_s(self.t_ns(self.k)))
+        self._published_wall.pop(self.k - 2, None)
+
+    def _finish(self) -> None:
+        self.done = True
+        self._t_end_wall = self._wall()
+        self.get_logger().info(f'run complete: {self.k} steps, t = '
+                               f'{cv.ns_to_s(self.t_ns(self.k)):.3f} s; {self.stats_summary()}')
+        self.write_stats()
+        if self.exit_at_end:
+            raise SystemExit(0)
+
+    # -- lockstep -----------------------------------------------------------------------
+    def _on_rotor_cmd(self, msg: JointState) -> None:
+        if self.done:
+            return
+        try:
+            omega = cv.rotor_speeds_from_msg(msg)
+        except cv.MessageError as exc:
+            self.get_logger().error(f'rotor_cmd ignored: {exc}', throttle_duration_sec=1.0)
+            return
+        t_ns = cv.stamp_ns(msg.header.stamp)
+        k_msg, rem = divmod(t_ns, self.h_ns)
+        if rem == 0 and k_msg in self._published_wall:
+            if self.mode == 'lockstep' and k_msg != self.k:
+                return  # an answer to an older, re-published step
+            self.latencies_s.append(self._wall() - self._published_wall[k_msg])
+        if self.mode != 'lockstep':
+            self._last_cmd = omega
+            return
+        if k_msg != self.k or rem != 0:
+            return
+        self._late_warned = False
+        if self.N is not None and self.k >= self.N:
+            self._finish()
+            return
+        self._step(omega)
+        self._publish_state()
+
+    def _retry(self) -> None:
+        if self.done:
+            return
+        waited = self._wall() - self._published_wall.get(self.k, self._wall())
+        if waited >= self.retry_s:
+            self.pub_odom.publish(cv.odom_from_state(self.state, self.t_ns(self.k)))
+            clock = ClockMsg()
+            clock.clock = cv.time_msg(self.t_ns(self.k))
+            self.pub_clock.publish(clock)
+        if waited > self.warn_after_s and not self._late_warned:
+            self._late_warned = True
+            self.get_logger().warning(
+                f'lockstep: no rotor_cmd for t = {cv.ns_to_s(self.t_ns(self.k)):.3f} s after '
+                f'{waited:.1f} s; holding (is the controller chain running?)')
+
+    # -- free running -------------------------------------------------------------------
+    def _free_tick(self) -> None:
+        if self.done:
+            return
+        if self.N is not None and self.k >= self.N:
+            self._finish()
+            return
+        omega = self._last_cmd
+        if omega is None:  # nothing yet: rotors at idle
+            omega = np.full(4, self.scenario.vehicle.rotor.omega_min)
+        if self.k > 0:
+            self._step(omega)
+        self._publish_state()
+
+    # -- statistics ---------------------------------------------------------------------
+    def stats(self) -> dict:
+        end = self._t_end_wall if self._t_end_wall is not None else self._wall()
+        wall = (end - self._t_start_wall) if self._t_start_wall is not None else 0.0
+        sim_t = cv.ns_to_s(self.t_ns(self.k))
+        lat = np.array(self.latencies_s) * 1e3
+        out = {'mode': self.mode, 'steps': self.k, 'h_s': self.scenario.sim.h,
+               'sim_time_s': sim_t, 'wall_time_s': wall,
+               'realtime_factor': sim_t / wall if wall > 0 else None,
+               'latency_samples': int(lat.size)}
+        if lat.size:
+            out.update(latency_median_ms=float(np.median(lat)),
+                       latency_p99_ms=float(np.percentile(lat, 99)),
+                       latency_max_ms=float(lat.max()))
+        return out
+
+    def stats_summary(self) -> str:
+        s = self.stats()
+        rt = s['realtime_factor']
+        txt = f'real-time factor {rt:.2f}' if rt else 'no timing'
+        if 'latency_median_ms' in s:
+            txt += (f', odom->rotor_cmd latency median {s["latency_median_ms"]:.3f} ms, '
+                    f'p99 {s["latency_p99_ms"]:.3f} ms')
+        return txt
+
+    def write_stats(self) -> None:
+        if self.stats_file:
+            with open(self.stats_file, 'w') as fh:
+                json.dump(self.stats(), fh, indent=2)
+
+    def on_shutdown(self) -> None:
+        if not self.done:
+            self.write_stats()
+
+
+def main(args=None):
+    return run_node(SimulatorNode, args)
+
+
+if __name__ == '__main__':
+    main()

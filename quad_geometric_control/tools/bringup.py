@@ -1,0 +1,252 @@
+"""``qgc-bringup SCENARIO.yaml --out DIR``: the whole graph as separate processes.
+
+Starts (in this order) the recorder, guidance, position_control, attitude_control,
+mixer and the simulator, each its own process over DDS with the scenario as its
+``--params-file``, supervises them and stops everything cleanly:
+
+* the simulator exiting with status 0 is the end of the run (``duration`` reached): the
+  other nodes get SIGINT, the recorder closes the bag, then the bag is analysed into
+  ``DIR/metrics.json`` and the paper's figures;
+* any other node exiting is reported with its status and the tail of its log; the run
+  stops (or, with ``--respawn``, the node is started again);
+* Ctrl-C / SIGTERM stops everything.
+
+Logs go to ``DIR/logs/<node>.log``. This is what ``ros2 launch`` does on a machine with a
+full ROS 2 install (``launch/helix.launch.py``).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+NODE_MODULES = {
+    'guidance': 'quad_geometric_control.ros.guidance_node',
+    'position_control': 'quad_geometric_control.ros.position_control_node',
+    'attitude_control': 'quad_geometric_control.ros.attitude_control_node',
+    'mixer': 'quad_geometric_control.ros.mixer_node',
+    'simulator': 'quad_geometric_control.ros.simulator_node',
+    'recorder': 'quad_geometric_control.ros.recorder_node',
+    'mavlink_bridge': 'quad_geometric_control.ros.mavlink_bridge_node',
+}
+STOP_GRACE_S = 10.0
+POLL_S = 0.05
+
+
+@dataclass
+class Proc:
+    name: str
+    cmd: list
+    log_path: Path
+    env: dict
+    popen: subprocess.Popen | None = None
+    restarts: int = 0
+    _log: object = field(default=None, repr=False)
+
+    def start(self) -> None:
+        self._log = open(self.log_path, 'ab')
+        self.popen = subprocess.Popen(self.cmd, stdout=self._log, stderr=subprocess.STDOUT,
+                                      env=self.env, start_new_session=True)
+
+    def poll(self):
+        return None if self.popen is None else self.popen.poll()
+
+    def signal(self, sig) -> None:
+        if self.popen is not None and self.popen.poll() is None:
+            try:
+                self.popen.send_signal(sig)
+            except ProcessLookupError:
+                pass
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            lines = self.log_path.read_text(errors='replace').splitlines()
+        except OSError:
+            return ''
+        return '\n'.join(lines[-n:])
+
+
+def node_command(name: str, scenario: str, namespace: str, params: dict) -> list:
+    """The command line of one node: ``python -m MODULE --ros-args ...``."""
+    cmd = [sys.executable, '-m', NODE_MODULES[name], '--ros-args', '--params-file',
+           str(scenario)]
+    if namespace:
+        cmd += ['-r', f'__ns:={namespace}']
+    for k, v in params.items():
+        if isinstance(v, bool):
+            v = 'true' if v else 'false'
+        cmd += ['-p', f'{k}:={v}']
+    return cmd
+
+
+class Supervisor:
+    """Start, watch and stop a set of node processes."""
+
+    def __init__(self, procs: list[Proc], respawn: bool = False, log=print):
+        self.procs = procs
+        self.respawn = respawn
+        self.log = log
+        self._stop = False
+
+    def request_stop(self, *_):
+        self._stop = True
+
+    def start_all(self, settle_s: float = 0.5) -> None:
+        for p in self.procs:
+            p.start()
+            self.log(f'started {p.name} (pid {p.popen.pid})')
+        time.sleep(settle_s)
+
+    def run(self, end_node: str, timeout_s: float | None = None) -> int:
+        """Supervise until ``end_node`` exits 0 (success), another node dies, Ctrl-C or
+        timeout. Returns 0 on a complete run."""
+        t0 = time.monotonic()
+        status = 0
+        while True:
+            if self._stop:
+                self.log('stop requested: shutting down')
+                status = 130
+                break
+            if timeout_s is not None and time.monotonic() - t0 > timeout_s:
+                self.log(f'timeout after {timeout_s:.0f} s: shutting down')
+                status = 3
+                break
+            dead = [(p, p.poll()) for p in self.procs if p.poll() is not None]
+            done = False
+            for p, rc in dead:
+                if p.name == end_node and rc == 0:
+                    self.log(f'{p.name} finished the run')
+                    done = True
+                    continue
+                self.log(f'node {p.name} died with status {rc}; its log ends:\n{p.tail()}')
+                if self.respawn and p.name != end_node:
+                    p.restarts += 1
+                    p.start()
+                    self.log(f'respawned {p.name} (pid {p.popen.pid}, restart {p.restarts})')
+                    continue
+                status = 1
+            if done or status:
+                break
+            time.sleep(POLL_S)
+        self.stop_all()
+        return status
+
+    def stop_all(self) -> None:
+        # Stop upstream first and the recorder last, so the bag sees the final messages.
+        order = sorted(self.procs, key=lambda p: p.name == 'recorder')
+        for p in order:
+            p.signal(signal.SIGINT)
+            if p.name == 'recorder':
+                self._wait([p])
+        self._wait(order)
+
+    def _wait(self, procs) -> None:
+        deadline = time.monotonic() + STOP_GRACE_S
+        for p in procs:
+            if p.popen is None:
+                continue
+            try:
+                p.popen.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self.log(f'{p.name} did not stop in {STOP_GRACE_S:.0f} s: killing it')
+                p.popen.kill()
+                p.popen.wait()
+
+
+def graph_env(domain_id: int | None = None) -> dict:
+    env = dict(os.environ)
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    if domain_id is not None:
+        env['ROS_DOMAIN_ID'] = str(domain_id)
+    env.setdefault('PYTHONUNBUFFERED', '1')
+    return env
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog='qgc-bringup', description=__doc__.splitlines()[0])
+    ap.add_argument('scenario', help='scenario YAML (ROS 2 parameter file)')
+    ap.add_argument('--out', required=True, help='output directory (bag/, logs/, metrics.json)')
+    ap.add_argument('--plant', choices=('sim', 'mavlink'), default='sim')
+    ap.add_argument('--namespace', default='', help='e.g. /uav1')
+    ap.add_argument('--mode', choices=('lockstep', 'free_running'), default=None,
+                    help='simulator mode (default: the scenario\'s)')
+    ap.add_argument('--duration', type=float, default=None, help='override duration [s]')
+    ap.add_argument('--no-record', action='store_true', help='do not record a bag')
+    ap.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
+    ap.add_argument('--respawn', action='store_true', help='restart a node that dies')
+    ap.add_argument('--domain-id', type=int, default=None, help='ROS_DOMAIN_ID for the graph')
+    ap.add_argument('--timeout', type=float, default=None, help='wall-clock limit [s]')
+    args = ap.parse_args(argv)
+
+    from ..core.params import ParameterError, load_scenario
+    try:
+        sc = load_scenario(args.scenario)
+    except ParameterError as exc:
+        print(f'qgc-bringup: {exc}', file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    (out / 'logs').mkdir(parents=True, exist_ok=True)
+    bag_dir = out / 'bag'
+    if not args.no_record and bag_dir.exists():
+        print(f'qgc-bringup: {bag_dir} exists; choose another --out or remove it',
+              file=sys.stderr)
+        return 2
+    env = graph_env(args.domain_id)
+    sim_params = {'stats_file': str((out / 'sim_stats.json').resolve())}
+    if args.mode:
+        sim_params['mode'] = args.mode
+    if args.duration is not None:
+        sim_params['duration'] = float(args.duration)
+    names = ['guidance', 'position_control', 'attitude_control', 'mixer']
+    if args.plant == 'sim':
+        names.append('simulator')
+        end_node = 'simulator'
+    else:
+        names.append('mavlink_bridge')
+        end_node = 'mavlink_bridge'
+    if not args.no_record:
+        names.insert(0, 'recorder')
+    procs = []
+    for n in names:
+        params = {}
+        if n == 'simulator':
+            params = sim_params
+        elif n == 'recorder':
+            params = {'output_dir': str(bag_dir.resolve()), 'storage': args.storage}
+        procs.append(Proc(n, node_command(n, args.scenario, args.namespace, params),
+                          out / 'logs' / f'{n}.log', env))
+
+    sup = Supervisor(procs, respawn=args.respawn,
+                     log=lambda m: print(f'[qgc-bringup] {m}', flush=True))
+    signal.signal(signal.SIGINT, sup.request_stop)
+    signal.signal(signal.SIGTERM, sup.request_stop)
+    sup.start_all()
+    status = sup.run(end_node, timeout_s=args.timeout)
+    stats_path = out / 'sim_stats.json'
+    if stats_path.exists():
+        print(f'[qgc-bringup] simulator: {stats_path.read_text().strip()}')
+    if status != 0:
+        print(f'[qgc-bringup] run did not complete (status {status}); logs in {out / "logs"}')
+        return status
+    if not args.no_record:
+        try:
+            from .bag_analysis import analyze_bag
+        except ImportError as exc:  # analysis not available
+            print(f'[qgc-bringup] bag written to {bag_dir}; analysis unavailable: {exc}')
+            return 0
+        metrics = analyze_bag(bag_dir, out, scenario=args.scenario, namespace=args.namespace)
+        print(json.dumps({k: metrics.get(k) for k in ('final_position_error_m', 'max_thrust_N',
+                                                      'max_torque_Nm')}))
+        print(f'[qgc-bringup] bag: {bag_dir}\n[qgc-bringup] metrics: {out / "metrics.json"}\n'
+              f'[qgc-bringup] figures: {out}/*.png')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

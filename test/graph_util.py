@@ -1,0 +1,90 @@
+"""Helpers for graph tests: real node processes over DDS, one ROS domain per test.
+
+Every test gets its own ROS_DOMAIN_ID and localhost-only discovery, so tests running
+side by side (or a developer's own graph) never cross-talk.
+"""
+from __future__ import annotations
+
+import itertools
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = REPO / 'config'
+_counter = itertools.count()
+
+
+def fresh_domain_id() -> int:
+    """A domain id in [100, 230) unlikely to be shared with a parallel run."""
+    return 100 + (os.getpid() * 7 + next(_counter) * 13) % 130
+
+
+def graph_env(domain_id: int) -> dict:
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(domain_id)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+class Graph:
+    """Start node modules as subprocesses; always stopped in ``close()``."""
+
+    def __init__(self, domain_id: int, scenario: Path, tmp: Path, namespace: str = ''):
+        self.domain_id = domain_id
+        self.scenario = Path(scenario)
+        self.tmp = Path(tmp)
+        self.namespace = namespace
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, name: str, module: str, **params) -> subprocess.Popen:
+        cmd = [sys.executable, '-m', f'quad_geometric_control.ros.{module}', '--ros-args',
+               '--params-file', str(self.scenario)]
+        if self.namespace:
+            cmd += ['-r', f'__ns:={self.namespace}']
+        for k, v in params.items():
+            if isinstance(v, bool):
+                v = 'true' if v else 'false'
+            cmd += ['-p', f'{k}:={v}']
+        log = open(self.tmp / f'{name}{self.namespace.replace("/", "_")}.log', 'wb')
+        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                             env=graph_env(self.domain_id), start_new_session=True)
+        self.procs[name] = p
+        return p
+
+    def start_controllers(self) -> None:
+        for name, mod in (('guidance', 'guidance_node'),
+                          ('position_control', 'position_control_node'),
+                          ('attitude_control', 'attitude_control_node'),
+                          ('mixer', 'mixer_node')):
+            self.start(name, mod)
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f'{name}{self.namespace.replace("/", "_")}.log').read_text(
+            errors='replace')
+
+    def close(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + 5.0
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def spin_until(executor, predicate, timeout_s: float, step_s: float = 0.02) -> bool:
+    """Spin ``executor`` until ``predicate()`` is true or the wall-clock timeout."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        executor.spin_once(timeout_sec=step_s)
+    return predicate()
