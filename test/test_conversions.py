@@ -1,0 +1,117 @@
+"""Frames on the wire: ENU/FLU messages ↔ NED/FRD core, round trips and known values."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from quad_geometric_control.core import frames
+from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidBodyState
+from quad_geometric_control.ros import conversions as cv
+
+
+def _random_state(rng):
+    R = Rotation.random(random_state=rng.integers(1 << 31)).as_matrix()
+    return RigidBodyState(R=R, b=rng.normal(size=3), v=rng.normal(size=3),
+                          Omega=rng.normal(size=3), t=0.37)
+
+
+def test_known_pose_ned_to_enu():
+    # vehicle 2 m north, 1 m east, 3 m up, nose pointing east, level
+    R_ned_frd = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # yaw +90° NED
+    st = RigidBodyState(R=R_ned_frd, b=np.array([2.0, 1.0, -3.0]), v=np.array([0.0, 1.0, 0.0]),
+                        Omega=np.array([0.0, 0.0, 0.5]), t=1.0)
+    msg = cv.odom_from_state(st, 1_000_000_000)
+    p = msg.pose.pose.position
+    assert (p.x, p.y, p.z) == (1.0, 2.0, 3.0)          # ENU: east, north, up
+    yaw_enu = cv.yaw_from_quat_enu(msg.pose.pose.orientation)
+    assert yaw_enu == pytest.approx(0.0, abs=1e-12)      # nose east = ENU yaw 0
+    tw = msg.twist.twist
+    assert tw.linear.x == pytest.approx(1.0)             # flying forward (nose east, v east)
+    assert tw.angular.z == pytest.approx(-0.5)           # yaw rate: FRD +z down → FLU −
+    assert msg.header.frame_id == 'map' and msg.child_frame_id == 'base_link'
+
+
+def test_odom_round_trip():
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        st = _random_state(rng)
+        back = cv.state_from_odom(cv.odom_from_state(st, 370_000_000))
+        np.testing.assert_allclose(back.R, st.R, atol=1e-14)
+        np.testing.assert_allclose(back.b, st.b, atol=1e-15)
+        np.testing.assert_allclose(back.v, st.v, atol=1e-14)
+        np.testing.assert_allclose(back.Omega, st.Omega, atol=1e-15)
+        assert back.t == 0.37
+
+
+def test_reference_and_target_round_trip():
+    rng = np.random.default_rng(2)
+    ref = FlatOutput(t=0.5, b=rng.normal(size=3), v=rng.normal(size=3), a=rng.normal(size=3),
+                     j=rng.normal(size=3), s=rng.normal(size=3), yaw=0.3, yaw_rate=0.2,
+                     yaw_acc=-0.1)
+    back = cv.flat_from_reference(cv.reference_msg(ref, 500_000_000))
+    for k in ('b', 'v', 'a', 'j', 's'):
+        np.testing.assert_allclose(getattr(back, k), getattr(ref, k), atol=1e-15)
+    assert back.yaw == pytest.approx(0.3, abs=1e-14)
+    assert back.yaw_rate == pytest.approx(0.2) and back.yaw_acc == pytest.approx(-0.1)
+    R_d = Rotation.random(random_state=3).as_matrix()
+    tg = AttitudeTarget(R_d=R_d, Omega_d=rng.normal(size=3), dOmega_d=rng.normal(size=3),
+                        phi_c=rng.normal(size=3) * 10, f=40.0)
+    tb = cv.target_from_attitude_msg(cv.attitude_target_msg(tg, ref.b, 4.34, 1), 4.34)
+    np.testing.assert_allclose(tb.R_d, R_d, atol=1e-14)
+    np.testing.assert_allclose(tb.Omega_d, tg.Omega_d, atol=1e-15)
+    np.testing.assert_allclose(tb.dOmega_d, tg.dOmega_d, atol=1e-15)
+    np.testing.assert_allclose(tb.phi_c, tg.phi_c, rtol=1e-15, atol=1e-13)
+
+
+def test_wrench_rotor_path_round_trip():
+    f, tau = cv.wrench_from_msg(cv.wrench_msg(42.0, np.array([0.1, -0.2, 0.3]), 5))
+    assert f == 42.0
+    np.testing.assert_allclose(tau, [0.1, -0.2, 0.3])
+    w = cv.rotor_speeds_from_msg(cv.rotor_msg([1.0, 2.0, 3.0, 4.0], 5))
+    np.testing.assert_allclose(w, [1, 2, 3, 4])
+    pts = np.array([[1.0, 2.0, -3.0], [4.0, 5.0, -6.0]])
+    p, t, y = cv.waypoints_from_path(cv.path_msg(pts, yaws_ned=[0.1, 0.2]))
+    np.testing.assert_allclose(p, pts)
+    assert t is None
+    np.testing.assert_allclose(y, [0.1, 0.2], atol=1e-12)
+
+
+@pytest.mark.parametrize('mutate, field', [
+    (lambda m: setattr(m.header, 'frame_id', 'odom'), 'frame_id'),
+    (lambda m: setattr(m.pose.pose.position, 'x', math.nan), 'position'),
+    (lambda m: setattr(m.pose.pose.orientation, 'w', 0.0) or
+     setattr(m.pose.pose.orientation, 'x', 0.0) or setattr(m.pose.pose.orientation, 'y', 0.0)
+     or setattr(m.pose.pose.orientation, 'z', 0.0), 'orientation'),
+    (lambda m: setattr(m.twist.twist.angular, 'y', math.inf), 'angular'),
+])
+def test_bad_odom_rejected_naming_field(mutate, field):
+    st = _random_state(np.random.default_rng(4))
+    msg = cv.odom_from_state(st, 0)
+    mutate(msg)
+    with pytest.raises(cv.MessageError, match=field):
+        cv.state_from_odom(msg)
+
+
+def test_path_errors():
+    empty = cv.path_msg(np.zeros((0, 3)))
+    with pytest.raises(cv.MessageError, match='empty'):
+        cv.waypoints_from_path(empty)
+    wrong = cv.path_msg(np.ones((2, 3)), frame_id='world')
+    with pytest.raises(cv.MessageError, match='frame_id'):
+        cv.waypoints_from_path(wrong)
+
+
+def test_frames_involutions():
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=3)
+    np.testing.assert_array_equal(frames.ned_from_enu(frames.enu_from_ned(v)), v)
+    np.testing.assert_array_equal(frames.frd_from_flu(frames.flu_from_frd(v)), v)
+    R = Rotation.random(random_state=6).as_matrix()
+    R2 = frames.R_enu_flu_from_R_ned_frd(R)
+    np.testing.assert_allclose(R2, frames.A_ENU_NED @ R @ frames.B_FLU_FRD, atol=1e-15)
+    # a body vector mapped to the world agrees in both conventions
+    np.testing.assert_allclose(R2 @ frames.flu_from_frd(v), frames.enu_from_ned(R @ v),
+                               atol=1e-14)
