@@ -15,7 +15,7 @@
       rotor_speed_min: 100.0
       rotor_speed_max: 1000.0
 
-guidance:
+/**/guidance:
   ros__parameters:
     trajectory:
       type: hover
@@ -24,7 +24,7 @@ guidance:
     a_max: 2.0
     default_yaw: 0.0
 
-position_control:
+/**/position_control:
   ros__parameters:
     P_diag: [38.0, 38.0, 38.0]
     L_v_diag: [25.0, 25.0, 25.0]
@@ -33,7 +33,7 @@ position_control:
     omega_d:
       method: analytic
 
-attitude_control:
+/**/attitude_control:
   ros__parameters:
     K: [1.2, 1.1, 1.0]
     L_Omega_diag: [3.5, 3.5, 3.5]
@@ -42,7 +42,7 @@ attitude_control:
     p: 1.1
     eps: 0.0
 
-simulator:
+/**/simulator:
   ros__parameters:
     integrator: implicit
     duration: 20.0

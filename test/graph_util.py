@@ -42,14 +42,10 @@ class Graph:
         self.procs: dict[str, subprocess.Popen] = {}
 
     def start(self, name: str, module: str, **params) -> subprocess.Popen:
-        cmd = [sys.executable, '-m', f'quad_geometric_control.ros.{module}', '--ros-args',
-               '--params-file', str(self.scenario)]
-        if self.namespace:
-            cmd += ['-r', f'__ns:={self.namespace}']
-        for k, v in params.items():
-            if isinstance(v, bool):
-                v = 'true' if v else 'false'
-            cmd += ['-p', f'{k}:={v}']
+        from quad_geometric_control.tools.bringup import NODE_MODULES, node_command
+        assert NODE_MODULES[name].endswith(module)
+        cmd = node_command(name, str(self.scenario), self.namespace, params,
+                           override_dir=self.tmp / 'params')
         log = open(self.tmp / f'{name}{self.namespace.replace("/", "_")}.log', 'wb')
         p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                              env=graph_env(self.domain_id), start_new_session=True)

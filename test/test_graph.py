@@ -167,10 +167,12 @@ def test_stale_odometry_is_reported(tmp_path, domain):
         assert probe.spin_until(lambda: probe.latest_t() >= 0.2, 60.0), g.log('simulator')
         sim.kill()
         sim.wait()
-        n_ref = len(probe.ref)
+        probe.spin_until(lambda: False, 0.5)  # drain what was in flight
+        n_ref, n_odom = len(probe.ref), len(probe.odom)
         assert probe.spin_until(lambda: 'stale' in g.log('position_control')
                                 and 'stale' in g.log('attitude_control'), 10.0)
-        probe.spin_until(lambda: False, 0.5)
+        probe.spin_until(lambda: False, 1.0)
+        assert len(probe.odom) == n_odom
         assert len(probe.ref) == n_ref  # no new references without odometry
     finally:
         g.close()

@@ -72,17 +72,41 @@ class Proc:
         return '\n'.join(lines[-n:])
 
 
-def node_command(name: str, scenario: str, namespace: str, params: dict) -> list:
-    """The command line of one node: ``python -m MODULE --ros-args ...``."""
+def node_command(name: str, scenario: str, namespace: str, params: dict,
+                 override_dir: Path | None = None) -> list:
+    """The command line of one node: ``python -m MODULE --ros-args --params-file ...``.
+
+    ``params`` override the scenario. They go in a second parameter file under the key
+    ``/**/<name>`` (written into ``override_dir``): ``-p name:=value`` would lose against
+    the scenario's node-specific block, and a node-specific ``-p`` does not follow a
+    namespace.
+    """
     cmd = [sys.executable, '-m', NODE_MODULES[name], '--ros-args', '--params-file',
            str(scenario)]
+    if params:
+        if override_dir is None:
+            raise ValueError('override_dir is needed to pass parameters')
+        path = write_override_file(Path(override_dir) / f'{name}{namespace.replace("/", "_")}'
+                                   '.params.yaml', name, params)
+        cmd += ['--params-file', str(path)]
     if namespace:
         cmd += ['-r', f'__ns:={namespace}']
-    for k, v in params.items():
-        if isinstance(v, bool):
-            v = 'true' if v else 'false'
-        cmd += ['-p', f'{k}:={v}']
     return cmd
+
+
+def write_override_file(path: Path, node_name: str, params: dict) -> Path:
+    """A ROS 2 parameter file holding ``params`` for ``/**/node_name``."""
+    import yaml
+    path.parent.mkdir(parents=True, exist_ok=True)
+    nested: dict = {}
+    for key, value in params.items():
+        d = nested
+        parts = key.split('.')
+        for part in parts[:-1]:
+            d = d.setdefault(part, {})
+        d[parts[-1]] = value
+    path.write_text(yaml.safe_dump({f'/**/{node_name}': {'ros__parameters': nested}}))
+    return path
 
 
 class Supervisor:
@@ -219,7 +243,8 @@ def main(argv=None) -> int:
             params = sim_params
         elif n == 'recorder':
             params = {'output_dir': str(bag_dir.resolve()), 'storage': args.storage}
-        procs.append(Proc(n, node_command(n, args.scenario, args.namespace, params),
+        procs.append(Proc(n, node_command(n, args.scenario, args.namespace, params,
+                                          override_dir=out / 'params'),
                           out / 'logs' / f'{n}.log', env))
 
     sup = Supervisor(procs, respawn=args.respawn,

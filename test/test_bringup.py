@@ -1,0 +1,108 @@
+"""Bring-up supervises separate node processes; namespaces isolate vehicles."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import rclpy
+from nav_msgs.msg import Odometry
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+
+from graph_util import CONFIG, REPO, Graph, fresh_domain_id, graph_env, spin_until
+from quad_geometric_control.ros import conversions as cv
+from quad_geometric_control.ros import qos
+
+
+def _bringup(tmp_path, domain, *extra):
+    cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup',
+           str(CONFIG / 'paper_helix.yaml'), '--out', str(tmp_path / 'run'), '--no-record',
+           '--domain-id', str(domain), *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=graph_env(domain), cwd=REPO)
+
+
+def test_bringup_completes_a_run(tmp_path):
+    p = _bringup(tmp_path, fresh_domain_id(), '--duration', '0.5', '--timeout', '120')
+    out, _ = p.communicate(timeout=180)
+    assert p.returncode == 0, out
+    assert 'simulator finished the run' in out
+    stats = json.loads((tmp_path / 'run' / 'sim_stats.json').read_text())
+    assert stats['steps'] == 50 and stats['sim_time_s'] == 0.5
+
+
+def test_bringup_reports_a_killed_node_and_stops(tmp_path):
+    p = _bringup(tmp_path, fresh_domain_id(), '--duration', '1000', '--timeout', '120')
+    try:
+        log = tmp_path / 'run' / 'logs' / 'simulator.log'
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (log.exists() and 'ready' in log.read_text()):
+            time.sleep(0.2)
+        time.sleep(1.0)
+        r = subprocess.run(['pgrep', '-f', 'quad_geometric_control.ros.mixer_node.*'
+                            + str(tmp_path)], capture_output=True, text=True)
+        pids = [int(x) for x in r.stdout.split()]
+        if not pids:  # the mixer command line does not carry tmp_path: find it by parent
+            r = subprocess.run(['pgrep', '-P', str(p.pid), '-f', 'mixer_node'],
+                               capture_output=True, text=True)
+            pids = [int(x) for x in r.stdout.split()]
+        assert pids, 'mixer process not found'
+        os.kill(pids[0], signal.SIGKILL)
+        out, _ = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 1, out
+    assert 'node mixer died with status -9' in out
+    # everything else was stopped: no child left
+    r = subprocess.run(['pgrep', '-P', str(p.pid)], capture_output=True, text=True)
+    assert r.stdout.strip() == ''
+
+
+def test_two_vehicles_in_namespaces_do_not_cross_talk(tmp_path):
+    domain = fresh_domain_id()
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = rclpy.create_node('probe', context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    got = {'/uav1': {}, '/uav2': {}, '/': {}}
+    for ns in got:
+        topic = 'odom' if ns == '/' else f'{ns}/odom'
+        node.create_subscription(Odometry, topic,
+                                 lambda m, ns=ns: got[ns].__setitem__(
+                                     cv.stamp_ns(m.header.stamp), cv.state_from_odom(m).b),
+                                 qos.STATE)
+    graphs = []
+    try:
+        for ns, start in (('/uav1', '[1.0, 0.0, 0.0]'), ('/uav2', '[0.0, 1.0, 0.0]')):
+            g = Graph(domain, CONFIG / 'paper_helix.yaml', tmp_path, namespace=ns)
+            g.start_controllers()
+            g.start('simulator', 'simulator_node', duration=1.0,
+                    **{'initial.position_ned': [float(x) for x in start.strip('[]').split(',')]})
+            graphs.append(g)
+        assert spin_until(ex, lambda: len(got['/uav1']) >= 101 and len(got['/uav2']) >= 101,
+                          120.0), {k: len(v) for k, v in got.items()}
+        for g in graphs:
+            g.procs['simulator'].wait(timeout=30)
+            assert g.procs['simulator'].returncode == 0
+    finally:
+        for g in graphs:
+            g.close()
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    assert got['/'] == {}  # nothing leaked into the root namespace
+    b1 = np.array([got['/uav1'][k] for k in sorted(got['/uav1'])])
+    b2 = np.array([got['/uav2'][k] for k in sorted(got['/uav2'])])
+    np.testing.assert_allclose(b1[0], [1.0, 0.0, 0.0])
+    np.testing.assert_allclose(b2[0], [0.0, 1.0, 0.0])
+    # each vehicle flew its own loop toward the same helix (start 0.6 m from b_d(0)) and
+    # each one's odometry came only from its own simulator (exactly 101 distinct stamps)
+    assert len(b1) == len(b2) == 101
+    assert not np.allclose(b1, b2)

@@ -1,0 +1,203 @@
+"""Node-level tests, in-process: each test owns a Context; for a given input message a
+node publishes exactly what the core function gives on the converted inputs."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import rclpy
+from geometry_msgs.msg import WrenchStamped
+from nav_msgs.msg import Odometry
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+from graph_util import CONFIG, fresh_domain_id, spin_until
+from quad_geometric_control.core.attitude_control import FiniteTimeAttitudeController
+from quad_geometric_control.core.closed_loop import build_stages, with_heading
+from quad_geometric_control.core.mixer import Mixer
+from quad_geometric_control.core.params import load_scenario
+from quad_geometric_control.core.position_control import PositionController, thrust_magnitude
+from quad_geometric_control.core.so3 import exp_so3
+from quad_geometric_control.core.types import RigidBodyState
+from quad_geometric_control.ros import conversions as cv
+from quad_geometric_control.ros import qos
+
+SCEN = CONFIG / 'paper_helix.yaml'
+
+
+@pytest.fixture
+def ctx():
+    c = Context()
+    rclpy.init(context=c, domain_id=fresh_domain_id())
+    yield c
+    rclpy.shutdown(context=c)
+
+
+def _overrides(sc, group):
+    """The scenario's parameters as parameter_overrides (what --params-file gives)."""
+    out = []
+    for g in ('shared', group):
+        for k, v in sc.flat.get(g, {}).items():
+            if isinstance(v, list) and not v:
+                continue  # an empty list has no type on the wire; the node keeps [] anyway
+            out.append(Parameter(k, value=v))
+    return out
+
+
+def _state(t=0.3):
+    return RigidBodyState(R=exp_so3([0.2, -0.1, 0.3]), b=np.array([0.9, 0.1, -0.2]),
+                          v=np.array([0.3, -0.2, 0.1]), Omega=np.array([0.1, 0.2, -0.3]), t=t)
+
+
+class Harness:
+    def __init__(self, ctx, node, out_topic, out_type):
+        self.node = node
+        self.ex = SingleThreadedExecutor(context=ctx)
+        self.ex.add_node(node)
+        self.io = rclpy.create_node('io', context=ctx)
+        self.ex.add_node(self.io)
+        self.got = []
+        self.io.create_subscription(out_type, out_topic, self.got.append, qos.STATE)
+
+    def pub(self, topic, mtype):
+        return self.io.create_publisher(mtype, topic, qos.STATE)
+
+    def wait_matched(self, pubs, n=1):
+        assert spin_until(self.ex, lambda: all(p.get_subscription_count() >= 1 for p in pubs)
+                          and self.io.count_publishers(self.out_topic_name()) >= 0, 10.0)
+
+    def out_topic_name(self):
+        return 'x'
+
+    def spin_for_output(self, n=1):
+        assert spin_until(self.ex, lambda: len(self.got) >= n, 10.0)
+        return self.got[-1]
+
+    def close(self):
+        self.ex.shutdown()
+        self.node.destroy_node()
+        self.io.destroy_node()
+
+
+def test_position_control_node_equals_core(ctx):
+    from quad_geometric_control.ros.position_control_node import PositionControlNode
+    sc = load_scenario(SCEN)
+    node = PositionControlNode(context=ctx, parameter_overrides=_overrides(sc, 'position_control'))
+    h = Harness(ctx, node, 'attitude_target', MultiDOFJointTrajectory)
+    try:
+        p_odom, p_ref = h.pub('odom', Odometry), h.pub('reference', MultiDOFJointTrajectory)
+        h.wait_matched([p_odom, p_ref])
+        st = _state()
+        t_ns = 300_000_000
+        traj = build_stages(sc).trajectory
+        ref = with_heading(traj.sample(0.3), 0.0)
+        odom_msg = cv.odom_from_state(st, t_ns)
+        ref_msg = cv.reference_msg(ref, t_ns)
+        p_odom.publish(odom_msg)
+        p_ref.publish(ref_msg)
+        out = h.spin_for_output()
+        core = PositionController(sc.vehicle.mass, sc.vehicle.g, sc.position, sc.sim.h)
+        expect = core.update(cv.state_from_odom(odom_msg), cv.flat_from_reference(ref_msg))
+        got = cv.target_from_attitude_msg(out, sc.vehicle.mass)
+        np.testing.assert_allclose(got.R_d, expect.R_d, atol=1e-15)
+        np.testing.assert_allclose(got.Omega_d, expect.Omega_d, atol=1e-15)
+        np.testing.assert_allclose(got.dOmega_d, expect.dOmega_d, atol=1e-14)
+        np.testing.assert_allclose(got.phi_c, expect.phi_c, atol=1e-13)
+        assert cv.stamp_ns(out.header.stamp) == t_ns
+        # a repeated stamp re-publishes the same answer (state not advanced twice)
+        p_odom.publish(odom_msg)
+        out2 = h.spin_for_output(2)
+        assert out2.points[0].velocities[0].angular == out.points[0].velocities[0].angular
+    finally:
+        h.close()
+
+
+def test_attitude_control_node_equals_core(ctx):
+    from quad_geometric_control.ros.attitude_control_node import AttitudeControlNode
+    sc = load_scenario(SCEN)
+    node = AttitudeControlNode(context=ctx, parameter_overrides=_overrides(sc, 'attitude_control'))
+    h = Harness(ctx, node, 'wrench_cmd', WrenchStamped)
+    try:
+        p_odom = h.pub('odom', Odometry)
+        p_tg = h.pub('attitude_target', MultiDOFJointTrajectory)
+        h.wait_matched([p_odom, p_tg])
+        st = _state()
+        t_ns = 300_000_000
+        pc = PositionController(sc.vehicle.mass, sc.vehicle.g, sc.position, sc.sim.h)
+        traj = build_stages(sc).trajectory
+        target = pc.update(st, with_heading(traj.sample(0.3), 0.0))
+        odom_msg = cv.odom_from_state(st, t_ns)
+        tg_msg = cv.attitude_target_msg(target, np.zeros(3), sc.vehicle.mass, t_ns)
+        p_odom.publish(odom_msg)
+        p_tg.publish(tg_msg)
+        out = h.spin_for_output()
+        st_w = cv.state_from_odom(odom_msg)
+        tg_w = cv.target_from_attitude_msg(tg_msg, sc.vehicle.mass)
+        tau = FiniteTimeAttitudeController(sc.vehicle.J, sc.attitude).update(st_w, tg_w)
+        f = thrust_magnitude(tg_w.phi_c, st_w.R, sc.position.f_min, sc.position.f_max)
+        f_got, tau_got = cv.wrench_from_msg(out)
+        assert f_got == f
+        np.testing.assert_array_equal(tau_got, tau)
+    finally:
+        h.close()
+
+
+def test_mixer_node_equals_core(ctx):
+    from quad_geometric_control.ros.mixer_node import MixerNode
+    sc = load_scenario(SCEN)
+    node = MixerNode(context=ctx, parameter_overrides=_overrides(sc, 'mixer'))
+    h = Harness(ctx, node, 'rotor_cmd', JointState)
+    try:
+        p = h.pub('wrench_cmd', WrenchStamped)
+        h.wait_matched([p])
+        for k, (f, tau) in enumerate([(42.0, [0.1, -0.2, 0.01]), (90.0, [5.0, 3.0, 2.0])]):
+            msg = cv.wrench_msg(f, np.array(tau), 10_000_000 * k)
+            p.publish(msg)
+            out = h.spin_for_output(k + 1)
+            f_w, tau_w = cv.wrench_from_msg(msg)
+            res = Mixer(sc.vehicle.rotor).mix(f_w, tau_w)
+            np.testing.assert_array_equal(cv.rotor_speeds_from_msg(out), res.omega)
+            assert cv.stamp_ns(out.header.stamp) == 10_000_000 * k
+    finally:
+        h.close()
+
+
+def test_guidance_node_equals_core_and_rejects_bad_path(ctx):
+    from quad_geometric_control.ros.guidance_node import GuidanceNode
+    sc = load_scenario(SCEN)
+    node = GuidanceNode(context=ctx, parameter_overrides=_overrides(sc, 'guidance'))
+    h = Harness(ctx, node, 'reference', MultiDOFJointTrajectory)
+    try:
+        p = h.pub('odom', Odometry)
+        h.wait_matched([p])
+        p.publish(cv.odom_from_state(_state(), 1_230_000_000))
+        out = cv.flat_from_reference(h.spin_for_output())
+        expect = build_stages(sc).trajectory.sample(1.23)
+        np.testing.assert_allclose(out.b, expect.b, atol=1e-15)
+        np.testing.assert_allclose(out.j, expect.j, atol=1e-14)
+        np.testing.assert_allclose(out.s, expect.s, atol=1e-13)
+        # a Path in the wrong frame is rejected and the plan is unchanged
+        before = node.guidance.trajectory
+        node._on_waypoints(cv.path_msg(np.array([[1.0, 0, 0], [2.0, 0, 0]]), frame_id='odom'))
+        assert node.guidance.trajectory is before
+    finally:
+        h.close()
+
+
+def test_parameter_validation_rejects_bad_values(ctx):
+    from quad_geometric_control.ros.attitude_control_node import AttitudeControlNode
+    sc = load_scenario(SCEN)
+    node = AttitudeControlNode(context=ctx, parameter_overrides=_overrides(sc, 'attitude_control'))
+    try:
+        r = node.set_parameters([Parameter('kappa', value=float('nan'))])[0]
+        assert not r.successful and 'kappa' in r.reason
+        r = node.set_parameters([Parameter('K', value=[1.0, 1.1, 1.2])])[0]
+        assert not r.successful and 'k1 > k2 > k3' in r.reason
+        r = node.set_parameters([Parameter('vehicle.mass', value=5.0)])[0]
+        assert not r.successful  # read-only physical constant
+        r = node.set_parameters([Parameter('kappa', value=2.0)])[0]
+        assert r.successful and node.stage.gains.kappa == 2.0
+    finally:
+        node.destroy_node()
