@@ -1,0 +1,337 @@
+"""A recorded bag → the closed-loop log, the paper's figures and the DESIGN §8 metrics.
+
+Works on any rosbag2 bag the recorder writes (MCAP or sqlite3), and on one whose recorder
+was killed hard (no metadata.yaml, MCAP without footer): the messages that reached the disk
+are read as they are (:func:`read_bag`), and :func:`recover_bag` rewrites such a bag
+complete so that rosbags, ``ros2 bag`` and Foxglove open it with its index.
+
+The log (:func:`log_from_bag`) is the dict of ``core.closed_loop.LOG_FIELDS`` (core frame,
+NED/FRD, SI), one row per control instant t_k: the distinct ``odom`` header stamps for
+which every stage answered (reference, attitude_target, wrench_cmd, rotor_cmd carry the
+same stamp in lockstep). Re-published duplicates of a stamp are dropped (the first copy
+is kept; copies that differ are counted). Messages are deserialised with rclpy's own
+classes and converted with ``ros/conversions.py``; Φ and ω from ``core.attitude_control
+.attitude_errors`` and ``core.so3.principal_angle``; the produced wrench K ω̄² and the
+unsaturated K⁻¹[f, τ] from ``core.mixer.Mixer`` — hence the vehicle parameters come from a
+scenario file (``--scenario``; default the package's ``config/paper_helix.yaml``).
+``s_d_branch`` is not on the wire and is NaN.
+"""
+from __future__ import annotations
+
+import json
+import sqlite3
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ['BagMessage', 'BagContents', 'read_bag', 'recover_bag', 'log_from_bag',
+           'analyze_bag', 'default_scenario_path', 'AnalysisError']
+
+CHAIN = ('odom', 'reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
+
+
+class AnalysisError(ValueError):
+    """The bag cannot be analysed; the message says why (missing topic, ambiguity...)."""
+
+
+@dataclass(frozen=True)
+class BagMessage:
+    topic: str
+    t_ns: int     # receive time (bag timestamp), ns
+    raw: bytes    # CDR as recorded
+
+
+@dataclass
+class BagTopic:
+    name: str
+    msgtype: str
+    msgdef: str = ''
+    offered_qos: list = field(default_factory=list)
+
+
+@dataclass
+class BagContents:
+    """What a bag holds: topics (name → BagTopic), messages in file order, and whether the
+    bag was closed properly (``complete``) or read as left by a killed recorder."""
+
+    path: Path
+    storage: str
+    complete: bool
+    topics: dict[str, BagTopic]
+    messages: list[BagMessage]
+
+    def counts(self) -> dict[str, int]:
+        out = {t: 0 for t in self.topics}
+        for m in self.messages:
+            out[m.topic] += 1
+        return out
+
+    def on(self, topic: str) -> list[BagMessage]:
+        return [m for m in self.messages if m.topic == topic]
+
+
+# -- reading ------------------------------------------------------------------------------
+def _storage_file(path: Path) -> tuple[str, Path]:
+    for ext, storage in (('.mcap', 'mcap'), ('.db3', 'sqlite3')):
+        files = sorted(path.glob(f'*{ext}'))
+        if files:
+            if len(files) > 1:
+                raise AnalysisError(f'{path}: several {ext} files; split bags are not supported')
+            return storage, files[0]
+    raise AnalysisError(f'{path}: no .mcap or .db3 file in this directory')
+
+
+def read_bag(path) -> BagContents:
+    """Every message of a bag (complete, or as a killed recorder left it)."""
+    path = Path(path)
+    if path.is_file():
+        path = path.parent
+    if not path.is_dir():
+        raise AnalysisError(f'{path}: not a bag directory')
+    if (path / 'metadata.yaml').exists():
+        return _read_complete(path)
+    storage, file = _storage_file(path)
+    return _scan_mcap(path, file) if storage == 'mcap' else _scan_sqlite(path, file)
+
+
+def _read_complete(path: Path) -> BagContents:
+    from rosbags.rosbag2 import Reader
+    with Reader(path) as reader:
+        topics = {}
+        for c in reader.connections:
+            topics[c.topic] = BagTopic(c.topic, c.msgtype, c.msgdef.data,
+                                       list(c.ext.offered_qos_profiles))
+        msgs = [BagMessage(c.topic, int(t), bytes(raw)) for c, t, raw in reader.messages()]
+    storage = _storage_file(path)[0]
+    return BagContents(path, storage, True, topics, msgs)
+
+
+def _scan_mcap(path: Path, file: Path) -> BagContents:
+    """Records of an MCAP file up to the first incomplete one (a killed writer's file has
+    complete chunks, then perhaps a partial one, and no summary or footer)."""
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+    from rosbags.rosbag2.metadata import parse_qos
+    schemas, channels, topics, msgs = {}, {}, {}, []
+    with open(file, 'rb') as fh:
+        try:
+            for rec in StreamReader(fh).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                    sc = schemas.get(rec.schema_id)
+                    qos = rec.metadata.get('offered_qos_profiles', '')
+                    topics[rec.topic] = BagTopic(
+                        rec.topic, sc.name if sc else '', sc.data.decode() if sc else '',
+                        parse_qos(qos) if qos else [])
+                elif isinstance(rec, Message):
+                    msgs.append(BagMessage(channels[rec.channel_id].topic, int(rec.log_time),
+                                           bytes(rec.data)))
+        except Exception:  # truncated record or chunk: everything before it is kept
+            pass
+    return BagContents(path, 'mcap', False, topics, msgs)
+
+
+def _scan_sqlite(path: Path, file: Path) -> BagContents:
+    """Rows committed before the recorder died (sqlite rolls back the open transaction)."""
+    from rosbags.rosbag2.metadata import parse_qos
+    conn = sqlite3.connect(str(file))
+    try:
+        defs = dict(conn.execute(
+            'SELECT topic_type, encoded_message_definition FROM message_definitions'))
+        topics, by_id = {}, {}
+        for tid, name, typ, qos in conn.execute(
+                'SELECT id, name, type, offered_qos_profiles FROM topics ORDER BY id'):
+            topics[name] = BagTopic(name, typ, defs.get(typ, ''), parse_qos(qos))
+            by_id[tid] = name
+        msgs = [BagMessage(by_id[tid], int(t), bytes(data)) for tid, t, data in conn.execute(
+            'SELECT topic_id, timestamp, data FROM messages ORDER BY id')]
+    finally:
+        conn.close()
+    return BagContents(path, 'sqlite3', False, topics, msgs)
+
+
+def recover_bag(src, dst=None, storage: str | None = None) -> Path:
+    """Rewrite a bag (typically one a killed recorder left) as a complete new bag at
+    ``dst`` (default ``<src>_recovered``): index, footer, metadata.yaml. Returns dst."""
+    from ..ros.recorder_node import BagSink
+    contents = read_bag(src)
+    dst = Path(dst) if dst is not None else Path(str(contents.path) + '_recovered')
+    sink = BagSink(dst, storage or contents.storage)
+    try:
+        for t in contents.topics.values():
+            if t.msgtype not in sink.typestore.fielddefs and t.msgdef:
+                from rosbags.typesys import get_types_from_msg
+                sink.typestore.register(get_types_from_msg(t.msgdef, t.msgtype))
+            conn = sink.writer.add_connection(t.name, t.msgtype, typestore=sink.typestore,
+                                              offered_qos_profiles=t.offered_qos)
+            sink.connections[t.name], sink.counts[t.name] = conn, 0
+        for m in contents.messages:
+            sink.write(m.topic, m.t_ns, m.raw)
+    except BaseException:
+        sink.abort()
+        raise
+    sink.close()
+    return dst
+
+
+# -- the log ------------------------------------------------------------------------------
+def default_scenario_path() -> Path:
+    """config/paper_helix.yaml of the installed package, else of this source tree."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        p = Path(get_package_share_directory('quad_geometric_control')) / 'config' / \
+            'paper_helix.yaml'
+        if p.exists():
+            return p
+    except Exception:  # not installed with colcon: the source tree
+        pass
+    return Path(__file__).resolve().parents[2] / 'config' / 'paper_helix.yaml'
+
+
+def _namespace(contents: BagContents, namespace: str | None) -> str:
+    if namespace is not None:
+        ns = '/' + namespace.strip('/')
+        return '' if ns == '/' else ns
+    cands = sorted(t.rsplit('/', 1)[0] for t, bt in contents.topics.items()
+                   if t.endswith('/odom') and bt.msgtype == 'nav_msgs/msg/Odometry')
+    if len(cands) != 1:
+        raise AnalysisError(f'{contents.path}: {"no" if not cands else "several"} odom topics '
+                            f'({[c + "/odom" for c in cands]}); name one with --namespace')
+    return cands[0]
+
+
+def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
+    """(log dict of LOG_FIELDS arrays, info dict) from a bag's chain topics.
+
+    ``scenario``: a core.params.Scenario (vehicle mass and rotors, step h). ``info``:
+    namespace, rows, per-topic raw and distinct-stamp counts, duplicate copies dropped,
+    copies that differed, odom stamps without a full answer, waypoints_ned (or None).
+    """
+    from rclpy.serialization import deserialize_message
+
+    from ..core.attitude_control import attitude_errors
+    from ..core.closed_loop import LOG_FIELDS
+    from ..core.mixer import Mixer
+    from ..core.so3 import principal_angle
+    from ..ros import conversions as cv
+    from ..ros.recorder_node import message_class
+
+    ns = _namespace(contents, namespace)
+    first: dict[str, dict[int, tuple]] = {}
+    raw_counts, differing = {}, {}
+    for name in CHAIN:
+        topic = f'{ns}/{name}'
+        if topic not in contents.topics:
+            raise AnalysisError(f'{contents.path}: topic {topic} is not in the bag')
+        cls = message_class(contents.topics[topic].msgtype)
+        by_stamp: dict[int, tuple] = {}
+        n = diff = 0
+        for m in contents.on(topic):
+            n += 1
+            msg = deserialize_message(m.raw, cls)
+            t = cv.stamp_ns(msg.header.stamp)
+            if t in by_stamp:
+                diff += by_stamp[t][0] != m.raw
+                continue
+            by_stamp[t] = (m.raw, msg)
+        first[name], raw_counts[topic], differing[topic] = by_stamp, n, diff
+    stamps = sorted(set.intersection(*(set(first[n]) for n in CHAIN)))
+    if not stamps:
+        raise AnalysisError(f'{contents.path}: no control instant with all of {list(CHAIN)}')
+    veh = scenario.vehicle
+    mixer = Mixer(veh.rotor)
+    lo, hi = mixer.u_min, mixer.u_max
+    N1 = len(stamps)
+    log = {k: np.zeros((N1,) + s) for k, s in LOG_FIELDS.items()}
+    for k, t_ns in enumerate(stamps):
+        state = cv.state_from_odom(first['odom'][t_ns][1])
+        ref = cv.flat_from_reference(first['reference'][t_ns][1])
+        target = cv.target_from_attitude_msg(first['attitude_target'][t_ns][1], veh.mass)
+        f, tau = cv.wrench_from_msg(first['wrench_cmd'][t_ns][1])
+        omega = cv.rotor_speeds_from_msg(first['rotor_cmd'][t_ns][1])
+        w2 = omega ** 2
+        f_app, tau_app = mixer.wrench_from_omega_sq(w2)
+        w2_unsat = mixer.K_inv @ np.array([f, tau[0], tau[1], tau[2]])
+        at_limit = np.any(np.isclose(w2, lo, rtol=1e-9, atol=0.0) |
+                          np.isclose(w2, hi, rtol=1e-9, atol=0.0))
+        Q, omega_err = attitude_errors(state.R, state.Omega, target.R_d, target.Omega_d)
+        row = {
+            't': cv.ns_to_s(t_ns), 'b': state.b, 'v': state.v, 'R': state.R,
+            'Omega': state.Omega, 'b_d': ref.b, 'v_d': ref.v, 'a_d': ref.a, 'yaw_d': ref.yaw,
+            'R_d': target.R_d, 'Omega_d': target.Omega_d, 'dOmega_d': target.dOmega_d,
+            'phi_c': target.phi_c, 'f_cmd': f, 'tau_cmd': tau, 'f_applied': f_app,
+            'tau_applied': tau_app, 'rotor_speed': omega, 'omega_sq_unsat': w2_unsat,
+            'saturated': float(at_limit or np.any(w2_unsat < lo) or np.any(w2_unsat > hi)),
+            'Phi': principal_angle(Q), 'omega_err': omega_err, 'pos_err': state.b - ref.b,
+            'vel_err': state.v - ref.v, 's_d_branch': np.nan,
+        }
+        for name, val in row.items():
+            log[name][k] = val
+    dt = np.diff(np.array(stamps)) * 1e-9
+    info = {
+        'bag': str(contents.path), 'storage': contents.storage, 'complete': contents.complete,
+        'namespace': ns or '/', 'rows': N1,
+        'raw_counts': raw_counts,
+        'distinct_stamps': {f'{ns}/{n}': len(first[n]) for n in CHAIN},
+        'duplicates_dropped': {t: raw_counts[t] - len(first[n])
+                               for n, t in ((n, f'{ns}/{n}') for n in CHAIN)},
+        'duplicates_differing': differing,
+        'odom_stamps_incomplete': len(first['odom']) - N1,
+        'stamp_step_s': float(np.median(dt)) if dt.size else None,
+        'waypoints_ned': _waypoints(contents, ns),
+    }
+    h = scenario.sim.h
+    if dt.size and np.max(np.abs(dt - h)) > 1e-9:
+        info['warning'] = (f'control instants are not every h = {h} s of the scenario '
+                           f'(steps between {dt.min():.6f} and {dt.max():.6f} s)')
+    return log, info
+
+
+def _waypoints(contents: BagContents, ns: str):
+    """NED waypoints of the last ``waypoints`` Path in the bag, or None."""
+    from nav_msgs.msg import Path as PathMsg
+    from rclpy.serialization import deserialize_message
+
+    from ..ros import conversions as cv
+    msgs = contents.on(f'{ns}/waypoints')
+    if not msgs:
+        return None
+    try:
+        pts, _, _ = cv.waypoints_from_path(deserialize_message(msgs[-1].raw, PathMsg))
+    except cv.MessageError:
+        return None
+    return pts
+
+
+# -- the whole analysis ----------------------------------------------------------------------
+def analyze_bag(bag, out_dir, scenario_path=None, namespace: str | None = None,
+                plots: bool = True):
+    """Bag → ``out_dir/metrics.json`` (DESIGN §8 keys, as ``qgc-sim``), ``out_dir/
+    results.npz`` (the log) and the figures. Returns (metrics, info, figure paths)."""
+    from ..core.closed_loop import metrics_from_log
+    from ..core.params import load_scenario
+    from .plots import write_figures
+
+    sc_path = Path(scenario_path) if scenario_path is not None else default_scenario_path()
+    sc = load_scenario(sc_path)
+    contents = read_bag(bag)
+    log, info = log_from_bag(contents, sc, namespace)
+    steps = info['rows'] - 1
+    metrics = metrics_from_log(log, sc.sim.h, steps)
+    metrics['bag_complete'] = contents.complete
+    metrics['bag_rows'] = info['rows']
+    metrics['bag_duplicates_dropped'] = int(sum(info['duplicates_dropped'].values()))
+    info['scenario'] = str(sc_path)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out / 'results.npz', **log)
+    (out / 'metrics.json').write_text(json.dumps(metrics, indent=2, sort_keys=True) + '\n')
+    wps = info.pop('waypoints_ned')
+    info['waypoints'] = None if wps is None else len(wps)
+    (out / 'bag_info.json').write_text(json.dumps(info, indent=2, sort_keys=True) + '\n')
+    figs = write_figures(log, out, title=f'({Path(bag).name})', waypoints_ned=wps) \
+        if plots else []
+    return metrics, info, figs
