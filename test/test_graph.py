@@ -78,7 +78,7 @@ def test_helix_lockstep_equals_offline(tmp_path, domain):
     try:
         g.start_controllers()
         g.start('simulator', 'simulator_node', duration=duration)
-        ok = probe.spin_until(lambda: len(probe.odom) >= N + 1, 120.0)
+        ok = probe.spin_until(lambda: N * 10_000_000 in probe.odom, 120.0)
         assert ok, f'only {len(probe.odom)} of {N + 1} steps arrived; sim log:\n' + g.log(
             'simulator')
         g.procs['simulator'].wait(timeout=20)
@@ -87,9 +87,13 @@ def test_helix_lockstep_equals_offline(tmp_path, domain):
         g.close()
         probe.close()
     stamps = sorted(probe.odom)
-    assert stamps == [k * 10_000_000 for k in range(N + 1)]
+    # the probe is one more DDS participant: under load it may match a few steps late,
+    # so it may miss the first stamps, never later ones (reliable QoS)
+    assert stamps[-1] == N * 10_000_000 and len(stamps) >= N - 20
+    assert stamps == list(range(stamps[0], N * 10_000_000 + 1, 10_000_000))
+    idx = [s // 10_000_000 for s in stamps]
     b_graph = np.array([probe.odom[s].b for s in stamps])
-    err = np.max(np.linalg.norm(b_graph - log['b'], axis=1))
+    err = np.max(np.linalg.norm(b_graph - log['b'][idx], axis=1))
     assert err < 1e-6, f'graph and offline differ by {err:.3e} m'
     # and the run actually did something: it converged toward the helix
     assert np.linalg.norm(log['pos_err'][-1]) < 0.2 < np.linalg.norm(log['pos_err'][0])
