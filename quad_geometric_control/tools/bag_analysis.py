@@ -307,31 +307,38 @@ def _waypoints(contents: BagContents, ns: str):
 
 
 # -- the whole analysis ----------------------------------------------------------------------
-def analyze_bag(bag, out_dir, scenario_path=None, namespace: str | None = None,
-                plots: bool = True):
-    """Bag → ``out_dir/metrics.json`` (DESIGN §8 keys, as ``qgc-sim``), ``out_dir/
-    results.npz`` (the log) and the figures. Returns (metrics, info, figure paths)."""
+def analyze_bag(bag, out_dir, scenario=None, namespace: str | None = None,
+                plots: bool = True) -> dict:
+    """Bag → ``out_dir/metrics.json`` (the DESIGN §8 keys of ``qgc-sim``, plus ``bag_*``),
+    ``out_dir/results.npz`` (the log), ``out_dir/bag_info.json`` (counts, duplicates,
+    namespace, scenario used) and the figures of ``tools.plots.FIGURES``. Returns metrics.
+
+    ``scenario``: a scenario file (default :func:`default_scenario_path`) or a
+    ``core.params.Scenario``; it supplies the vehicle (mass, rotors) and the step h.
+    """
     from ..core.closed_loop import metrics_from_log
-    from ..core.params import load_scenario
+    from ..core.params import Scenario, load_scenario
     from .plots import write_figures
 
-    sc_path = Path(scenario_path) if scenario_path is not None else default_scenario_path()
-    sc = load_scenario(sc_path)
+    if isinstance(scenario, Scenario):
+        sc, sc_name = scenario, scenario.name
+    else:
+        sc_path = Path(scenario) if scenario is not None else default_scenario_path()
+        sc, sc_name = load_scenario(sc_path), str(sc_path)
     contents = read_bag(bag)
     log, info = log_from_bag(contents, sc, namespace)
-    steps = info['rows'] - 1
-    metrics = metrics_from_log(log, sc.sim.h, steps)
+    metrics = metrics_from_log(log, sc.sim.h, info['rows'] - 1)
     metrics['bag_complete'] = contents.complete
     metrics['bag_rows'] = info['rows']
     metrics['bag_duplicates_dropped'] = int(sum(info['duplicates_dropped'].values()))
-    info['scenario'] = str(sc_path)
+    wps = info.pop('waypoints_ned')
+    info['waypoints'] = None if wps is None else np.asarray(wps).tolist()
+    info['scenario'] = sc_name
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / 'results.npz', **log)
     (out / 'metrics.json').write_text(json.dumps(metrics, indent=2, sort_keys=True) + '\n')
-    wps = info.pop('waypoints_ned')
-    info['waypoints'] = None if wps is None else len(wps)
     (out / 'bag_info.json').write_text(json.dumps(info, indent=2, sort_keys=True) + '\n')
-    figs = write_figures(log, out, title=f'({Path(bag).name})', waypoints_ned=wps) \
-        if plots else []
-    return metrics, info, figs
+    if plots:
+        write_figures(log, out, title=f'({Path(bag).name})', waypoints_ned=wps)
+    return metrics
