@@ -342,7 +342,9 @@ class RecorderNode(Node):
             incompatible_qos=lambda info, t=topic: self.get_logger().warning(
                 f'{t}: a publisher offers incompatible QoS (policy {info.last_policy_kind}); '
                 'its messages are NOT recorded'),
-            message_lost=lambda info, t=topic: self._on_lost(t, info))
+            message_lost=lambda info, t=topic: self._on_lost(t, info),
+            matched=lambda info, t=topic: self.get_logger().info(
+                f'{t}: {info.current_count} publisher(s) matched'))
         self._subs[topic] = self.create_subscription(
             message_class(ros_type), topic, cb, sub_qos, raw=True, event_callbacks=events)
 

@@ -1,0 +1,365 @@
+"""Recorder tests: real node processes over DDS (one ROS domain per test), real bags.
+
+* a lockstep flight in a namespace recorded at once to MCAP and to sqlite3 (plus a topic
+  whose type is discovered at run time): N+1 distinct stamps on every chain topic, raw
+  counts equal to what an independent subscriber received, the two bags hold the same
+  bytes, every message deserialises with rclpy, the MCAP reads with mcap + mcap_ros2,
+  metadata.yaml has what rosbag2 expects, timestamps are sim time;
+* SIGINT (MCAP) / SIGTERM (sqlite3) mid-flight: complete bags whose last odom is within
+  one control step of the simulator's time at the signal; SIGKILL: what was flushed is
+  there (loss bound = flush_period_s of wall time) and ``recover_bag`` completes it;
+* a path that exists, cannot be created, or a disk too full: exit 2 and a clear message.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+import yaml
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+
+from graph_util import CONFIG, Graph, fresh_domain_id, graph_env, spin_until
+from quad_geometric_control.ros import conversions as cv
+from quad_geometric_control.ros import qos
+from quad_geometric_control.ros.recorder_node import (DEFAULT_TOPICS, GRAPH_TOPICS,
+                                                      clock_ns_from_cdr, message_class)
+from quad_geometric_control.tools.bag_analysis import read_bag, recover_bag
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+SCENARIO = CONFIG / 'paper_helix.yaml'
+H_NS = 10_000_000
+CHAIN = ('odom', 'reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
+STAGE_TOPICS = ('reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
+
+
+# -- helpers (test_bag_analysis uses them too) --------------------------------------------
+def start_recorder(tmp: Path, domain: int, name: str, namespace: str = '', **params):
+    """The recorder as its own process; ``params`` as ``-p`` (no scenario block names it)."""
+    cmd = [sys.executable, '-m', 'quad_geometric_control.ros.recorder_node', '--ros-args',
+           '--params-file', str(SCENARIO), '-r', f'__node:={name}']
+    for k, v in params.items():
+        cmd += ['-p', f'{k}:={yaml.safe_dump(v, default_flow_style=True).strip()}'
+                if not isinstance(v, str) else f'{k}:={v}']
+    if namespace:
+        cmd += ['-r', f'__ns:={namespace}']
+    log = open(tmp / f'{name}.log', 'wb')
+    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                            env=graph_env(domain), start_new_session=True)
+
+
+def log_of(tmp: Path, name: str) -> str:
+    return (tmp / f'{name}.log').read_text(errors='replace')
+
+
+def wait_for(pred, timeout_s: float, probe=None) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        if probe is not None:
+            probe.spin(0.02)
+        else:
+            time.sleep(0.02)
+    return pred()
+
+
+def matched_all(tmp: Path, name: str, topics) -> bool:
+    text = log_of(tmp, name)
+    return all(f'{t}: 1 publisher(s) matched' in text for t in topics)
+
+
+def stop(p: subprocess.Popen, sig=signal.SIGINT, timeout_s: float = 15.0) -> int:
+    if p.poll() is None:
+        p.send_signal(sig)
+    try:
+        return p.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait()
+        raise AssertionError(f'process {p.args[2]} did not stop on {sig!r}') from None
+
+
+class RawProbe:
+    """A test-side subscriber in its own Context: raw copies of every chain topic and
+    /clock, with the wall time of each /clock."""
+
+    def __init__(self, domain: int, namespace: str = ''):
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=domain)
+        self.node = rclpy.create_node('probe', namespace=namespace or None, context=self.ctx)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.raw: dict[str, list[bytes]] = {t: [] for t in CHAIN + ('/clock',)}
+        self.clock_wall: list[tuple[float, int]] = []
+        for t in CHAIN + ('/clock',):
+            ros_type, offered = GRAPH_TOPICS[t]
+            sub_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.VOLATILE)
+            self.node.create_subscription(message_class(ros_type), t,
+                                          lambda raw, t=t: self._on(t, raw), sub_qos,
+                                          raw=True)
+
+    def _on(self, topic: str, raw: bytes) -> None:
+        self.raw[topic].append(raw)
+        if topic == '/clock':
+            self.clock_wall.append((time.monotonic(), clock_ns_from_cdr(raw)))
+
+    def spin(self, timeout_s: float = 0.02) -> None:
+        self.ex.spin_once(timeout_sec=timeout_s)
+
+    def sim_ns(self) -> int:
+        return self.clock_wall[-1][1] if self.clock_wall else -1
+
+    def sim_ns_at(self, wall: float) -> int:
+        """Newest /clock the probe had at wall time ``wall``."""
+        older = [c for w, c in self.clock_wall if w <= wall]
+        return older[-1] if older else -1
+
+    def close(self) -> None:
+        self.ex.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.ctx)
+
+
+def header_stamp(topic_type: str, raw: bytes) -> int:
+    return cv.stamp_ns(deserialize_message(raw, message_class(topic_type)).header.stamp)
+
+
+def fly(tmp: Path, domain: int, recorders: dict, duration: float, namespace: str = '',
+        probe: RawProbe | None = None, before_sim=None, after_start=None):
+    """Recorders first, then the controllers, then (once every recorder has matched every
+    stage's publisher) the simulator. ``recorders``: name → params. Returns
+    (graph, recorder processes); the caller stops them (in a finally)."""
+    g = Graph(domain, SCENARIO, tmp, namespace=namespace)
+    procs = {n: start_recorder(tmp, domain, n, namespace, **p) for n, p in recorders.items()}
+    g.procs.update({f'rec:{n}': p for n, p in procs.items()})  # close() stops them too
+    g.start_controllers()
+    stage_topics = [f'{namespace}/{t}' for t in STAGE_TOPICS + ('planned_path',)]
+    ok = wait_for(lambda: all(matched_all(tmp, n, stage_topics) for n in procs), 40.0, probe)
+    assert ok, 'recorders did not match the stages:\n' + '\n'.join(
+        log_of(tmp, n) for n in procs)
+    if before_sim is not None:
+        before_sim()
+    g.start('simulator', 'simulator_node', duration=duration,
+            stats_file=str(tmp / 'sim_stats.json'))
+    return g, procs
+
+
+# -- tests --------------------------------------------------------------------------------
+def test_flight_recorded_to_mcap_and_sqlite3(tmp_path):
+    domain, ns, duration = fresh_domain_id(), '/uav1', 1.0
+    N = int(round(duration / 0.01))
+    bags = {'rec_mcap': tmp_path / 'bag_mcap', 'rec_sqlite': tmp_path / 'bag_sqlite'}
+    extra = list(DEFAULT_TOPICS) + ['chatter']   # std_msgs/String: type found at run time
+    probe = RawProbe(domain, ns)
+    from std_msgs.msg import String
+    chatter = probe.node.create_publisher(String, 'chatter', QoSProfile(
+        depth=10, reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    for i in range(3):
+        chatter.publish(String(data=f'hello {i}'))
+    g = None
+    try:
+        g, procs = fly(tmp_path, domain, {
+            'rec_mcap': dict(output_dir=str(bags['rec_mcap']), topics=extra),
+            'rec_sqlite': dict(output_dir=str(bags['rec_sqlite']), storage='sqlite3',
+                               topics=extra)}, duration, ns, probe)
+        sim = g.procs['simulator']
+        assert wait_for(lambda: sim.poll() is not None, 60.0, probe), g.log('simulator')
+        assert sim.returncode == 0, g.log('simulator')
+        # the recorders are not in the loop: let the last messages arrive
+        wait_for(lambda: False, 1.0, probe)
+        for n, p in procs.items():
+            assert stop(p) == 0, log_of(tmp_path, n)
+    finally:
+        if g is not None:
+            g.close()
+        probe.close()
+
+    contents = {}
+    for n, bag in bags.items():
+        log = log_of(tmp_path, n)
+        assert 'bag closed' in log and f'{ns}/chatter: recording as std_msgs/msg/String' in log, log
+        c = read_bag(bag)
+        assert c.complete
+        contents[n] = c
+        counts = c.counts()
+        # lockstep: every chain topic has the N+1 stamps t_0 .. t_N, nothing else
+        for t in CHAIN:
+            stamps = {header_stamp(c.topics[f'{ns}/{t}'].msgtype, m.raw)
+                      for m in c.on(f'{ns}/{t}')}
+            assert stamps == set(range(0, (N + 1) * H_NS, H_NS)), (t, len(stamps))
+        clocks = {clock_ns_from_cdr(m.raw) for m in c.on('/clock')}
+        assert clocks == set(range(0, (N + 1) * H_NS, H_NS))
+        # raw counts equal what an independent subscriber received. The stages' publishers
+        # were matched before the flight, so theirs are exact; the simulator's re-published
+        # copies of t_0 (sent while the chain was still discovering it) may have reached
+        # one reader and not another: compare the copies of t_1 .. t_N, which are exact.
+        for t in STAGE_TOPICS:
+            assert counts[f'{ns}/{t}'] == len(probe.raw[t]), (n, t)
+        for t, typ in ((f'{ns}/odom', 'nav_msgs/msg/Odometry'), ('/clock', None)):
+            key = 'odom' if t.endswith('odom') else '/clock'
+            stamp = (lambda r: header_stamp(typ, r)) if typ else clock_ns_from_cdr
+            later = sorted(r for r in (m.raw for m in c.on(t)) if stamp(r) > 0)
+            assert later == sorted(r for r in probe.raw[key] if stamp(r) > 0), (n, t)
+        assert counts[f'{ns}/planned_path'] == 1 and counts[f'{ns}/waypoint_markers'] == 1
+        assert counts[f'{ns}/waypoints'] == 0          # registered, nobody published
+        assert [deserialize_message(m.raw, String).data for m in c.on(f'{ns}/chatter')] == \
+            ['hello 0', 'hello 1', 'hello 2']   # latched: published before it was found
+        # every message deserialises with rclpy into its recorded type
+        for m in c.messages:
+            deserialize_message(m.raw, message_class(c.topics[m.topic].msgtype))
+        # timestamps are receive times in sim time (not wall time): within a step or two
+        # of the stamp the simulator gave the message
+        t_rx = np.array([m.t_ns for m in c.on(f'{ns}/odom')])
+        t_hdr = np.array([header_stamp('nav_msgs/msg/Odometry', m.raw)
+                          for m in c.on(f'{ns}/odom')])
+        assert t_rx.max() <= (N + 2) * H_NS
+        assert np.median(np.abs(t_rx - t_hdr)) <= H_NS
+        # metadata.yaml: what rosbag2 (Jazzy/Kilted, version 9) reads
+        meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+        assert meta['version'] == 9
+        assert meta['storage_identifier'] == ('mcap' if n == 'rec_mcap' else 'sqlite3')
+        assert meta['relative_file_paths'] == [bag.name + ('.mcap' if n == 'rec_mcap'
+                                                           else '.db3')]
+        assert meta['message_count'] == len(c.messages)
+        by_name = {x['topic_metadata']['name']: x for x in meta['topics_with_message_count']}
+        assert set(by_name) == set(counts)
+        for name, x in by_name.items():
+            tm = x['topic_metadata']
+            assert x['message_count'] == counts[name]
+            assert tm['serialization_format'] == 'cdr'
+            assert tm['type'] == c.topics[name].msgtype
+            assert tm['type_description_hash'].startswith('RIHS01_')
+            (q,) = tm['offered_qos_profiles']
+            latched = name.rsplit('/', 1)[-1] in ('waypoints', 'planned_path',
+                                                  'waypoint_markers', 'chatter')
+            assert q['reliability'] == 'reliable'
+            assert q['durability'] == ('transient_local' if latched else 'volatile'), name
+            assert {'history', 'depth', 'deadline', 'lifespan', 'liveliness',
+                    'liveliness_lease_duration', 'avoid_ros_namespace_conventions'} <= set(q)
+        assert by_name[f'{ns}/odom']['topic_metadata']['type'] == 'nav_msgs/msg/Odometry'
+    # both storages received the same bytes, but for the simulator's copies of t_0 (above)
+
+    def comparable(c):
+        sim0 = {(f'{ns}/odom', m.raw) for m in c.on(f'{ns}/odom')
+                if header_stamp('nav_msgs/msg/Odometry', m.raw) == 0} | \
+               {('/clock', m.raw) for m in c.on('/clock') if clock_ns_from_cdr(m.raw) == 0}
+        return sorted((m.topic, m.raw) for m in c.messages if (m.topic, m.raw) not in sim0)
+    a, b = (comparable(contents[n]) for n in bags)
+    assert a == b
+    # the MCAP file reads with the independent mcap + mcap_ros2 reader, same contents
+    from mcap_ros2.reader import read_ros2_messages
+    mc = list(read_ros2_messages(str(bags['rec_mcap'] / 'bag_mcap.mcap')))
+    assert len(mc) == len(contents['rec_mcap'].messages)
+    odom_mcap = {cv.stamp_ns(m.ros_msg.header.stamp): m.ros_msg.pose.pose.position
+                 for m in mc if m.channel.topic == f'{ns}/odom'}
+    for m in contents['rec_mcap'].on(f'{ns}/odom'):
+        msg = deserialize_message(m.raw, message_class('nav_msgs/msg/Odometry'))
+        p = odom_mcap[cv.stamp_ns(msg.header.stamp)]
+        assert (p.x, p.y, p.z) == (msg.pose.pose.position.x, msg.pose.pose.position.y,
+                                   msg.pose.pose.position.z)
+    assert {m.channel.topic for m in mc} == {t for t, k in contents['rec_mcap'].counts().items()
+                                             if k}
+
+
+def test_signals_mid_flight_leave_readable_bags(tmp_path):
+    domain = fresh_domain_id()
+    h_flush = 0.1
+    bags = {n: tmp_path / n for n in ('int_mcap', 'term_sqlite', 'kill_mcap', 'kill_sqlite')}
+    params = {
+        'int_mcap': dict(output_dir=str(bags['int_mcap'])),
+        'term_sqlite': dict(output_dir=str(bags['term_sqlite']), storage='sqlite3'),
+        'kill_mcap': dict(output_dir=str(bags['kill_mcap']), flush_period_s=h_flush),
+        'kill_sqlite': dict(output_dir=str(bags['kill_sqlite']), storage='sqlite3',
+                            flush_period_s=h_flush),
+    }
+    probe = RawProbe(domain)
+    g = None
+    try:
+        g, procs = fly(tmp_path, domain, params, 1000.0, probe=probe)
+        assert wait_for(lambda: probe.sim_ns() >= 50 * H_NS, 60.0, probe), g.log('simulator')
+        wall_kill = time.monotonic()
+        t_kill = probe.sim_ns()
+        sigs = {'int_mcap': signal.SIGINT, 'term_sqlite': signal.SIGTERM,
+                'kill_mcap': signal.SIGKILL, 'kill_sqlite': signal.SIGKILL}
+        for n, s in sigs.items():
+            procs[n].send_signal(s)
+        t_kill_after = probe.sim_ns()
+        wait_for(lambda: False, 0.3, probe)
+        assert g.procs['simulator'].poll() is None, 'the flight ended before the kill'
+        rcs = {n: p.wait(timeout=15) for n, p in procs.items()}
+    finally:
+        if g is not None:
+            g.close()
+        probe.close()
+    assert rcs['int_mcap'] == 0 and rcs['term_sqlite'] == 0, rcs
+    assert rcs['kill_mcap'] == -signal.SIGKILL
+    for n in ('int_mcap', 'term_sqlite'):
+        c = read_bag(bags[n])
+        assert c.complete and (bags[n] / 'metadata.yaml').exists()
+        assert 'bag closed' in log_of(tmp_path, n)
+        last = max(header_stamp('nav_msgs/msg/Odometry', m.raw) for m in c.on('/odom'))
+        # the simulator's time at the signal is what the probe had seen of /clock when
+        # the signal was sent (t_kill) - within one control step of the bag's last odom
+        assert t_kill - H_NS <= last <= max(t_kill, t_kill_after) + H_NS, (n, last, t_kill)
+    for n in ('kill_mcap', 'kill_sqlite'):
+        c = read_bag(bags[n])
+        assert not c.complete and not (bags[n] / 'metadata.yaml').exists()
+        last = max(header_stamp('nav_msgs/msg/Odometry', m.raw) for m in c.on('/odom'))
+        # the loss bound: whatever was received flush_period_s (wall) before the kill is
+        # on disk (plus a margin for the probe's own delivery delay)
+        t_bound = probe.sim_ns_at(wall_kill - h_flush - 0.05)
+        assert t_bound - H_NS <= last <= t_kill_after + H_NS, (n, last, t_bound, t_kill)
+        stamps = sorted({header_stamp('nav_msgs/msg/Odometry', m.raw) for m in c.on('/odom')})
+        assert stamps == list(range(0, last + 1, H_NS))     # no hole in what was kept
+        fixed = recover_bag(bags[n])
+        c2 = read_bag(fixed)
+        assert c2.complete and len(c2.messages) == len(c.messages)
+        assert sorted((m.topic, m.raw) for m in c2.messages) == \
+            sorted((m.topic, m.raw) for m in c.messages)
+    from mcap_ros2.reader import read_ros2_messages
+    mc = list(read_ros2_messages(str(tmp_path / 'kill_mcap_recovered' /
+                                     'kill_mcap_recovered.mcap')))
+    assert len(mc) == len(read_bag(bags['kill_mcap']).messages)
+
+
+def test_unwritable_paths_fail_at_start(tmp_path):
+    domain = fresh_domain_id()
+    (tmp_path / 'exists').mkdir()
+    (tmp_path / 'a_file').write_text('x')
+    cases = {
+        'exists': (dict(output_dir=str(tmp_path / 'exists')), 'exists already'),
+        'under_file': (dict(output_dir=str(tmp_path / 'a_file' / 'bag')), 'not a directory'),
+        'in_proc': (dict(output_dir='/proc/qgc_no_such/bag', min_free_mb=0.0),
+                    'cannot create the bag'),
+        'full': (dict(output_dir=str(tmp_path / 'full'), min_free_mb=1e12), 'MB free'),
+        'no_dir': (dict(), 'output_dir: required'),
+        'bad_storage': (dict(output_dir=str(tmp_path / 'bs'), storage='rosbag1'),
+                        'storage: must be one of'),
+    }
+    procs = {n: start_recorder(tmp_path, domain, n, **p) for n, (p, _) in cases.items()}
+    try:
+        rcs = {n: p.wait(timeout=30) for n, p in procs.items()}
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    for n, (p, text) in cases.items():
+        log = log_of(tmp_path, n)
+        assert rcs[n] == 2, (n, rcs[n], log)
+        assert '[recorder] cannot record:' in log and text in log, (n, log)
+        assert 'Traceback' not in log, log
+    assert not (tmp_path / 'full').exists() and not (tmp_path / 'bs').exists()
+    assert list((tmp_path / 'exists').iterdir()) == []
