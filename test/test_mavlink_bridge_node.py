@@ -1,0 +1,135 @@
+"""The mavlink_bridge node against the PX4-like VehicleEndpoint over real UDP on loopback.
+
+Real time: the vehicle runs in its wall-clock thread (250 Hz) in this process; the bridge
+node and a probe node (the test's stand-in for the position stage: an altitude PD on
+``odom`` → hover ``attitude_target`` with R_d = I) spin in-process on their own Context.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from nav_msgs.msg import Odometry
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+from graph_util import fresh_domain_id
+from quad_geometric_control.core.types import AttitudeTarget
+from quad_geometric_control.mavlink import px4
+from quad_geometric_control.mavlink.offboard import OffboardState
+from quad_geometric_control.mavlink.testing import free_udp_port
+from quad_geometric_control.mavlink.vehicle_endpoint import VehicleConfig, VehicleEndpoint
+from quad_geometric_control.ros import conversions as cv
+from quad_geometric_control.ros import qos
+from quad_geometric_control.ros.mavlink_bridge_node import MavlinkBridgeNode
+
+MASS, G = 4.34, 9.81
+Z_UP = 1.0            # ENU altitude the probe holds, m
+# Measured here: max |z - Z_UP| over the 2 s hold window after a 3.5 s climb-and-settle is
+# 1.4 mm (attitude) / 1.1 mm (body_rates), odom and vehicle alike. The tolerance is ~35x
+# that: real-time jitter on a loaded machine must not fail the test; a wrong thrust map,
+# frame or sign (the vehicle would not reach 1 m, or would fly away) would, by far.
+HOLD_TOL_M = 0.05
+
+
+@pytest.fixture
+def ctx():
+    c = Context()
+    rclpy.init(context=c, domain_id=fresh_domain_id())
+    yield c
+    rclpy.shutdown(context=c)
+
+
+class Probe:
+    """Publishes attitude_target at 50 Hz (altitude PD on the latest odom), records odom."""
+
+    def __init__(self, ctx):
+        self.node = rclpy.create_node('probe', context=ctx)
+        self.pub = self.node.create_publisher(MultiDOFJointTrajectory, 'attitude_target',
+                                              qos.STATE)
+        self.odom: list[Odometry] = []
+        self.node.create_subscription(Odometry, 'odom', self.odom.append, qos.STATE)
+        self.node.create_timer(0.02, self._publish)
+        self.sent = 0
+
+    def _publish(self):
+        az = 0.0
+        if self.odom:
+            s = cv.state_from_odom(self.odom[-1])         # NED/FRD
+            az = -3.0 * (s.b[2] + Z_UP) - 3.0 * s.v[2]    # z_d NED = -Z_UP
+        # φ̄_c = m(g e3 - a) NED, so that f = e3ᵀRᵀφ̄_c = m g at level hover
+        phi_c = np.array([0.0, 0.0, MASS * (G - az)])
+        tgt = AttitudeTarget(R_d=np.eye(3), Omega_d=np.zeros(3), dOmega_d=np.zeros(3),
+                             phi_c=phi_c, f=0.0, t=0.0)
+        now = self.node.get_clock().now().nanoseconds
+        self.pub.publish(cv.attitude_target_msg(tgt, np.array([0.0, 0.0, -Z_UP]), MASS, now))
+        self.sent += 1
+
+
+@pytest.mark.parametrize('mode', ['attitude', 'body_rates'])
+def test_bridge_arms_offboard_publishes_enu_odom_and_holds_altitude(ctx, mode):
+    t_start = time.monotonic()
+    port = free_udp_port()
+    veh = VehicleEndpoint(VehicleConfig(url=f'udpout:127.0.0.1:{port}', hover_thrust=0.5))
+    ex = SingleThreadedExecutor(context=ctx)
+    bridge = MavlinkBridgeNode(context=ctx, parameter_overrides=[
+        Parameter('url', value=f'udpin:127.0.0.1:{port}'),
+        Parameter('mode', value=mode),
+        Parameter('thrust_model', value='hover'),
+        Parameter('hover_thrust', value=0.5),
+        Parameter('kappa', value=2.0),
+    ])
+    assert not bridge.link.is_open                         # no network I/O in the constructor
+    probe = Probe(ctx)
+    ex.add_node(bridge)
+    ex.add_node(probe.node)
+    veh.start()
+    try:
+        def spin_until(pred, timeout):
+            end = time.monotonic() + timeout
+            while time.monotonic() < end and not pred():
+                ex.spin_once(timeout_sec=0.005)
+            return pred()
+
+        assert spin_until(lambda: bridge.ctl.state == OffboardState.ACTIVE, 8.0), \
+            (bridge.ctl.state, bridge.ctl.reason)
+        t_active = time.monotonic() - t_start
+        assert veh.armed and veh.mode == px4.OFFBOARD
+        assert bridge.link.vehicle.armed and bridge.link.vehicle.in_offboard
+
+        spin_until(lambda: False, 3.5)                     # climb to Z_UP and settle
+        n0 = len(probe.odom)
+        z_odom, z_veh = [], []
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.005)
+            z_veh.append(-veh.state.b[2])
+        z_odom = [m.pose.pose.position.z for m in probe.odom[n0:]]
+        assert len(z_odom) > 50                            # ~50 Hz telemetry over 2 s
+        # ENU: z up, matches the vehicle's NED altitude with the sign flipped
+        assert abs(np.mean(z_odom) - np.mean(z_veh)) < 0.05
+        assert min(z_odom) > 0.5
+        err_odom = max(abs(z - Z_UP) for z in z_odom)
+        err_veh = max(abs(z - Z_UP) for z in z_veh)
+        print(f'\n[{mode}] active after {t_active:.2f} s; hold max|z-{Z_UP}| '
+              f'odom {err_odom:.4f} m, vehicle {err_veh:.4f} m; '
+              f'setpoint rate {bridge.ctl.measured_rate_hz():.1f} Hz; '
+              f'odom msgs {len(z_odom)} in 2 s')
+        assert err_veh < HOLD_TOL_M and err_odom < HOLD_TOL_M
+        assert veh.mode == px4.OFFBOARD and bridge.ctl.state == OffboardState.ACTIVE
+        # nominal 50 Hz; observed 49.4-50.0 Hz, once 40.6 Hz (executor stalls in this
+        # one-process rig make the 50 Hz timer skip ticks); PX4 itself only needs > 2 Hz
+        assert bridge.ctl.measured_rate_hz() > 30.0
+    finally:
+        veh.close()
+        ex.remove_node(bridge)
+        ex.remove_node(probe.node)
+        bridge.destroy_node()
+        probe.node.destroy_node()
+        ex.shutdown()
+    assert not bridge.link.is_open
+    assert time.monotonic() - t_start < 20.0
