@@ -19,7 +19,7 @@
       rotor_speed_min: 100.0
       rotor_speed_max: 1000.0
 
-guidance:
+/**/guidance:
   ros__parameters:
     trajectory:
       type: helix          # §6.2: b_d(t) = [0.4 sin(pi t), 0.6 cos(pi t), 0.4 t]
@@ -28,7 +28,7 @@ guidance:
       omega: 3.141592653589793
       climb_rate: 0.4
 
-position_control:
+/**/position_control:
   ros__parameters:
     P_diag: [38.0, 38.0, 38.0]      # §6.2: P = 38 I
     L_v_diag: [25.0, 25.0, 25.0]    # §6.2: L_v = 25 I
@@ -38,7 +38,7 @@ position_control:
     omega_d:
       method: finite_difference     # §6.1 eq. (45): Omega_d by finite difference of R_d
 
-attitude_control:
+/**/attitude_control:
   ros__parameters:
     K: [1.2, 1.1, 1.0]              # [OPEN] K not given; public re-implementations use diag(1.2, 1.1, 1.0)
     L_Omega_diag: [3.5, 3.5, 3.5]   # §6.2: L_Omega = 3.5 I
@@ -49,7 +49,7 @@ attitude_control:
                                     # config/paper_helix.yaml reads it as 1/p = 0.75 (p = 4/3).
     eps: 0.0                        # the paper's law, unregularised
 
-simulator:
+/**/simulator:
   ros__parameters:
     integrator: explicit            # §6.1 eq. (45) as printed: F_k = exp(h Omega_k^)
     duration: 5.0                   # §6.2: five seconds

@@ -25,7 +25,17 @@ from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidB
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
 PAPER = CONFIG / 'paper_helix.yaml'
-SCENARIOS = sorted(CONFIG.glob('*.yaml'))
+
+
+def _is_scenario(path):
+    """A ROS 2 parameter file: every top-level block has ros__parameters (config/ also
+    holds other YAML, e.g. waypoint lists for qgc-waypoints)."""
+    doc = yaml.safe_load(path.read_text())
+    return isinstance(doc, dict) and all(isinstance(v, dict) and 'ros__parameters' in v
+                                         for v in doc.values())
+
+
+SCENARIOS = sorted(p for p in CONFIG.glob('*.yaml') if _is_scenario(p))
 
 
 def _write_variant(tmp_path, edit, name='variant.yaml'):
@@ -36,9 +46,17 @@ def _write_variant(tmp_path, edit, name='variant.yaml'):
     return p
 
 
+def _block(doc, node):
+    """The block of a node: '/**' or the key naming the node ('node', '/**/node', ...)."""
+    if node == '/**':
+        return doc['/**']
+    (key,) = [k for k in doc if k != '/**' and k.split('/')[-1] == node]
+    return doc[key]
+
+
 def _set(block, dotted, value):
     def edit(doc):
-        d = doc[block]['ros__parameters']
+        d = _block(doc, block)['ros__parameters']
         *path, last = dotted.split('.')
         for k in path:
             d = d.setdefault(k, {})
