@@ -163,7 +163,7 @@ class SimulatorNode(QgcNode):
         omega = self._last_cmd
         if omega is None:  # nothing yet: rotors at idle
             omega = np.full(4, self.scenario.vehicle.rotor.omega_min)
-        if self.k > 0:
+        if self._t_start_wall is not None:  # the first tick publishes t_0 only
             self._step(omega)
         self._publish_state()
 
