@@ -9,7 +9,7 @@ The log (:func:`log_from_bag`) is the dict of ``core.closed_loop.LOG_FIELDS`` (c
 NED/FRD, SI), one row per control instant t_k: the distinct ``odom`` header stamps for
 which every stage answered (reference, attitude_target, wrench_cmd, rotor_cmd carry the
 same stamp in lockstep). Re-published duplicates of a stamp are dropped (the first copy
-is kept; copies that differ are counted). Messages are deserialised with rclpy's own
+is kept; copies whose contents differ are counted). Messages are deserialised with rclpy's own
 classes and converted with ``ros/conversions.py``; Φ and ω from ``core.attitude_control
 .attitude_errors`` and ``core.so3.principal_angle``; the produced wrench K ω̄² and the
 unsaturated K⁻¹[f, τ] from ``core.mixer.Mixer`` — hence the vehicle parameters come from a
@@ -234,7 +234,9 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
             msg = deserialize_message(m.raw, cls)
             t = cv.stamp_ns(msg.header.stamp)
             if t in by_stamp:
-                diff += by_stamp[t][0] != m.raw
+                # compare contents, not bytes: CDR alignment padding is not initialised
+                # by the serialiser, so equal messages can differ in those bytes
+                diff += by_stamp[t][0] != m.raw and by_stamp[t][1] != msg
                 continue
             by_stamp[t] = (m.raw, msg)
         first[name], raw_counts[topic], differing[topic] = by_stamp, n, diff
