@@ -101,13 +101,17 @@ class RawProbe:
         self.ex.add_node(self.node)
         self.raw: dict[str, list[bytes]] = {t: [] for t in CHAIN + ('/clock',)}
         self.clock_wall: list[tuple[float, int]] = []
+        self.subs = {}
         for t in CHAIN + ('/clock',):
             ros_type, offered = GRAPH_TOPICS[t]
             sub_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                                  durability=DurabilityPolicy.VOLATILE)
-            self.node.create_subscription(message_class(ros_type), t,
-                                          lambda raw, t=t: self._on(t, raw), sub_qos,
-                                          raw=True)
+            self.subs[t] = self.node.create_subscription(
+                message_class(ros_type), t, lambda raw, t=t: self._on(t, raw), sub_qos,
+                raw=True)
+
+    def matched(self, topics) -> bool:
+        return all(self.subs[t].get_publisher_count() >= 1 for t in topics)
 
     def _on(self, topic: str, raw: bytes) -> None:
         self.raw[topic].append(raw)
@@ -145,7 +149,8 @@ def fly(tmp: Path, domain: int, recorders: dict, duration: float, namespace: str
     g.procs.update({f'rec:{n}': p for n, p in procs.items()})  # close() stops them too
     g.start_controllers()
     stage_topics = [f'{namespace}/{t}' for t in STAGE_TOPICS + ('planned_path',)]
-    ok = wait_for(lambda: all(matched_all(tmp, n, stage_topics) for n in procs), 40.0, probe)
+    ok = wait_for(lambda: all(matched_all(tmp, n, stage_topics) for n in procs) and (
+        probe is None or probe.matched(STAGE_TOPICS)), 40.0, probe)
     assert ok, 'recorders did not match the stages:\n' + '\n'.join(
         log_of(tmp, n) for n in procs)
     if before_sim is not None:
