@@ -68,6 +68,8 @@ GRAPH_TOPICS: dict[str, tuple[str, QoSProfile]] = {
 DEFAULT_TOPICS = tuple(GRAPH_TOPICS)
 STORAGES = ('mcap', 'sqlite3')
 ROSBAG2_VERSION = 9   # rosbag2 metadata version of Jazzy/Kilted
+MATCH_POLL_S = 0.2    # wall period of logging matched-publisher changes
+SWEEP_LIMIT = 1000    # messages taken per subscription per sweep (bounds one callback)
 
 
 class RecorderError(RuntimeError):
@@ -276,8 +278,8 @@ class RecorderNode(Node):
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._sim_time = bool(self.get_parameter('use_sim_time').value)
         self._clock_ns = 0          # newest /clock we received ourselves
-        self.lost = 0               # samples the middleware reports lost
         self._subs = {}
+        self._takers = []           # (subscription, handler) for sweeping
         self._pending: dict[str, str] = {}    # resolved topic -> as given, type unknown yet
         clock_topic = self.resolve_topic_name('/clock')
         for name in self.config.topics:
@@ -295,6 +297,10 @@ class RecorderNode(Node):
                 message_class('rosgraph_msgs/msg/Clock'), clock_topic, self._on_clock_only,
                 subscription_qos([graph_qos.CLOCK], self.config.queue_depth), raw=True)
         self.create_timer(self.config.flush_period_s, self._flush, clock=self._steady)
+        self._matched: dict[str, int] = {}
+        self._unmatched_since: dict[str, int] = {}
+        self._warned: set[str] = set()
+        self.create_timer(MATCH_POLL_S, self._watch_matches, clock=self._steady)
         if self._pending:
             self.create_timer(self.config.discovery_period_s, self._discover, clock=self._steady)
         self.get_logger().info(
@@ -337,37 +343,70 @@ class RecorderNode(Node):
                sub_qos: QoSProfile) -> None:
         self.sink.add_topic(topic, ros_type, offered)
         is_clock = ros_type == 'rosgraph_msgs/msg/Clock' and topic.endswith('/clock')
-        cb = self._clock_cb(topic) if is_clock else self._record_cb(topic)
-        events = SubscriptionEventCallbacks(
-            incompatible_qos=lambda info, t=topic: self.get_logger().warning(
-                f'{t}: a publisher offers incompatible QoS (policy {info.last_policy_kind}); '
-                'its messages are NOT recorded'),
-            message_lost=lambda info, t=topic: self._on_lost(t, info),
-            matched=lambda info, t=topic: self.get_logger().info(
-                f'{t}: {info.current_count} publisher(s) matched'))
-        self._subs[topic] = self.create_subscription(
-            message_class(ros_type), topic, cb, sub_qos, raw=True, event_callbacks=events)
+        handler = self._clock_handler(topic) if is_clock else self._record_handler(topic)
+        def cb(raw: bytes) -> None:
+            handler(raw)
+            self._sweep(SWEEP_LIMIT)
 
-    def _on_lost(self, topic: str, info) -> None:
-        self.lost += int(info.total_count_change)
-        self.get_logger().error(f'{topic}: the middleware lost {info.total_count_change} '
-                                f'message(s) before the recorder took them')
+        # No event handlers (not even rclpy's defaults): each one joins every wait set and
+        # rclpy's executor costs ~10 µs per entity per wake-up (measured: 58 entities made
+        # ~600 µs). Matches and unmatched publishers are polled by _watch_matches instead.
+        sub = self.create_subscription(
+            message_class(ros_type), topic, cb, sub_qos, raw=True,
+            event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
+        self._subs[topic] = sub
+        self._takers.append((sub, handler))
+
+    def _watch_matches(self) -> None:
+        """Log every change of the number of matched publishers of a recorded topic, and
+        warn when the graph has publishers that did not match (incompatible QoS)."""
+        for topic, sub in self._subs.items():
+            n = sub.get_publisher_count()
+            if n != self._matched.get(topic, 0):
+                self._matched[topic] = n
+                self.get_logger().info(f'{topic}: {n} publisher(s) matched')
+                self._unmatched_since.pop(topic, None)
+            if self.count_publishers(topic) > n:
+                # discovery takes a moment: complain only when it lasts
+                t0 = self._unmatched_since.setdefault(topic, self._steady.now().nanoseconds)
+                if self._steady.now().nanoseconds - t0 > 2e9 and topic not in self._warned:
+                    self._warned.add(topic)
+                    self.get_logger().warning(
+                        f'{topic}: {self.count_publishers(topic) - n} publisher(s) in the graph '
+                        'do not match the recorder (incompatible QoS?); they are NOT recorded')
+            else:
+                self._unmatched_since.pop(topic, None)
 
     def _now_ns(self) -> int:
         t = self.get_clock().now().nanoseconds
         # The time source may not have taken the /clock that came with this message yet.
         return self._clock_ns if self._sim_time and self._clock_ns > t else t
 
-    def _record_cb(self, topic: str):
-        def cb(raw: bytes) -> None:
+    def _record_handler(self, topic: str):
+        def handle(raw: bytes) -> None:
             self._write(topic, self._now_ns(), raw)
-        return cb
+        return handle
 
-    def _clock_cb(self, topic: str):
-        def cb(raw: bytes) -> None:
+    def _clock_handler(self, topic: str):
+        def handle(raw: bytes) -> None:
             self._on_clock_only(raw)
             self._write(topic, self._now_ns(), raw)
-        return cb
+        return handle
+
+    def _sweep(self, limit: int) -> None:
+        """Take what is already waiting on every subscription. One executor wake-up then
+        records a whole burst: rclpy's executor costs ~100 µs per callback here, a take
+        ~5 µs (measured with tools/recorder_bench.py)."""
+        for sub, handler in self._takers:
+            for _ in range(limit):
+                try:
+                    with sub.handle:
+                        got = sub.handle.take_message(sub.msg_type, True)
+                except Exception:  # context shut down or handle gone: nothing more to take
+                    break
+                if got is None:
+                    break
+                handler(got[0])
 
     def _on_clock_only(self, raw: bytes) -> None:
         t = clock_ns_from_cdr(raw)
@@ -430,30 +469,16 @@ class RecorderNode(Node):
         """Close the bag (complete and readable) and log what it holds (run_node calls
         this on SIGINT/SIGTERM)."""
         # Take what the middleware already delivered, so a clean stop loses nothing.
-        self._drain()
+        self._sweep(1_000_000)
         try:
             self.sink.close()
         except OSError as exc:
             self.failed = True
             self.get_logger().error(f'{self.sink.path}: closing failed: {exc}')
         total = sum(self.sink.counts.values())
-        msg = (f'bag closed: {self.sink.path}, {total} messages ({self.counts_summary()})' +
-               (f'; {self.lost} reported lost' if self.lost else ''))
+        msg = f'bag closed: {self.sink.path}, {total} messages ({self.counts_summary()})'
         # The context may be shut down already (signal): the logger still works.
         self.get_logger().info(msg)
-
-    def _drain(self) -> None:
-        for topic, sub in self._subs.items():
-            cb = sub.callback
-            for _ in range(100_000):
-                try:
-                    with sub.handle:
-                        got = sub.handle.take_message(sub.msg_type, True)
-                except Exception:  # context gone or handle invalid: nothing more to take
-                    break
-                if got is None:
-                    break
-                cb(got[0])
 
 
 def main(args=None) -> int:
