@@ -135,6 +135,8 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('warn_after_s', 5.0, 'lockstep: warn when a rotor command is this late (wall)', 's',
            min=0.0),
         _S('exit_at_end', True, 'exit after the last step of duration (0 = run forever)'),
+        _S('linger_s', 1.0, 'stay up this long after the last step before exiting, so reliable '
+           'subscribers (recorder, tools) receive the final messages', 's', min=0.0),
         _S('stats_file', '', 'write run statistics (speed, latency) as JSON here on exit'),
     ),
 }

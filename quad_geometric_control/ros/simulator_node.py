@@ -56,6 +56,7 @@ class SimulatorNode(QgcNode):
         self.retry_s = sm['retry_s']
         self.warn_after_s = sm['warn_after_s']
         self.exit_at_end = sm['exit_at_end']
+        self.linger_s = sm['linger_s']
         self.stats_file = sm['stats_file']
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._published_wall = {}   # k -> wall time odom k was first published
@@ -109,7 +110,13 @@ class SimulatorNode(QgcNode):
                                f'{cv.ns_to_s(self.t_ns(self.k)):.3f} s; {self.stats_summary()}')
         self.write_stats()
         if self.exit_at_end:
-            raise SystemExit(0)
+            # Exiting at once would drop samples still being (re)sent to slow reliable
+            # readers; linger, then exit.
+            self._exit_timer = self.create_timer(max(self.linger_s, 1e-3), self._exit,
+                                                 clock=self._steady)
+
+    def _exit(self) -> None:
+        raise SystemExit(0)
 
     # -- lockstep -----------------------------------------------------------------------
     def _on_rotor_cmd(self, msg: JointState) -> None:
