@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 import rclpy
 import yaml
 from rclpy.context import Context
@@ -28,9 +27,8 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
-from graph_util import CONFIG, Graph, fresh_domain_id, graph_env, spin_until
+from graph_util import CONFIG, Graph, fresh_domain_id, graph_env
 from quad_geometric_control.ros import conversions as cv
-from quad_geometric_control.ros import qos
 from quad_geometric_control.ros.recorder_node import (DEFAULT_TOPICS, GRAPH_TOPICS,
                                                       clock_ns_from_cdr, message_class)
 from quad_geometric_control.tools.bag_analysis import read_bag, recover_bag
@@ -216,7 +214,9 @@ def test_flight_recorded_to_mcap_and_sqlite3(tmp_path):
             key = 'odom' if t.endswith('odom') else '/clock'
             stamp = (lambda r: header_stamp(typ, r)) if typ else clock_ns_from_cdr
             later = sorted(r for r in (m.raw for m in c.on(t)) if stamp(r) > 0)
-            assert later == sorted(r for r in probe.raw[key] if stamp(r) > 0), (n, t)
+            seen = sorted(stamp(r) for r in probe.raw[key])
+            assert later == sorted(r for r in probe.raw[key] if stamp(r) > 0), (
+                n, t, len(later), len(seen), seen[:1], seen[-1:])
         assert counts[f'{ns}/planned_path'] == 1 and counts[f'{ns}/waypoint_markers'] == 1
         assert counts[f'{ns}/waypoints'] == 0          # registered, nobody published
         assert [deserialize_message(m.raw, String).data for m in c.on(f'{ns}/chatter')] == \
@@ -368,3 +368,36 @@ def test_unwritable_paths_fail_at_start(tmp_path):
         assert 'Traceback' not in log, log
     assert not (tmp_path / 'full').exists() and not (tmp_path / 'bs').exists()
     assert list((tmp_path / 'exists').iterdir()) == []
+
+
+def test_disk_filling_up_while_recording_stops_cleanly(tmp_path):
+    """A 1 MB file system fills up mid-recording: the recorder says so, exits 1, and the
+    bag keeps what was flushed before (readable as it is)."""
+    mnt = tmp_path / 'small'
+    mnt.mkdir()
+    if subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=1m', 'tmpfs', str(mnt)],
+                      capture_output=True).returncode != 0:
+        import pytest
+        pytest.skip('cannot mount a small tmpfs here (needs root)')
+    domain = fresh_domain_id()
+    rec = pub = None
+    try:
+        rec = start_recorder(tmp_path, domain, 'rec_full', output_dir=str(mnt / 'bag'),
+                             min_free_mb=0.5, flush_period_s=0.05)
+        from quad_geometric_control.tools.recorder_bench import PUBLISHER
+        pub = subprocess.Popen([sys.executable, '-c', PUBLISHER, '1000', '5'],
+                               env=graph_env(domain), stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+        rc = rec.wait(timeout=30)
+        log = log_of(tmp_path, 'rec_full')
+        assert rc == 1, log
+        assert 'No space left on device' in log and 'recording stopped' in log, log
+        c = read_bag(mnt / 'bag')
+        odom = [header_stamp('nav_msgs/msg/Odometry', m.raw) for m in c.on('/odom')]
+        assert len(odom) > 100 and odom == sorted(odom)
+    finally:
+        for p in (pub, rec):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+        subprocess.run(['umount', '-l', str(mnt)], capture_output=True)

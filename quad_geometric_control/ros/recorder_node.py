@@ -47,6 +47,7 @@ import rclpy
 from rcl_interfaces.msg import IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -275,6 +276,15 @@ class RecorderNode(Node):
         self.failed = False
         self.sink = BagSink(self.config.output_dir, self.config.storage, self.config.fsync,
                             self.config.min_free_mb)
+        try:
+            self._setup()
+        except BaseException:
+            # nothing half-made is left behind: no empty bag from a failed start
+            self.sink.abort()
+            shutil.rmtree(self.sink.path, ignore_errors=True)
+            raise
+
+    def _setup(self) -> None:
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._sim_time = bool(self.get_parameter('use_sim_time').value)
         self._clock_ns = 0          # newest /clock we received ourselves
@@ -470,13 +480,20 @@ class RecorderNode(Node):
         this on SIGINT/SIGTERM)."""
         # Take what the middleware already delivered, so a clean stop loses nothing.
         self._sweep(1_000_000)
+        closed = True
         try:
             self.sink.close()
         except OSError as exc:
-            self.failed = True
+            self.failed, closed = True, False
             self.get_logger().error(f'{self.sink.path}: closing failed: {exc}')
+        if self._pending:
+            self.get_logger().warning(f'never saw a publisher of {sorted(self._pending)}: '
+                                      'not in the bag')
         total = sum(self.sink.counts.values())
-        msg = f'bag closed: {self.sink.path}, {total} messages ({self.counts_summary()})'
+        msg = (f'bag closed: {self.sink.path}' if closed else
+               f'bag NOT complete: {self.sink.path} keeps what was flushed (read it with '
+               'qgc-analyze, complete it with qgc-analyze --recover)') + \
+            f', {total} messages received ({self.counts_summary()})'
         # The context may be shut down already (signal): the logger still works.
         self.get_logger().info(msg)
 
@@ -488,7 +505,7 @@ def main(args=None) -> int:
     def factory():
         try:
             node = RecorderNode()
-        except RecorderError as exc:
+        except (RecorderError, ParameterException) as exc:
             print(f'[recorder] cannot record: {exc}', file=sys.stderr)
             raise SystemExit(2) from None
         state['node'] = node
