@@ -106,3 +106,59 @@ def test_two_vehicles_in_namespaces_do_not_cross_talk(tmp_path):
     # each one's odometry came only from its own simulator (exactly 101 distinct stamps)
     assert len(b1) == len(b2) == 101
     assert not np.allclose(b1, b2)
+
+
+def test_respawned_node_resumes_without_a_jump(tmp_path):
+    """Kill position_control mid-flight under --respawn: bring-up restarts it, the
+    lockstep simulator holds during the gap, and the restarted stage (analytic Ω_d, no
+    history) resumes exactly: the flight still equals the offline run to 1e-6 m."""
+    from dataclasses import replace
+
+    from quad_geometric_control.core.closed_loop import run_closed_loop
+    from quad_geometric_control.core.params import load_scenario
+    domain = fresh_domain_id()
+    import yaml
+    doc = yaml.safe_load((CONFIG / 'paper_helix.yaml').read_text())
+    doc['/**/position_control']['ros__parameters']['omega_d']['method'] = 'analytic'
+    scen = tmp_path / 'helix_analytic.yaml'  # the helix, Ω_d without history
+    scen.write_text(yaml.safe_dump(doc))
+    sc = load_scenario(scen)
+    duration = 3.0
+    sc = replace(sc, sim=replace(sc.sim, T=duration))
+    log, _ = run_closed_loop(sc)
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = rclpy.create_node('probe', context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    odom = {}
+    node.create_subscription(Odometry, 'odom', lambda m: odom.__setitem__(
+        cv.stamp_ns(m.header.stamp), cv.state_from_odom(m).b), qos.STATE)
+    cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup', str(scen), '--out',
+           str(tmp_path / 'run'), '--no-record', '--respawn', '--duration', str(duration),
+           '--domain-id', str(domain), '--timeout', '150']
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         env=graph_env(domain), cwd=REPO)
+    try:
+        assert spin_until(ex, lambda: len(odom) > 50, 90.0)
+        r = subprocess.run(['pgrep', '-P', str(p.pid), '-f', 'position_control_node'],
+                           capture_output=True, text=True)
+        os.kill(int(r.stdout.split()[0]), signal.SIGKILL)
+        n_kill = max(odom)
+        assert spin_until(ex, lambda: int(duration * 1e9) in odom, 120.0)
+        out, _ = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    assert p.returncode == 0, out
+    assert 'respawned position_control' in out
+    stamps = sorted(odom)
+    assert stamps[-1] == int(duration * 1e9) and n_kill < stamps[-1]
+    idx = [s // 10_000_000 for s in stamps]
+    b = np.array([odom[s] for s in stamps])
+    err = np.max(np.linalg.norm(b - log['b'][idx], axis=1))
+    assert err < 1e-6, f'respawn changed the flight by {err:.3e} m'
+    assert np.ptp(b[:, 0]) > 0.5  # the vehicle was flying the helix, not sitting still
