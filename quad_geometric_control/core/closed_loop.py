@@ -21,6 +21,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from . import disturbances as dist
 from .attitude_control import FiniteTimeAttitudeController, attitude_errors
 from .lgvi import LGVI
 from .metrics import compute_metrics
@@ -101,15 +102,26 @@ def run_closed_loop(sc: Scenario, stages: Stages | None = None, progress=None,
 
     ``progress``: optional callable(k, N) for a progress bar. ``disturbance``: optional
     callable(t, state) -> (force_ned (3,), torque_frd (3,)) added in the plant.
+
+    The scenario's ``disturbance.*`` / ``model_error.*`` / ``odom_noise.*`` parameters
+    (core/disturbances.py; all off by default) act on the simulated world only: the
+    controllers keep ``vehicle.*`` and see the measured state, the plant is the perturbed
+    vehicle, and the log's errors are of the true state.
     """
     st = stages if stages is not None else build_stages(sc)
     N = sc.sim.steps
     h = sc.sim.h
     log = {k: np.zeros((N + 1,) + s) for k, s in LOG_FIELDS.items()}
     state = initial_state(sc)
+    world_cfg = dist.config_from_flat(sc.flat.get('simulator', {}))
+    world = dist.SimulatedWorld.from_config(world_cfg)
+    plant = st.plant
+    if world_cfg.has_model_error:
+        m_p, J_p = dist.plant_mass_inertia(sc.vehicle.mass, sc.vehicle.J, world_cfg)
+        plant = LGVI(m_p, J_p, h, g=sc.vehicle.g, method=sc.sim.integrator)
     for k in range(N + 1):
         state = replace(state, t=k * h)  # exact instants, no accumulated round-off
-        ref, target, f, tau, mix = st.control(state)
+        ref, target, f, tau, mix = st.control(world.measure(state))
         Q, omega = attitude_errors(state.R, state.Omega, target.R_d, target.Omega_d)
         row = {
             't': state.t, 'b': state.b, 'v': state.v, 'R': state.R, 'Omega': state.Omega,
@@ -127,8 +139,16 @@ def run_closed_loop(sc: Scenario, stages: Stages | None = None, progress=None,
             progress(k, N)
         if k == N:
             break
-        fe, te = (None, None) if disturbance is None else disturbance(state.t, state)
-        state = st.plant.step(state, mix.f, mix.tau, force_ext_ned=fe, torque_ext_frd=te)
+        fe, te = world.external_wrench(state.t, state)
+        if disturbance is not None:
+            fu, tu = disturbance(state.t, state)
+            fe = fu if fe is None else fe + np.asarray(fu, float)
+            te = tu if te is None else te + np.asarray(tu, float)
+        f_p, tau_p = mix.f, mix.tau
+        if world_cfg.rotor_speed_max > 0.0:
+            f_p, tau_p = st.mixer.wrench_from_omega_sq(
+                np.square(dist.clip_rotor_speeds(mix.omega, world_cfg)))
+        state = plant.step(state, f_p, tau_p, force_ext_ned=fe, torque_ext_frd=te)
         if not (np.all(np.isfinite(state.b)) and np.all(np.isfinite(state.R))):
             raise FloatingPointError(f'closed loop diverged at t = {state.t:.3f} s (non-finite)')
     metrics = metrics_from_log(log, h, N)

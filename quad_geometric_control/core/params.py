@@ -138,6 +138,40 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('linger_s', 1.0, 'stay up this long after the last step before exiting, so reliable '
            'subscribers (recorder, tools) receive the final messages', 's', min=0.0),
         _S('stats_file', '', 'write run statistics (speed, latency) as JSON here on exit'),
+        _S('start_gate', '', 'do not leave t_0 before these subscriptions exist, e.g. '
+           '"odom:4,reference:2" (topic:count, relative names); empty: no gate'),
+        _S('start_settle_s', 0.0, 'after the gate opens, wait this long (wall) for the rest '
+           'of the graph to discover itself', 's', min=0.0),
+        # Robustness (core/disturbances.py): the simulated world vs the controllers' model
+        # (vehicle.*). All off by default.
+        _S('disturbance.seed', 0.0, 'seed of the gust and odometry-noise generators (whole '
+           'number)', '', min=0.0),
+        _S('disturbance.wind_force_ned', [0.0, 0.0, 0.0], 'constant wind force on the body '
+           '(a force, no aerodynamic model)', 'N', length=3),
+        _S('disturbance.gust_std_ned', [0.0, 0.0, 0.0], 'gust force standard deviation per '
+           'axis (seeded sum of sines, Dryden-like spectrum)', 'N', min=0.0, length=3),
+        _S('disturbance.gust_corner_hz', 0.5, 'corner frequency f_c of the gust spectrum '
+           '1/(1 + (f/f_c)^2)', 'Hz', min=1e-3, max=100.0),
+        _S('disturbance.torque_frd', [0.0, 0.0, 0.0], 'constant disturbance torque', 'N m',
+           length=3),
+        _S('disturbance.torque_gust_std_frd', [0.0, 0.0, 0.0], 'gust torque standard '
+           'deviation per axis (same spectrum)', 'N m', min=0.0, length=3),
+        _S('model_error.mass_scale', 1.0, 'simulated mass / vehicle.mass (the controllers '
+           'keep vehicle.mass)', '', min=0.5, max=2.0),
+        _S('model_error.inertia_scale', [1.0, 1.0, 1.0], 'simulated inertia diagonal / '
+           'vehicle.inertia_diag', '', min=0.5, max=2.0, length=3),
+        _S('model_error.rotor_speed_max', 0.0, 'rotor speed the simulated rotors cannot '
+           'exceed, unknown to the mixer (0 = vehicle.rotor_speed_max)', 'rad/s', min=0.0),
+        _S('odom_noise.position_std', 0.0, 'odometry position noise (white, per axis)', 'm',
+           min=0.0),
+        _S('odom_noise.velocity_std', 0.0, 'odometry velocity noise (white, per axis)', 'm/s',
+           min=0.0),
+        _S('odom_noise.attitude_std', 0.0, 'odometry attitude noise (body rotation vector, '
+           'per axis)', 'rad', min=0.0),
+        _S('odom_noise.rate_std', 0.0, 'odometry body-rate noise (white, per axis)', 'rad/s',
+           min=0.0),
+        _S('odom_noise.delay_steps', 0.0, 'odometry delay in whole control steps (odom at '
+           't_k carries the state of t_(k-d))', 'steps', min=0.0, max=1000.0),
     ),
 }
 
@@ -340,6 +374,9 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
                              k_p=ac['k_p'], kappa=ac['kappa'], p=ac['p'], eps=ac['eps'])
     if attitude.kappa <= 0.0 or attitude.k_p <= 0.0:
         raise ParameterError('kappa, k_p: must be positive')
+    for name in ('disturbance.seed', 'odom_noise.delay_steps'):
+        if float(sm[name]) != int(sm[name]):
+            raise ParameterError(f'{name}: must be a whole number, got {sm[name]}')
     q0 = np.asarray(sm['initial.quat_wxyz'], dtype=float)
     if not np.linalg.norm(q0) > 0.0:
         raise ParameterError('initial.quat_wxyz: must be a non-zero quaternion')
