@@ -57,6 +57,9 @@ class SimulatorNode(QgcNode):
         self.warn_after_s = sm['warn_after_s']
         self.exit_at_end = sm['exit_at_end']
         self.linger_s = sm['linger_s']
+        self._gate = self._parse_gate(sm['start_gate'])
+        self._settle_s = sm['start_settle_s']
+        self._gate_open_wall = None if (self._gate or self._settle_s > 0) else 0.0
         self.stats_file = sm['stats_file']
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._published_wall = {}   # k -> wall time odom k was first published
@@ -118,6 +121,34 @@ class SimulatorNode(QgcNode):
     def _exit(self) -> None:
         raise SystemExit(0)
 
+    # -- start gate ---------------------------------------------------------------------
+    @staticmethod
+    def _parse_gate(spec: str) -> dict:
+        gate = {}
+        for item in filter(None, (x.strip() for x in spec.split(','))):
+            topic, _, count = item.partition(':')
+            if not count.isdigit():
+                raise ValueError(f'start_gate: expected topic:count, got {item!r}')
+            gate[topic] = int(count)
+        return gate
+
+    def _started(self) -> bool:
+        """True once every gated topic has its subscribers (and the settle time passed).
+
+        A recorder that discovers a publisher late would otherwise miss the first steps:
+        discovery between two processes took up to ~3 s on a loaded 2-core machine.
+        """
+        now = self._wall()
+        if self._gate_open_wall is None:
+            ns = self.get_namespace().rstrip('/')
+            for topic, count in self._gate.items():
+                name = topic if topic.startswith('/') else f'{ns}/{topic}'
+                if self.count_subscribers(name) < count:
+                    return False
+            self._gate_open_wall = now
+            self.get_logger().info(f'start gate open: {self._gate}')
+        return now - self._gate_open_wall >= self._settle_s
+
     # -- lockstep -----------------------------------------------------------------------
     def _on_rotor_cmd(self, msg: JointState) -> None:
         if self.done:
@@ -138,6 +169,8 @@ class SimulatorNode(QgcNode):
             return
         if k_msg != self.k or rem != 0:
             return
+        if self.k == 0 and not self._started():
+            return  # the retry timer re-publishes t_0 until the graph is complete
         self._late_warned = False
         if self.N is not None and self.k >= self.N:
             self._finish()

@@ -227,6 +227,11 @@ def main(argv=None) -> int:
         sim_params['mode'] = args.mode
     if args.duration is not None:
         sim_params['duration'] = float(args.duration)
+    # Leave t_0 only when every stage (and the recorder) subscribes to its inputs.
+    rec = 0 if args.no_record else 1
+    sim_params['start_gate'] = (f'odom:{3 + rec},reference:{1 + rec},attitude_target:{1 + rec},'
+                                f'wrench_cmd:{1 + rec},rotor_cmd:{1 + rec}')
+    sim_params['start_settle_s'] = 1.0 if rec else 0.0
     names = ['guidance', 'position_control', 'attitude_control', 'mixer']
     if args.plant == 'sim':
         names.append('simulator')
