@@ -31,6 +31,7 @@ from rclpy.clock import Clock, ClockType
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 
+from ..core import disturbances as dist
 from ..core.closed_loop import initial_state
 from ..core.lgvi import LGVI
 from ..core.mixer import Mixer
@@ -47,10 +48,14 @@ class SimulatorNode(QgcNode):
         self.mode = sm['mode']
         self.h_ns = int(round(sc.sim.h * 1e9))
         self.N = sc.sim.steps if sc.sim.T > 0 else None
-        self.plant = LGVI(sc.vehicle.mass, sc.vehicle.J, sc.sim.h, g=sc.vehicle.g,
-                          method=sc.sim.integrator)
+        # The simulated world may differ from the controllers' model (core/disturbances.py)
+        self.world_cfg = dist.config_from_flat(sm)
+        self.world = dist.SimulatedWorld.from_config(self.world_cfg)
+        m_p, J_p = dist.plant_mass_inertia(sc.vehicle.mass, sc.vehicle.J, self.world_cfg)
+        self.plant = LGVI(m_p, J_p, sc.sim.h, g=sc.vehicle.g, method=sc.sim.integrator)
         self.mixer = Mixer(sc.vehicle.rotor)
         self.state = initial_state(sc)
+        self._odom_state = self.world.measure(self.state)  # what odom k carries
         self.k = 0
         self.done = False
         self.retry_s = sm['retry_s']
@@ -93,17 +98,20 @@ class SimulatorNode(QgcNode):
         clock = ClockMsg()
         clock.clock = cv.time_msg(t_ns)
         self.pub_clock.publish(clock)
-        self.pub_odom.publish(cv.odom_from_state(self.state, t_ns))
+        self.pub_odom.publish(cv.odom_from_state(self._odom_state, t_ns))
         now = self._wall()
         self._published_wall.setdefault(self.k, now)
         if self._t_start_wall is None:
             self._t_start_wall = now
 
     def _step(self, omega) -> None:
+        omega = dist.clip_rotor_speeds(omega, self.world_cfg)
         f, tau = self.mixer.wrench_from_omega_sq(np.square(omega))
-        self.state = self.plant.step(self.state, f, tau)
+        fe, te = self.world.external_wrench(self.state.t, self.state)
+        self.state = self.plant.step(self.state, f, tau, force_ext_ned=fe, torque_ext_frd=te)
         self.k += 1
         self.state = replace(self.state, t=cv.ns_to_s(self.t_ns(self.k)))
+        self._odom_state = self.world.measure(self.state)
         self._published_wall.pop(self.k - 2, None)
 
     def _finish(self) -> None:
@@ -183,7 +191,7 @@ class SimulatorNode(QgcNode):
             return
         waited = self._wall() - self._published_wall.get(self.k, self._wall())
         if waited >= self.retry_s:
-            self.pub_odom.publish(cv.odom_from_state(self.state, self.t_ns(self.k)))
+            self.pub_odom.publish(cv.odom_from_state(self._odom_state, self.t_ns(self.k)))
             clock = ClockMsg()
             clock.clock = cv.time_msg(self.t_ns(self.k))
             self.pub_clock.publish(clock)
