@@ -26,6 +26,7 @@ CLI = [
     ('qgc-waypoints', 'quad_geometric_control.tools.waypoints_cli:main'),
     ('qgc-analyze', 'quad_geometric_control.tools.analyze_cli:main'),
     ('qgc-bench', 'quad_geometric_control.tools.bench:main'),
+    ('qgc-robustness', 'quad_geometric_control.tools.robustness_report:main'),
 ]
 
 setup(
