@@ -27,6 +27,22 @@ class PlanRejected(ValueError):
     """A waypoint list that guidance will not fly; the message gives the reason."""
 
 
+#: Fraction of the vehicle's spare vertical acceleration a plan may use; the rest is left
+#: to the feedback terms of eq. (17) (disturbances, tracking errors).
+ACCEL_MARGIN = 0.7
+
+
+def vehicle_accel_limit(f_max: float, mass: float, g: float,
+                        margin: float = ACCEL_MARGIN) -> float:
+    """Largest reference acceleration the thrust can follow in every direction, m/s².
+
+    Eq. (17) at zero error needs ‖m g e3 − m a_d‖ ≤ f_max; the worst direction is straight
+    up (NED −e3), m (g + |a_d|) ≤ f_max, so |a_d| ≤ f_max/m − g. ``margin`` keeps part of
+    it for feedback. Returns 0 when the vehicle cannot hover (f_max ≤ m g).
+    """
+    return max(0.0, margin * (float(f_max) / float(mass) - float(g)))
+
+
 class Guidance:
     """The plan in force plus replanning.
 
@@ -34,16 +50,30 @@ class Guidance:
     v_max, a_max : limits (m/s, m/s²) for time allocation and for checking given times.
     default_yaw : heading (NED, rad) when the plan carries none.
     order : 'snap' or 'jerk' for replanned waypoint trajectories.
+    a_vehicle : what the thrust allows (:func:`vehicle_accel_limit`), m/s², or None. When
+        a_max exceeds it, allocated plans are timed with a_vehicle instead and
+        :attr:`retime_reason` says so (the node logs it); timed plans beyond it are
+        rejected.
     """
 
     def __init__(self, trajectory, v_max: float, a_max: float, default_yaw: float = 0.0,
-                 order: str = 'snap'):
+                 order: str = 'snap', a_vehicle: float | None = None):
         self.trajectory = trajectory
         self.v_max = float(v_max)
         self.a_max = float(a_max)
+        self.a_vehicle = None if a_vehicle is None else float(a_vehicle)
         self.default_yaw = float(default_yaw)
         self.order = order
         self.plans = 1
+        #: Why the last plan was timed with a lower limit than a_max (None: it was not).
+        self.retime_reason: str | None = None
+
+    @property
+    def a_limit(self) -> float:
+        """The acceleration limit plans are held to: min(a_max, a_vehicle), m/s²."""
+        if self.a_vehicle is None:
+            return self.a_max
+        return min(self.a_max, self.a_vehicle)
 
     def sample(self, t: float) -> FlatOutput:
         """Reference at t (NED), heading filled in (plan's, else held default)."""
@@ -99,10 +129,19 @@ class Guidance:
             seq = np.unwrap(np.concatenate([[yaw_now], yaws]))
             all_yaws = seq
             start_yaw = (now.yaw_rate, now.yaw_acc)
+        a_lim = self.a_limit
+        if not a_lim > 0.0:
+            raise PlanRejected('waypoints: the vehicle has no thrust to spare for '
+                               f'acceleration (a_vehicle = {self.a_vehicle:g} m/s²)')
+        retime = None
+        if a_lim < self.a_max:
+            retime = (f'a_max = {self.a_max:g} m/s² exceeds what the thrust allows '
+                      f'({self.a_vehicle:.2f} m/s² = {ACCEL_MARGIN:g} (f_max/m - g)); '
+                      f'timing with {a_lim:.2f} m/s²')
         try:
             if times_s is None:
                 traj = WaypointTrajectory.from_limits(
-                    all_pts, self.v_max, self.a_max, t0=t_now, yaws=all_yaws, order=self.order,
+                    all_pts, self.v_max, a_lim, t0=t_now, yaws=all_yaws, order=self.order,
                     start_derivs=start_derivs, start_yaw_derivs=start_yaw)
             else:
                 traj = WaypointTrajectory(np.concatenate([[t_now], ts]), all_pts, yaws=all_yaws,
@@ -115,6 +154,10 @@ class Guidance:
                 if a > self.a_max * LIMIT_SLACK:
                     raise PlanRejected(f'waypoints: the timed plan needs {a:.2f} m/s², beyond '
                                        f'a_max = {self.a_max:g} m/s²')
+                if a > a_lim * LIMIT_SLACK:
+                    raise PlanRejected(f'waypoints: the timed plan needs {a:.2f} m/s², beyond '
+                                       f'what the thrust allows ({a_lim:.2f} m/s²)')
+                retime = None
         except PlanRejected:
             raise
         except ValueError as exc:
@@ -123,6 +166,7 @@ class Guidance:
             self.default_yaw = float(yaw_now)  # hold the heading we are flying
         self.trajectory = traj
         self.plans += 1
+        self.retime_reason = retime
         return traj
 
 

@@ -12,7 +12,7 @@ import numpy as np
 from nav_msgs.msg import Odometry, Path
 from visualization_msgs.msg import Marker, MarkerArray
 
-from ..core.guidance import Guidance, PlanRejected, hover_plan
+from ..core.guidance import Guidance, PlanRejected, hover_plan, vehicle_accel_limit
 from ..core.trajectory import trajectory_from_config
 from . import conversions as cv
 from . import qos
@@ -41,8 +41,10 @@ class GuidanceNode(QgcNode):
     def _make_guidance(self) -> Guidance:
         gd = self.scenario.guidance
         traj = trajectory_from_config(self.scenario.trajectory)
+        sc = self.scenario
+        a_vehicle = vehicle_accel_limit(sc.position.f_max, sc.vehicle.mass, sc.vehicle.g)
         return Guidance(traj, gd['v_max'], gd['a_max'], gd['default_yaw'],
-                        gd['trajectory.order'])
+                        gd['trajectory.order'], a_vehicle=a_vehicle)
 
     def on_scenario_changed(self) -> None:
         gd = self.scenario.guidance
@@ -72,6 +74,8 @@ class GuidanceNode(QgcNode):
         self.get_logger().info(
             f'new plan #{self.guidance.plans}: {len(pts)} waypoints, t = {traj.t_start:.2f} .. '
             f'{traj.t_end:.2f} s' + (' (times allocated)' if times is None else ''))
+        if self.guidance.retime_reason:
+            self.get_logger().warning(f'plan re-timed: {self.guidance.retime_reason}')
         self._publish_plan(t0=t_now, waypoints=pts)
 
     # -- visualisation ------------------------------------------------------------------
