@@ -34,7 +34,7 @@
     P_diag: [38.0, 38.0, 38.0]                # paper's position gains
     L_v_diag: [25.0, 25.0, 25.0]
     s_d:
-      method: heading                         # b1d from the desired yaw (NOTES 14): no yaw swing with r3d
+      method: body                            # keep the current yaw (our addition, NOTES 14): no yaw demand the rotors cannot give
     omega_d:
       method: analytic                        # exact Omega_d, dOmega_d: no h/2 lag, no cold-start spike (NOTES 9)
 
@@ -43,7 +43,7 @@
     K: [1.2, 1.1, 1.0]
     L_Omega_diag: [10.0, 10.0, 60.0]          # heavy yaw damping: the yaw channel saturates and must not ring
     k_p: 40.0                                 # stiff roll/pitch: holds the thrust direction while yaw lags
-    kappa: 0.1                                # small: larger kappa couples the unreachable yaw error into roll/pitch
+    kappa: 2.0                                # with s_d = body, kappa can be large: Phi < 0.1 deg from 0.34 s
     p: 1.1                                    # in (1, 2) (Theorem 1); close to 1 keeps the sampled loop's chatter small
     eps: 0.0                                  # no regularisation needed at this kappa (eps = 0.01 changes nothing)
 

@@ -9,7 +9,8 @@ Asserted, each from a measured run with a small margin (numbers in docs/tuning.m
 * the paper-literal options (finite-difference Ω_d, explicit F_k) against the better
   defaults (analytic Ω_d, implicit LGVI): analytic Ω_d removes the Ω̇_d spike, lowers the
   peak torque and the position error; the integrator barely matters under feedback;
-* the tuned set (config/helix_tuned.yaml): sub-millimetre position error, thrust
+* the tuned set (config/helix_tuned.yaml): every target met (s_d = body); with a fixed
+  heading instead: sub-millimetre position error, thrust
   direction within 0.1° after ~0.5 s, roll/pitch and thrust delivered exactly after the
   first second — and the targets it misses, with their physical cause: the yaw torque the
   reference needs exceeds what the rotors give (a what-if with c_τf = 0.02 m meets them);
@@ -174,35 +175,39 @@ def test_paper_p075_literal_runs_and_converges_in_position():
 
 
 # ------------------------------------------------------------------ tuned set
-def test_tuned_set_meets_position_thrust_direction_and_actuator_targets(tuned_run):
+def test_tuned_set_meets_every_target(tuned_run):
+    """config/helix_tuned.yaml: Φ < 0.1° within 1 s and staying there, final position
+    error < 1 mm, thrust and torque within what the four rotors give after the first
+    second (no saturation, eq. 44 feasible)."""
     sc, log, metrics, s = tuned_run
-    assert sc.sim.h == 0.001 and sc.position.s_d_method == 'heading'
+    assert sc.sim.h == 0.001 and sc.position.s_d_method == 'body'
     assert sc.position.omega_d_method == 'analytic' and sc.sim.integrator == 'implicit'
     assert 1.0 < sc.attitude.p < 2.0
-    # position: below 1 mm at t = 5 s (target), RMS over the last half below 1 mm
-    assert s['pos_final'] < 0.00090                 # measured 0.80 mm
-    assert s['pos_rms'] < 0.00095                   # 0.86 mm
-    # thrust direction (the reduced attitude the position loop needs): < 0.1° after 1 s
-    assert s['tilt_after1'] < 0.075                 # 0.066°
-    t = log['t']
-    bad = np.nonzero(~(s['tilt'] < math.radians(0.1)))[0]
-    assert t[bad[-1] + 1] < 0.6                     # and for good from t = 0.54 s
-    # actuators after the first second: roll/pitch and thrust delivered exactly, thrust
-    # within the rotors' range; only the first ~45 ms saturate roll/pitch (12.5° start)
+    assert metrics['t_attitude_0p1deg_s'] is not None
+    assert metrics['t_attitude_0p1deg_s'] < 0.5                      # measured 0.338 s
+    assert metrics['max_attitude_error_after_transient_deg'] < 0.03  # 0.016°
+    assert s['pos_final'] < 0.00075                                  # 0.63 mm
+    assert s['pos_rms'] < 0.001                                      # 0.93 mm
+    after1 = log['t'] >= 1.0
     rotor = sc.vehicle.rotor
-    assert s['rp_changed_after1'] == 0.0 and s['f_changed_after1'] == 0.0
-    assert s['rp_changed_first'] < 0.06
+    assert np.mean(log['saturated'][after1]) == 0.0
+    assert log['omega_sq_unsat'][after1].min() >= rotor.omega_min ** 2
+    assert log['omega_sq_unsat'][after1].max() <= rotor.omega_max ** 2
+    assert s['rp_changed_first'] < 0.06                              # only the first 50 ms
     assert 49.5 < s['f_max'] < 50.5 and s['f_min'] > 30.0
     assert rotor.thrust_min <= s['f_applied_max'] <= rotor.thrust_max
-    assert s['tau_applied_max'] < 9.0
+    assert np.max(np.linalg.norm(log['tau_cmd'][after1], axis=1)) < 0.5   # 0.38 N·m
 
 
-def test_tuned_set_misses_the_attitude_and_saturation_targets_because_of_yaw(tuned_run):
-    """What is not met, and why (docs/tuning.md): Φ includes yaw, and the yaw torque the
-    heading reference needs (its feedforward alone, ~0.32 N·m) is ~8× what four rotors with
-    c_τf = 8.004e-4 m give (~0.04 N·m): yaw lags, Φ stays at degrees, the yaw channel is
-    saturated after 1 s and eq. (44) is infeasible in command."""
-    sc, log, metrics, s = tuned_run
+def test_a_fixed_heading_misses_the_attitude_target_because_of_yaw():
+    """Why the tuned set keeps the vehicle's own heading (docs/tuning.md): with a fixed
+    desired heading the yaw torque the reference needs (its feedforward alone, ~0.32 N·m)
+    is ~8× what four rotors with c_τf = 8.004e-4 m give (~0.04 N·m): yaw lags, Φ stays at
+    degrees, the yaw channel is saturated after 1 s and eq. (44) is infeasible in command."""
+    sc = _scenario(TUNED, position_control={'s_d.method': 'heading'},
+                   attitude_control={'kappa': 0.1})
+    log, metrics = run_closed_loop(sc)
+    s = _summary(sc, log, metrics)
     mixer = Mixer(sc.vehicle.rotor)
     authority = _yaw_authority(mixer, float(np.max(log['f_cmd'][log['t'] >= 1.0])))
     assert 0.03 < authority < 0.045
@@ -211,9 +216,10 @@ def test_tuned_set_misses_the_attitude_and_saturation_targets_because_of_yaw(tun
     assert metrics['t_attitude_0p1deg_s'] is None                      # target missed
     assert s['phi_after1'] < 12.5 and s['phi_after3'] < 5.0           # 11.9°, 4.67°
     assert s['infeasible_after1'] > 0.95
-    assert metrics['min_rotor_speed_sq'] < 0.0
+    assert s['pos_final'] < 0.00090                                   # position still fine
     # with yaw authority (c_τf = 0.02 m, a what-if) the same gains settle Φ
-    sc2 = _scenario(TUNED, shared={'vehicle.c_tauf': 0.02})
+    sc2 = _scenario(TUNED, shared={'vehicle.c_tauf': 0.02},
+                    position_control={'s_d.method': 'heading'}, attitude_control={'kappa': 0.1})
     log2, metrics2 = run_closed_loop(sc2)
     s2 = _summary(sc2, log2, metrics2)
     assert s2['infeasible_after1'] == 0.0 and s2['rp_changed_after1'] == 0.0
@@ -223,9 +229,9 @@ def test_tuned_set_misses_the_attitude_and_saturation_targets_because_of_yaw(tun
 
 def test_tuned_set_improves_on_the_paper_set(paper_run, tuned_run):
     p, t = paper_run[3], tuned_run[3]
-    assert t['pos_final'] < 0.1 * p['pos_final']          # 0.80 vs 9.7 mm
-    assert t['tilt_after1'] < 0.05 * p['tilt_after1']     # 0.066° vs 2.08°
-    assert t['phi_after3'] < 0.5 * p['phi_after3']        # 4.67° vs 12.7°
+    assert t['pos_final'] < 0.1 * p['pos_final']          # 0.63 vs 9.7 mm
+    assert t['tilt_after1'] < 0.02 * p['tilt_after1']     # 0.016° vs 2.08°
+    assert t['phi_after3'] < 0.01 * p['phi_after3']       # 0.016° vs 12.7°
     assert t['f_max'] == pytest.approx(p['f_max'], abs=0.5)
 
 

@@ -347,3 +347,34 @@ def test_finite_difference_mode_is_eq45_literally(smooth_run):
     lit = Rotation.from_matrix(np.transpose(Rd[:-1], (0, 2, 1)) @ Rd[1:]).as_rotvec() / h
     np.testing.assert_allclose(Wd[1:], lit, rtol=0, atol=1e-9)
     np.testing.assert_allclose(dWd[2:], (Wd[2:] - Wd[1:-1]) / h, rtol=0, atol=1e-9)
+
+
+def test_body_heading_keeps_the_vehicles_yaw():
+    """s_d = 'body': R_d has the commanded thrust direction and the vehicle's own heading
+    (r2d ⟂ R e1), so a level vehicle at any yaw gets R_d = R when φ̄_c is vertical."""
+    from dataclasses import replace as _replace
+
+    from quad_geometric_control.core.position_control import PositionController, PositionGains
+    from quad_geometric_control.core.so3 import exp_so3
+    from quad_geometric_control.core.types import FlatOutput, RigidBodyState
+    rng = np.random.default_rng(11)
+    pc = PositionController(4.34, 9.81, PositionGains(s_d_method='body'), 0.01)
+    for _ in range(200):
+        R = exp_so3(rng.normal(size=3) * 0.6)
+        st = RigidBodyState(R=R, b=rng.normal(size=3), v=rng.normal(size=3),
+                            Omega=rng.normal(size=3), t=0.0)
+        ref = FlatOutput(t=0.0, b=np.zeros(3), v=np.zeros(3), a=rng.normal(size=3))
+        pc.reset()
+        tg = pc.update(st, ref)
+        r3d = tg.phi_c / np.linalg.norm(tg.phi_c)
+        np.testing.assert_allclose(tg.R_d[:, 2], r3d, atol=1e-12)
+        assert abs(tg.R_d[:, 1] @ R[:, 0]) < 1e-12
+        np.testing.assert_allclose(tg.R_d.T @ tg.R_d, np.eye(3), atol=1e-12)
+    yaw = 1.1
+    R = exp_so3([0.0, 0.0, yaw])
+    st = RigidBodyState(R=R, b=np.zeros(3), v=np.zeros(3), Omega=np.zeros(3), t=0.0)
+    pc.reset()
+    tg = pc.update(st, FlatOutput(t=0.0, b=np.zeros(3), v=np.zeros(3), a=np.zeros(3)))
+    np.testing.assert_allclose(tg.R_d, R, atol=1e-12)
+    np.testing.assert_allclose(tg.Omega_d, 0.0, atol=1e-12)
+    del _replace

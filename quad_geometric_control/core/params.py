@@ -96,7 +96,8 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
     'position_control': (
         _S('P_diag', [38.0, 38.0, 38.0], 'diagonal of P (eq. 17)', 'N/m', min=0.0, length=3),
         _S('L_v_diag', [25.0, 25.0, 25.0], 'diagonal of L_v (eq. 17)', 'N s/m', min=0.0, length=3),
-        _S('s_d.method', 'prop1', 's_d choice: prop1 (eq. 22), prop2 (eq. 25), heading',
+        _S('s_d.method', 'prop1', 's_d choice: prop1 (eq. 22), prop2 (eq. 25), heading '
+           '(desired yaw), body (keep the current yaw)',
            choices=S_D_METHODS),
         _S('s_d.mu', 4.0, 'mu of Prop. 1 (> 3; paper leaves it open, NOTES item 8)', '', min=3.0),
         _S('s_d.switch', 0.2, 'switch s_d to its fallback below this |r3d x s_d|', '', min=0.0),

@@ -43,7 +43,7 @@ E2 = np.array([0.0, 1.0, 0.0])
 E3 = np.array([0.0, 0.0, 1.0])
 ONES = np.array([1.0, 1.0, 1.0])
 
-S_D_METHODS = ('prop1', 'prop2', 'heading')
+S_D_METHODS = ('prop1', 'prop2', 'heading', 'body')
 OMEGA_D_METHODS = ('analytic', 'finite_difference')
 
 # Prop. 2 as a linear map: s_d = A2 r3d (eq. 25); its fallback A2b r3d is orthogonal to
@@ -58,7 +58,8 @@ class PositionGains:
 
     P, L_v : (3, 3) positive definite gains of eq. (17), N/m and N·s/m.
     f_min, f_max : thrust limits, N (what the rotors can give; f_max may be inf).
-    s_d_method : 'prop1' (eq. 22), 'prop2' (eq. 25) or 'heading' (b1d from the yaw).
+    s_d_method : 'prop1' (eq. 22), 'prop2' (eq. 25), 'heading' (b1d from the yaw) or
+        'body' (the vehicle's current heading, our addition: see body_transverse_vector).
     mu : μ of Prop. 1 (> 3), dimensionless (not given by the paper; NOTES item 8 → 4).
     s_d_switch : switch to the fallback s_d when ‖r3d × s_d‖ drops below this.
     s_d_return : return to the primary s_d when its ‖r3d × s_d‖ exceeds this (> switch).
@@ -107,6 +108,7 @@ def transverse_vector(method: str, branch: int, r3, dr3, ddr3, mu: float,
     * 'prop1', eq. (22): s_d = 𝟙 × r3d + μ e1; fallback 𝟙 × r3d + μ e2.
     * 'prop2', eq. (25): s_d = A2 r3d; fallback A2b r3d (see the constants above).
     * 'heading': s_d = b1d = (cos ψ, sin ψ, 0); fallback b2d = (−sin ψ, cos ψ, 0).
+    * 'body': use :func:`body_transverse_vector` (needs the vehicle state).
     """
     if method == 'prop1':
         e = E1 if branch == 0 else E2
@@ -121,6 +123,20 @@ def transverse_vector(method: str, branch: int, r3, dr3, ddr3, mu: float,
         b1p = np.array([-s, c, 0.0])  # ∂b1/∂ψ
         return b1, b1p * yaw_rate, b1p * yaw_acc - b1 * (yaw_rate * yaw_rate)
     raise ValueError(f's_d_method must be one of {S_D_METHODS}, got {method!r}')
+
+
+def body_transverse_vector(branch: int, R, Omega):
+    """s_d = R e1 (fallback R e2): the vehicle's own current heading ("yaw-free").
+
+    Our addition (NOTES item 14). R_d then keeps the yaw the vehicle has and only the
+    thrust direction is commanded, so the attitude law asks for almost no yaw torque —
+    what a quadrotor, whose yaw authority is ~400× weaker than roll/pitch, can follow.
+    Derivatives along the body motion: ṡ = R(Ω × e), s̈ = R(Ω × (Ω × e)) with Ω̇ taken as 0
+    (Ω̇ depends on the torque being computed).
+    """
+    e = E1 if branch == 0 else E2
+    we = cross(Omega, e)
+    return R @ e, R @ we, R @ cross(Omega, we)
 
 
 def _cross_norm_derivs(r3, dr3, ddr3, s, ds, dds):
@@ -191,12 +207,15 @@ class PositionController:
         self.switches = 0
 
     # -- s_d selection with hysteresis (our addition; NOTES items 4–5) -----------------
-    def _select_branch(self, r3, dr3, ddr3, yaw, yaw_rate, yaw_acc):
+    def _select_branch(self, r3, dr3, ddr3, yaw, yaw_rate, yaw_acc, state=None):
         gm = self.gains
         cand = {}
         for b in (0, 1):
-            s, ds, dds = transverse_vector(gm.s_d_method, b, r3, dr3, ddr3, gm.mu,
-                                           yaw, yaw_rate, yaw_acc)
+            if gm.s_d_method == 'body':
+                s, ds, dds = body_transverse_vector(b, state.R, state.Omega)
+            else:
+                s, ds, dds = transverse_vector(gm.s_d_method, b, r3, dr3, ddr3, gm.mu,
+                                               yaw, yaw_rate, yaw_acc)
             c = cross(r3, s)
             cand[b] = (s, ds, dds, math.sqrt(float(c @ c)))
         n0, n1 = cand[0][3], cand[1][3]
@@ -247,7 +266,7 @@ class PositionController:
             r3 = phi / math.sqrt(float(phi @ phi))
             dr3 = ddr3 = np.zeros(3)
 
-        s, ds, dds = self._select_branch(r3, dr3, ddr3, yaw, yaw_rate, yaw_acc)
+        s, ds, dds = self._select_branch(r3, dr3, ddr3, yaw, yaw_rate, yaw_acc, state)
         R_d, dR_d, ddR_d = desired_attitude(r3, dr3, ddr3, s, ds, dds)
 
         if gm.omega_d_method == 'analytic':
