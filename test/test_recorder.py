@@ -38,6 +38,7 @@ SCENARIO = CONFIG / 'paper_helix.yaml'
 H_NS = 10_000_000
 CHAIN = ('odom', 'reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
 STAGE_TOPICS = ('reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
+RETRY_S = 1.0   # the simulator's re-send period of a waiting step, in these tests
 
 
 # -- helpers (test_bag_analysis uses them too) --------------------------------------------
@@ -137,24 +138,44 @@ def header_stamp(topic_type: str, raw: bytes) -> int:
     return cv.stamp_ns(deserialize_message(raw, message_class(topic_type)).header.stamp)
 
 
+def odom_stamp(raw: bytes) -> int:
+    return header_stamp('nav_msgs/msg/Odometry', raw)
+
+
 def fly(tmp: Path, domain: int, recorders: dict, duration: float, namespace: str = '',
-        probe: RawProbe | None = None, before_sim=None, after_start=None):
-    """Recorders first, then the controllers, then (once every recorder has matched every
-    stage's publisher) the simulator. ``recorders``: name → params. Returns
-    (graph, recorder processes); the caller stops them (in a finally)."""
+        probe: RawProbe | None = None):
+    """Start a lockstep flight so that every reader has matched every publisher before that
+    publisher's first message of the flight (a volatile reader that matches late misses
+    what went before - for ``ros2 bag record`` as much as for us):
+
+    1. the recorders (``recorders``: name → params), guidance, position and attitude
+       control; wait until the recorders and the probe matched the stages' publishers;
+    2. the simulator (re-sending odom t_0 every RETRY_S while it waits for a rotor
+       command); wait until they matched odom and /clock;
+    3. the mixer, which closes the loop at the simulator's next re-send of t_0 (<= RETRY_S
+       later, time for the recorders to match it too).
+
+    Returns (graph, recorder processes); the caller stops them (in a finally)."""
     g = Graph(domain, SCENARIO, tmp, namespace=namespace)
     procs = {n: start_recorder(tmp, domain, n, namespace, **p) for n, p in recorders.items()}
     g.procs.update({f'rec:{n}': p for n, p in procs.items()})  # close() stops them too
-    g.start_controllers()
-    stage_topics = [f'{namespace}/{t}' for t in STAGE_TOPICS + ('planned_path',)]
-    ok = wait_for(lambda: all(matched_all(tmp, n, stage_topics) for n in procs) and (
-        probe is None or probe.matched(STAGE_TOPICS)), 40.0, probe)
-    assert ok, 'recorders did not match the stages:\n' + '\n'.join(
-        log_of(tmp, n) for n in procs)
-    if before_sim is not None:
-        before_sim()
-    g.start('simulator', 'simulator_node', duration=duration,
+    for name in ('guidance', 'position_control', 'attitude_control'):
+        g.start(name, f'{name}_node')
+
+    def matched(topics):
+        return all(matched_all(tmp, n, [f'{namespace}/{t}' if t[0] != '/' else t
+                                         for t in topics]) for n in procs) and (
+            probe is None or probe.matched([t for t in topics if t in probe.subs]))
+
+    def wait_matched(topics, what):
+        assert wait_for(lambda: matched(topics), 40.0, probe), \
+            f'recorders did not match {what}:\n' + '\n'.join(log_of(tmp, n) for n in procs)
+
+    wait_matched(('reference', 'attitude_target', 'wrench_cmd', 'planned_path'), 'the stages')
+    g.start('simulator', 'simulator_node', duration=duration, retry_s=RETRY_S,
             stats_file=str(tmp / 'sim_stats.json'))
+    wait_matched(('odom', '/clock'), 'the simulator')
+    g.start('mixer', 'mixer_node')
     return g, procs
 
 
@@ -204,19 +225,21 @@ def test_flight_recorded_to_mcap_and_sqlite3(tmp_path):
             assert stamps == set(range(0, (N + 1) * H_NS, H_NS)), (t, len(stamps))
         clocks = {clock_ns_from_cdr(m.raw) for m in c.on('/clock')}
         assert clocks == set(range(0, (N + 1) * H_NS, H_NS))
-        # raw counts equal what an independent subscriber received. The stages' publishers
-        # were matched before the flight, so theirs are exact; the simulator's re-published
-        # copies of t_0 (sent while the chain was still discovering it) may have reached
-        # one reader and not another: compare the copies of t_1 .. t_N, which are exact.
-        for t in STAGE_TOPICS:
+        # raw counts equal what was published. fly() started the graph so that every
+        # reader, the probe included, matched the stages' publishers and the simulator's
+        # before their first message: the probe's counts are exact for reference,
+        # attitude_target, wrench_cmd, and for odom and /clock after t_0 (the simulator
+        # re-sends t_0 while the readers match it, each gets the copies sent after its
+        # match). rotor_cmd: the mixer starts last; the two recorders are compared below.
+        for t in ('reference', 'attitude_target', 'wrench_cmd'):
             assert counts[f'{ns}/{t}'] == len(probe.raw[t]), (n, t)
-        for t, typ in ((f'{ns}/odom', 'nav_msgs/msg/Odometry'), ('/clock', None)):
-            key = 'odom' if t.endswith('odom') else '/clock'
-            stamp = (lambda r: header_stamp(typ, r)) if typ else clock_ns_from_cdr
-            later = sorted(r for r in (m.raw for m in c.on(t)) if stamp(r) > 0)
-            seen = sorted(stamp(r) for r in probe.raw[key])
-            assert later == sorted(r for r in probe.raw[key] if stamp(r) > 0), (
-                n, t, len(later), len(seen), seen[:1], seen[-1:])
+        for t, key, stamp in ((f'{ns}/odom', 'odom', odom_stamp),
+                              ('/clock', '/clock', clock_ns_from_cdr)):
+            assert sorted(m.raw for m in c.on(t) if stamp(m.raw) > 0) == \
+                sorted(r for r in probe.raw[key] if stamp(r) > 0), (n, t)
+        # and the simulator's own invariant: each odom goes out with a /clock of its stamp
+        odom_k = sorted(odom_stamp(m.raw) for m in c.on(f'{ns}/odom'))
+        assert odom_k == sorted(clock_ns_from_cdr(m.raw) for m in c.on('/clock'))
         assert counts[f'{ns}/planned_path'] == 1 and counts[f'{ns}/waypoint_markers'] == 1
         assert counts[f'{ns}/waypoints'] == 0          # registered, nobody published
         assert [deserialize_message(m.raw, String).data for m in c.on(f'{ns}/chatter')] == \
@@ -263,6 +286,9 @@ def test_flight_recorded_to_mcap_and_sqlite3(tmp_path):
         return sorted((m.topic, m.raw) for m in c.messages if (m.topic, m.raw) not in sim0)
     a, b = (comparable(contents[n]) for n in bags)
     assert a == b
+    ca, cb = contents['rec_mcap'].counts(), contents['rec_sqlite'].counts()
+    assert {t: k for t, k in ca.items() if t not in (f'{ns}/odom', '/clock')} == \
+        {t: k for t, k in cb.items() if t not in (f'{ns}/odom', '/clock')}
     # the MCAP file reads with the independent mcap + mcap_ros2 reader, same contents
     from mcap_ros2.reader import read_ros2_messages
     mc = list(read_ros2_messages(str(bags['rec_mcap'] / 'bag_mcap.mcap')))
