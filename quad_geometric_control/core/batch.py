@@ -1,0 +1,637 @@
+"""The offline closed loop on N vehicles at once (sweeps, Monte Carlo, domain of attraction).
+
+Same sequence, same equations and same per-vehicle state as
+:func:`~.closed_loop.run_closed_loop` — guidance sample → position control (eq. 17–21,
+analytic or finite-difference Ω_d, s_d with per-vehicle hysteresis) → attitude torque
+(finite-time eq. 32, or the Lee–Leok–McClamroch baseline) → mixer (eq. 44, the same priority
+saturation) → implicit (or explicit) LGVI step (eq. 45) — for N vehicles that share one
+:class:`~.params.Scenario` (gains, vehicle, reference) and differ in their initial state.
+Tests check every vehicle against the single-vehicle path to 1e-9.
+
+Layout: structure of arrays. Inside, a vector field over the fleet is a (3, N) array and a
+matrix field a (3, 3, N) array, so that every component is one contiguous (N,) row and the
+algebra is written out component-wise (a handful of numpy calls per formula, no Python loop
+over vehicles, no batched ``np.linalg`` calls, whose per-matrix overhead dominates at 3×3).
+The public :class:`BatchState` uses the natural (N, 3, 3) / (N, 3) shapes.
+
+The reference is shared, so it is sampled once per step (scalar) and broadcast.
+A vehicle whose state becomes non-finite, or whose LGVI Newton solve fails, is marked
+``diverged`` and frozen (its later samples are not used), instead of aborting the fleet.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .closed_loop import with_heading
+from .lee_control import LEE_NOMINAL, LeeGains
+from .lgvi import LGVI
+from .mixer import Mixer
+from .params import Scenario
+from .so3 import matrix_from_quat_wxyz
+from .trajectory import trajectory_from_config
+
+__all__ = ['BatchState', 'BatchResult', 'BatchClosedLoop', 'ATTITUDE_LAWS', 'LOG_FIELDS',
+           'principal_angle_soa', 'rotation_log_soa']
+
+ATTITUDE_LAWS = ('finite_time', 'lee')
+#: fields :meth:`BatchClosedLoop.run` can log per step (names as closed_loop.LOG_FIELDS)
+LOG_FIELDS = ('b', 'v', 'R', 'Omega', 'R_d', 'Omega_d', 'dOmega_d', 'phi_c', 'f_cmd',
+              'tau_cmd', 'f_applied', 'tau_applied', 'rotor_speed', 'Phi', 'pos_err',
+              'vel_err', 's_d_branch', 'saturated')
+
+
+@dataclass(frozen=True)
+class BatchState:
+    """States of N vehicles, core frame: R (N,3,3) FRD→NED, b (N,3) NED m, v (N,3) NED m/s,
+    Omega (N,3) FRD rad/s."""
+
+    R: np.ndarray
+    b: np.ndarray
+    v: np.ndarray
+    Omega: np.ndarray
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario, n: int) -> 'BatchState':
+        """n copies of the scenario's initial state."""
+        R0 = matrix_from_quat_wxyz(sc.sim.quat0_wxyz)
+        rep = lambda x: np.repeat(np.asarray(x, float)[None], n, axis=0)  # noqa: E731
+        return cls(R=rep(R0), b=rep(sc.sim.b0), v=rep(sc.sim.v0), Omega=rep(sc.sim.Omega0))
+
+    @property
+    def n(self) -> int:
+        return self.R.shape[0]
+
+
+@dataclass
+class BatchResult:
+    """Outcome of :meth:`BatchClosedLoop.run` (N vehicles, steps+1 control instants).
+
+    final : BatchState after the last integrated step. t : (steps+1,) s.
+    log : {field: (steps+1, N, ...)} for the requested fields.
+    max_f_cmd (N,) N, max_tau_cmd (N,) N·m (peak commanded ‖τ‖), max_tau_applied (N,).
+    Phi0, Phi_final (N,) rad; pos_err_final (N,) m.
+    last_bad_Phi, last_bad_pos (N,) int: last sample index at which Φ ≥ Phi_tol (resp.
+    ‖b̃‖ ≥ pos_tol), −1 if never; diverged (N,) bool; switches (N,) s_d branch switches.
+    """
+
+    final: BatchState
+    t: np.ndarray
+    log: dict = field(default_factory=dict)
+    max_f_cmd: np.ndarray = None
+    max_tau_cmd: np.ndarray = None
+    max_tau_applied: np.ndarray = None
+    Phi0: np.ndarray = None
+    Phi_final: np.ndarray = None
+    pos_err_final: np.ndarray = None
+    last_bad_Phi: np.ndarray = None
+    last_bad_pos: np.ndarray = None
+    diverged: np.ndarray = None
+    switches: np.ndarray = None
+    Phi_tol: float = math.radians(1.0)
+    pos_tol: float = 0.05
+
+    def converged(self) -> np.ndarray:
+        """(N,) bool: Φ < Phi_tol and ‖b̃‖ < pos_tol at the last sample and not diverged."""
+        n = len(self.t) - 1
+        return (~self.diverged) & (self.last_bad_Phi < n) & (self.last_bad_pos < n)
+
+    def convergence_time(self) -> np.ndarray:
+        """(N,) s: first time after which both tolerances hold to the end (NaN if never)."""
+        k = np.maximum(self.last_bad_Phi, self.last_bad_pos) + 1
+        out = self.t[np.minimum(k, len(self.t) - 1)].copy()
+        out[~self.converged()] = np.nan
+        return out
+
+
+# --------------------------------------------------------------------------- SoA algebra
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b):
+    out = np.empty((3, max(a.shape[1], b.shape[1])))
+    np.subtract(a[1] * b[2], a[2] * b[1], out=out[0])
+    np.subtract(a[2] * b[0], a[0] * b[2], out=out[1])
+    np.subtract(a[0] * b[1], a[1] * b[0], out=out[2])
+    return out
+
+
+def _ones_cross(r):
+    """𝟙 × r = (r2 − r1, r0 − r2, r1 − r0), 𝟙 = (1, 1, 1) (Prop. 1, eq. 22)."""
+    out = np.empty_like(r)
+    np.subtract(r[2], r[1], out=out[0])
+    np.subtract(r[0], r[2], out=out[1])
+    np.subtract(r[1], r[0], out=out[2])
+    return out
+
+
+def _matvec(M, x):
+    """(M x)_i = Σ_j M_ij x_j for M (3,3,N), x (3,N)."""
+    return M[:, 0] * x[0] + M[:, 1] * x[1] + M[:, 2] * x[2]
+
+
+def _matTvec(M, x):
+    """(Mᵀ x)_j = Σ_k M_kj x_k."""
+    return M[0] * x[0] + M[1] * x[1] + M[2] * x[2]
+
+
+def _matmul(A, B):
+    """(A B)_ij = Σ_k A_ik B_kj for (3,3,N) fields."""
+    return A[:, 0, None] * B[0, None] + A[:, 1, None] * B[1, None] + A[:, 2, None] * B[2, None]
+
+
+def _matTmat(A, B):
+    """(Aᵀ B)_ij = Σ_k A_ki B_kj."""
+    return A[0][:, None] * B[0][None] + A[1][:, None] * B[1][None] + A[2][:, None] * B[2][None]
+
+
+def _unit_derivs(u, du, ddu):
+    """r = u/‖u‖ and its first two time derivatives (position_control.unit_vector_derivs)."""
+    n = np.sqrt(_dot(u, u))
+    r = u / n
+    dn = _dot(r, du)
+    dr = (du - r * dn) / n
+    ddn = _dot(dr, du) + _dot(r, ddu)
+    ddr = (ddu - 2.0 * dr * dn - r * ddn) / n
+    return r, dr, ddr
+
+
+def _lin(M, diag, x):
+    """M x for a constant 3×3 gain (diagonal fast path: the zeros add exactly nothing)."""
+    return diag[:, None] * x if diag is not None else M @ x
+
+
+def principal_angle_soa(Q):
+    """Φ (N,) rad of a (3,3,N) field: atan2(‖(Q − Qᵀ)^∨‖/2, (tr Q − 1)/2).
+
+    Accurate in absolute terms at every angle (the sine from the skew part near 0, the
+    cosine near π), like so3.principal_angle.
+    """
+    sx = Q[2, 1] - Q[1, 2]
+    sy = Q[0, 2] - Q[2, 0]
+    sz = Q[1, 0] - Q[0, 1]
+    return np.arctan2(0.5 * np.sqrt(sx * sx + sy * sy + sz * sz),
+                      0.5 * (Q[0, 0] + Q[1, 1] + Q[2, 2] - 1.0))
+
+
+def rotation_log_soa(R):
+    """Rotation vectors (3, N) of a (3,3,N) field, via Shepperd's quaternion (so3.log_so3)."""
+    r00, r11, r22 = R[0, 0], R[1, 1], R[2, 2]
+    tr = r00 + r11 + r22
+    case = np.where((tr >= r00) & (tr >= r11) & (tr >= r22), 0,
+                    np.where((r00 >= r11) & (r00 >= r22), 1, np.where(r11 >= r22, 2, 3)))
+    d21, d02, d10 = R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]
+    s01, s02, s12 = R[0, 1] + R[1, 0], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1]
+    diag = np.select([case == 0, case == 1, case == 2],
+                     [1.0 + tr, 1.0 + r00 - r11 - r22, 1.0 + r11 - r00 - r22],
+                     1.0 + r22 - r00 - r11)
+    s = 2.0 * np.sqrt(np.maximum(diag, 0.0))
+    q = np.empty((4,) + tr.shape)
+    q[0] = np.select([case == 0, case == 1, case == 2], [0.25 * s, d21 / s, d02 / s], d10 / s)
+    q[1] = np.select([case == 0, case == 1, case == 2], [d21 / s, 0.25 * s, s01 / s], s02 / s)
+    q[2] = np.select([case == 0, case == 1, case == 2], [d02 / s, s01 / s, 0.25 * s], s12 / s)
+    q[3] = np.select([case == 0, case == 1, case == 2], [d10 / s, s02 / s, s12 / s], 0.25 * s)
+    q *= np.where(q[0] < 0.0, -1.0, 1.0)
+    q /= np.sqrt(np.sum(q * q, axis=0))
+    sv = np.sqrt(q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+    small = sv < 1e-12
+    k = np.where(small, 2.0 / q[0], 2.0 * np.arctan2(sv, q[0]) / np.where(small, 1.0, sv))
+    return k * q[1:]
+
+
+# ------------------------------------------------------------------------------ the loop
+class BatchClosedLoop:
+    """The closed loop of one scenario, vectorised over N vehicles.
+
+    Parameters
+    ----------
+    sc : Scenario shared by every vehicle (vehicle, gains, s_d / Ω_d methods, h, reference).
+    n : number of vehicles N.
+    attitude : 'finite_time' (eq. 32, gains sc.attitude) or 'lee' (lee_control).
+    lee_gains : LeeGains, or a pair (k_R, k_Ω) of arrays broadcastable to (3, N) — per-vehicle
+        gains, used by lee_control.match_peak_torque to scan gains in one run.
+    trajectory : optional override of the scenario's reference (a core Trajectory).
+
+    Per-vehicle state between steps: the s_d branch (hysteresis) and, for
+    'finite_difference', the previous R_d and Ω_d — exactly what PositionController keeps.
+    """
+
+    def __init__(self, sc: Scenario, n: int, attitude: str = 'finite_time',
+                 lee_gains=LEE_NOMINAL, trajectory=None):
+        if attitude not in ATTITUDE_LAWS:
+            raise ValueError(f'attitude must be one of {ATTITUDE_LAWS}, got {attitude!r}')
+        if int(n) < 1:
+            raise ValueError(f'n must be >= 1, got {n}')
+        self.sc, self.n, self.attitude = sc, int(n), attitude
+        veh, pg, ag = sc.vehicle, sc.position, sc.attitude
+        self.m, self.g, self.h = float(veh.mass), float(veh.g), float(sc.sim.h)
+        self.J = np.asarray(veh.J, dtype=float)
+        self.pg = pg
+        self.P = np.asarray(pg.P, dtype=float)
+        self.Lv = np.asarray(pg.L_v, dtype=float)
+        self._Pd = self._diag_or_none(self.P)
+        self._Lvd = self._diag_or_none(self.Lv)
+        self.ag = ag
+        self.L = np.asarray(ag.L_Omega, dtype=float)
+        self._Ld = self._diag_or_none(self.L)
+        if isinstance(lee_gains, LeeGains):
+            kR, kW = lee_gains.diag()
+            self.kR, self.kW = kR[:, None], kW[:, None]
+        else:
+            self.kR = np.broadcast_to(np.asarray(lee_gains[0], float).reshape(3, -1), (3, n))
+            self.kW = np.broadcast_to(np.asarray(lee_gains[1], float).reshape(3, -1), (3, n))
+        self.traj = trajectory if trajectory is not None else trajectory_from_config(sc.trajectory)
+        mixer = Mixer(veh.rotor)
+        self.K, self.Ki = mixer.K, mixer.K_inv
+        self.u_lo, self.u_hi = mixer.u_min, mixer.u_max
+        plant = LGVI(veh.mass, veh.J, sc.sim.h, g=veh.g, method=sc.sim.integrator)
+        self.plant = plant
+        self._ldl = plant._ldl
+        self.reset()
+
+    @staticmethod
+    def _diag_or_none(M):
+        return np.diag(M).copy() if np.count_nonzero(M - np.diag(np.diag(M))) == 0 else None
+
+    def reset(self) -> None:
+        """Forget the s_d branches and the finite-difference history (all vehicles)."""
+        self.branch = np.zeros(self.n, dtype=np.int8)
+        self.switches = np.zeros(self.n, dtype=np.int64)
+        self._prev_R_d = None
+        self._prev_Omega_d = None
+
+    # -- stages ----------------------------------------------------------------------
+    def _position(self, R, b, v, W, ref):
+        """Eq. (17)–(21) + Ω_d, Ω̇_d for every vehicle; as PositionController.update."""
+        pg, m, g = self.pg, self.m, self.g
+        bt = b - ref.b[:, None]
+        vt = v - ref.v[:, None]
+        phi = _lin(self.P, self._Pd, bt) + _lin(self.Lv, self._Lvd, vt)
+        phi[2] += m * g
+        phi -= (m * ref.a)[:, None]
+        n_phi = np.sqrt(_dot(phi, phi))
+        over = n_phi > pg.f_max
+        if over.any():
+            phi = np.where(over, phi * (pg.f_max / np.where(over, n_phi, 1.0)), phi)
+        tiny = n_phi <= 1e-9  # φ̄_c = 0 leaves r3d undefined: keep the hover direction
+        if tiny.any():
+            phi[:, tiny] = np.array([0.0, 0.0, 1e-9])[:, None]
+        r3b = R[:, 2]
+        f = np.clip(_dot(r3b, phi), pg.f_min, pg.f_max)
+
+        if pg.omega_d_method == 'analytic':
+            a = -(f / m) * r3b
+            a[2] += g
+            am = a - ref.a[:, None]
+            dphi = _lin(self.P, self._Pd, vt) + _lin(self.Lv, self._Lvd, am) - (m * ref.j)[:, None]
+            ROxe3 = R[:, 0] * W[1] - R[:, 1] * W[0]  # R (Ω × e3)
+            inside = (pg.f_min < f) & (f < pg.f_max)
+            df = np.where(inside, _dot(r3b, dphi) + _dot(phi, ROxe3), 0.0)
+            da = -(df * r3b + f * ROxe3) / m
+            ddphi = (_lin(self.P, self._Pd, am) + _lin(self.Lv, self._Lvd, da - ref.j[:, None])
+                     - (m * ref.s)[:, None])
+            r3, dr3, ddr3 = _unit_derivs(phi, dphi, ddphi)
+        else:
+            r3 = phi / np.sqrt(_dot(phi, phi))
+            dr3 = ddr3 = np.zeros_like(r3)
+
+        self._RW = (R, W)  # the 'body' s_d reads the vehicle's own attitude
+        s, ds, dds, c = self._select_branch(r3, dr3, ddr3, ref)
+        if pg.omega_d_method == 'analytic':
+            dc = _cross(dr3, s) + _cross(r3, ds)
+            ddc = _cross(ddr3, s) + 2.0 * _cross(dr3, ds) + _cross(r3, dds)
+            r2, dr2, ddr2 = _unit_derivs(c, dc, ddc)
+        else:
+            r2 = c / np.sqrt(_dot(c, c))
+        r1 = _cross(r2, r3)
+        R_d = np.stack((r1, r2, r3), axis=1)
+        if pg.omega_d_method == 'analytic':
+            dr1 = _cross(dr2, r3) + _cross(r2, dr3)
+            ddr1 = _cross(ddr2, r3) + 2.0 * _cross(dr2, dr3) + _cross(r2, ddr3)
+            # Ω_d^ = R_dᵀṘ_d and Ω̇_d^ = skew(R_dᵀR̈_d − Ω_d^Ω_d^) = skew(R_dᵀR̈_d), since
+            # Ω_d^Ω_d^ is symmetric; only the off-diagonal column products are needed.
+            Omega_d = 0.5 * np.stack((_dot(r3, dr2) - _dot(r2, dr3), _dot(r1, dr3) - _dot(r3, dr1),
+                                      _dot(r2, dr1) - _dot(r1, dr2)))
+            dOmega_d = 0.5 * np.stack((_dot(r3, ddr2) - _dot(r2, ddr3),
+                                       _dot(r1, ddr3) - _dot(r3, ddr1),
+                                       _dot(r2, ddr1) - _dot(r1, ddr2)))
+        else:
+            Omega_d, dOmega_d = self._finite_difference(R_d)
+        return phi, f, R_d, Omega_d, dOmega_d
+
+    def _transverse(self, branch: int, r3, dr3, ddr3, ref):
+        """s_d, ṡ_d, s̈_d of one branch for all vehicles (position_control.transverse_vector)."""
+        pg = self.pg
+        if pg.s_d_method == 'prop1':
+            s = _ones_cross(r3)
+            s[branch] += pg.mu
+            if self.pg.omega_d_method != 'analytic':
+                return s, None, None
+            return s, _ones_cross(dr3), _ones_cross(ddr3)
+        if pg.s_d_method == 'prop2':
+            from .position_control import A2, A2B
+            A = A2 if branch == 0 else A2B
+            return A @ r3, A @ dr3, A @ ddr3
+        if pg.s_d_method == 'body':  # position_control.body_transverse_vector
+            R, W = self._RW
+            e = np.zeros((3, 1))
+            e[branch] = 1.0
+            we = _cross(W, e)
+            return R[:, branch], _matvec(R, we), _matvec(R, _cross(W, we))
+        if pg.s_d_method != 'heading':
+            raise ValueError(f'unsupported s_d method {pg.s_d_method!r}')
+        psi = ref.yaw if branch == 0 else ref.yaw + 0.5 * math.pi
+        c, sn = math.cos(psi), math.sin(psi)
+        b1 = np.array([[c], [sn], [0.0]])
+        b1p = np.array([[-sn], [c], [0.0]])
+        return (b1, b1p * ref.yaw_rate, b1p * ref.yaw_acc - b1 * (ref.yaw_rate * ref.yaw_rate))
+
+    def _select_branch(self, r3, dr3, ddr3, ref):
+        """Per-vehicle hysteresis switch on ‖r3d × s_d‖ (PositionController._select_branch)."""
+        pg = self.pg
+        c0 = self._transverse(0, r3, dr3, ddr3, ref)
+        x0 = _cross(r3, c0[0])
+        n0 = np.sqrt(_dot(x0, x0))
+        if self.pg.s_d_method == 'prop1':  # both branches share ṡ_d, s̈_d
+            s1 = _ones_cross(r3)
+            s1[1] += pg.mu
+            c1 = (s1,) + c0[1:]
+            x1 = _cross(r3, s1)
+        else:
+            c1 = self._transverse(1, r3, dr3, ddr3, ref)
+            x1 = _cross(r3, c1[0])
+        n1 = np.sqrt(_dot(x1, x1))
+        br = self.branch
+        to1 = (br == 0) & (n0 < pg.s_d_switch) & (n1 > n0)
+        to0 = (br == 1) & ((n0 > pg.s_d_return) | ((n1 < pg.s_d_switch) & (n0 > n1)))
+        br = np.where(to1, 1, np.where(to0, 0, br)).astype(np.int8)
+        self.switches += to1 | to0
+        self.branch = br
+        use1 = br == 1
+        if not use1.any():
+            return c0 + (x0,)
+        if use1.all():
+            return c1 + (x1,)
+        return tuple(None if x is None else np.where(use1, y, x)
+                     for x, y in zip(c0 + (x0,), c1 + (x1,)))
+
+    def _finite_difference(self, R_d):
+        """Ω_d,k = log(R_d,k−1ᵀR_d,k)/h (eq. 45), Ω̇_d,k = (Ω_d,k − Ω_d,k−1)/h, warm start."""
+        zero = np.zeros((3, self.n))
+        if self._prev_R_d is None:
+            Omega_d, dOmega_d = zero, zero.copy()
+        else:
+            Omega_d = rotation_log_soa(_matTmat(self._prev_R_d, R_d)) / self.h
+            dOmega_d = zero if self._prev_Omega_d is None else \
+                (Omega_d - self._prev_Omega_d) / self.h
+            self._prev_Omega_d = Omega_d
+        self._prev_R_d = R_d
+        return Omega_d, dOmega_d
+
+    def _finite_time(self, Q, omega, QtWd, QtdWd):
+        """Eq. (32) for every vehicle (attitude_control.finite_time_torque)."""
+        ag, J = self.ag, self.J
+        k1, k2, k3 = ag.K
+        kappa, a, eps = ag.kappa, ag.a, ag.eps
+        s = np.stack((-k2 * Q[1, 2] + k3 * Q[2, 1], k1 * Q[0, 2] - k3 * Q[2, 0],
+                      -k1 * Q[0, 1] + k2 * Q[1, 0]))
+        o0, o1, o2 = omega
+        # x_i = ω × (row i of Q); w = Σ k_i e_i × x_i needs six components of the x_i
+        x01 = o2 * Q[0, 0] - o0 * Q[0, 2]
+        x02 = o0 * Q[0, 1] - o1 * Q[0, 0]
+        x10 = o1 * Q[1, 2] - o2 * Q[1, 1]
+        x12 = o0 * Q[1, 1] - o1 * Q[1, 0]
+        x20 = o1 * Q[2, 2] - o2 * Q[2, 1]
+        x21 = o2 * Q[2, 0] - o0 * Q[2, 2]
+        w = np.stack((k2 * x12 - k3 * x21, -k1 * x02 + k3 * x20, k1 * x01 - k2 * x10))
+        ss = _dot(s, s)
+        base = ss + eps * eps
+        pos = base > 0.0
+        safe = np.where(pos, base, 1.0)
+        inv_d = np.where(pos, safe ** (-a), 0.0)  # 1/(sᵀs + ε²)^a, 0 where s = ε = 0
+        z = s * inv_d
+        Hw = w - ((2.0 * a) * _dot(s, w) / safe) * s
+        deriv = Hw * inv_d
+        psi = omega + kappa * z
+        Lpsi = _lin(self.L, self._Ld, psi)
+        bp = _dot(psi, Lpsi) + eps * eps
+        pp = bp > 0.0
+        damp = Lpsi * np.where(pp, np.where(pp, bp, 1.0) ** (-a), 0.0)
+        return (J @ (QtdWd - kappa * deriv)
+                + _cross(QtWd, J @ (QtWd - kappa * z))
+                + kappa * (J @ _cross(z, QtWd))
+                + kappa * _cross(J @ (omega + QtWd), z)
+                - ag.k_p * s - damp)
+
+    def _lee(self, Q, W, QtWd, QtdWd):
+        """Lee–Leok–McClamroch torque (lee_control.lee_torque) for every vehicle."""
+        J = self.J
+        e_R = 0.5 * np.stack((Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]))
+        e_W = W - QtWd
+        return (-self.kR * e_R - self.kW * e_W + _cross(W, J @ W)
+                - J @ (_cross(W, QtWd) - QtdWd))
+
+    def _mix(self, f, tau):
+        """Eq. (44) inverse with the priority saturation of Mixer.mix, every vehicle."""
+        Ki, lo, hi = self.Ki, self.u_lo, self.u_hi
+        u = np.concatenate((f[None], tau))
+        w = Ki @ u
+        sat = ~(np.all(w >= lo, axis=0) & np.all(w <= hi, axis=0))
+        if sat.any():
+            idx = np.flatnonzero(sat)
+            fs, ts = f[idx], tau[:, idx]
+            c_rp = Ki[:, 1, None] * ts[0] + Ki[:, 2, None] * ts[1]
+            c_y = Ki[:, 3, None] * ts[2]
+            span = c_rp.max(axis=0) - c_rp.min(axis=0)
+            big = span > hi - lo
+            c_rp = np.where(big, c_rp * ((hi - lo) / np.where(big, span, 1.0)), c_rp)
+            base = Ki[0, 0] * fs
+            base = np.minimum(np.maximum(base, lo - c_rp.min(axis=0)), hi - c_rp.max(axis=0))
+            w_rp = base + c_rp
+            with np.errstate(divide='ignore', invalid='ignore'):
+                lim = np.where(c_y > 0.0, (hi - w_rp) / c_y,
+                               np.where(c_y < 0.0, (lo - w_rp) / c_y, np.inf))
+            alpha = np.maximum(np.minimum(1.0, lim.min(axis=0)), 0.0)
+            w = w.copy()
+            w[:, idx] = np.clip(w_rp + alpha * c_y, lo, hi)
+        ua = self.K @ w
+        return w, ua[0], ua[1:], sat
+
+    def _lgvi(self, R, b, v, W, f, tau):
+        """Eq. (45) for every vehicle (LGVI.step, component-wise); returns the new state
+        and a (N,) mask of vehicles whose implicit solve failed."""
+        h, J, pl = self.h, self.J, self.plant
+        p = J @ W
+        failed = np.zeros(self.n, dtype=bool)
+        if pl._implicit:
+            m00, m01, m02, m11, m12, m22 = pl._2j
+            a0, a1, a2 = h * p
+            f0, f1, f2 = 0.5 * h * W
+            tol = pl.newton_tol * np.maximum(np.maximum(np.abs(a0), np.abs(a1)), np.abs(a2))
+            active = np.ones(self.n, dtype=bool)
+            it = 0
+            while True:
+                s = f0 * a0 + f1 * a1 + f2 * a2
+                g0 = a0 + a1 * f2 - a2 * f1 + f0 * s - (m00 * f0 + m01 * f1 + m02 * f2)
+                g1 = a1 + a2 * f0 - a0 * f2 + f1 * s - (m01 * f0 + m11 * f1 + m12 * f2)
+                g2 = a2 + a0 * f1 - a1 * f0 + f2 * s - (m02 * f0 + m12 * f1 + m22 * f2)
+                active &= ~((np.abs(g0) <= tol) & (np.abs(g1) <= tol) & (np.abs(g2) <= tol))
+                if not active.any():
+                    break
+                if it >= pl.newton_max_iter:
+                    failed = active.copy()
+                    break
+                d00 = s + f0 * a0 - m00
+                d01 = f0 * a1 - a2 - m01
+                d02 = f0 * a2 + a1 - m02
+                d10 = f1 * a0 + a2 - m01
+                d11 = s + f1 * a1 - m11
+                d12 = f1 * a2 - a0 - m12
+                d20 = f2 * a0 - a1 - m02
+                d21 = f2 * a1 + a0 - m12
+                d22 = s + f2 * a2 - m22
+                c00 = d11 * d22 - d12 * d21
+                c01 = d02 * d21 - d01 * d22
+                c02 = d01 * d12 - d02 * d11
+                det = d00 * c00 + d10 * c01 + d20 * c02
+                with np.errstate(divide='ignore', invalid='ignore'):
+                    k = np.where(active, -1.0 / det, 0.0)  # converged vehicles stay put
+                n0 = f0 + k * (c00 * g0 + c01 * g1 + c02 * g2)
+                n1 = f1 + k * ((d12 * d20 - d10 * d22) * g0 + (d00 * d22 - d02 * d20) * g1
+                               + (d02 * d10 - d00 * d12) * g2)
+                n2 = f2 + k * ((d10 * d21 - d11 * d20) * g0 + (d01 * d20 - d00 * d21) * g1
+                               + (d00 * d11 - d01 * d10) * g2)
+                f0, f1, f2 = n0, n1, n2
+                it += 1
+            t2 = f0 * f0 + f1 * f1 + f2 * f2
+            k2 = 2.0 / (1.0 + t2)
+            s01, s02, s12 = f0 * f1, f0 * f2, f1 * f2
+            X = np.stack((np.stack((k2 * (f0 * f0 - t2), k2 * (s01 - f2), k2 * (s02 + f1))),
+                          np.stack((k2 * (s01 + f2), k2 * (f1 * f1 - t2), k2 * (s12 - f0))),
+                          np.stack((k2 * (s02 - f1), k2 * (s12 + f0), k2 * (f2 * f2 - t2)))))
+        else:
+            p0, p1, p2 = h * W
+            th2 = p0 * p0 + p1 * p1 + p2 * p2
+            small = th2 < 1e-12
+            safe = np.where(small, 1.0, th2)
+            th = np.sqrt(safe)
+            ca = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
+            cb = np.where(small, 0.5 - th2 / 24.0, 2.0 * np.sin(0.5 * th) ** 2 / safe)
+            X = np.stack((np.stack((cb * (p0 * p0 - th2), -ca * p2 + cb * p0 * p1,
+                                    ca * p1 + cb * p0 * p2)),
+                          np.stack((ca * p2 + cb * p0 * p1, cb * (p1 * p1 - th2),
+                                    -ca * p0 + cb * p1 * p2)),
+                          np.stack((-ca * p1 + cb * p0 * p2, ca * p0 + cb * p1 * p2,
+                                    cb * (p2 * p2 - th2)))))
+        Rn = R + _matmul(R, X)
+        kf = h * f / self.m
+        vn = v - kf * Rn[:, 2]
+        vn[2] += h * self.g
+        q = p + (_matTvec(X, p) + h * tau)
+        l10, l20, l21, u01, u02, u11, u12, u22, u00 = self._ldl
+        y1 = q[1] - l10 * q[0]
+        Wn = np.empty_like(q)
+        Wn[2] = (q[2] - l20 * q[0] - l21 * y1) / u22
+        Wn[1] = (y1 - u12 * Wn[2]) / u11
+        Wn[0] = (q[0] - u01 * Wn[1] - u02 * Wn[2]) / u00
+        return Rn, b + h * v, vn, Wn, failed
+
+    # -- driver ----------------------------------------------------------------------
+    def run(self, state0: BatchState, steps: int | None = None, log_fields=(),
+            Phi_tol: float = math.radians(1.0), pos_tol: float = 0.05,
+            progress=None) -> BatchResult:
+        """Simulate ``steps`` steps (default: the scenario's) from ``state0``.
+
+        Control instants t_k = k h, k = 0 … steps; the command at t_steps is computed (and
+        logged) but not integrated, as in run_closed_loop. ``log_fields``: names from
+        :data:`LOG_FIELDS` to keep per step (memory: (steps+1)·N·size). ``Phi_tol`` (rad),
+        ``pos_tol`` (m): thresholds of BatchResult.last_bad_*. ``progress``: callable(k, n).
+        """
+        n = self.n
+        if state0.n != n:
+            raise ValueError(f'state0 holds {state0.n} vehicles, this loop {n}')
+        bad = [x for x in log_fields if x not in LOG_FIELDS]
+        if bad:
+            raise ValueError(f'log_fields: unknown {bad}; choose from {LOG_FIELDS}')
+        self.reset()
+        steps = self.sc.sim.steps if steps is None else int(steps)
+        h = self.h
+        R = np.ascontiguousarray(np.transpose(np.asarray(state0.R, float), (1, 2, 0)))
+        b = np.ascontiguousarray(np.asarray(state0.b, float).T)
+        v = np.ascontiguousarray(np.asarray(state0.v, float).T)
+        W = np.ascontiguousarray(np.asarray(state0.Omega, float).T)
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(b)) and np.all(np.isfinite(v))
+                and np.all(np.isfinite(W))):
+            raise ValueError('state0 must be finite')
+        shapes = {'b': (3,), 'v': (3,), 'R': (3, 3), 'Omega': (3,), 'R_d': (3, 3),
+                  'Omega_d': (3,), 'dOmega_d': (3,), 'phi_c': (3,), 'f_cmd': (),
+                  'tau_cmd': (3,), 'f_applied': (), 'tau_applied': (3,), 'rotor_speed': (4,),
+                  'Phi': (), 'pos_err': (3,), 'vel_err': (3,), 's_d_branch': (),
+                  'saturated': ()}
+        log = {k: np.zeros((steps + 1, n) + shapes[k]) for k in log_fields}
+        res = BatchResult(final=None, t=np.arange(steps + 1) * h, log=log,
+                          max_f_cmd=np.full(n, -np.inf), max_tau_cmd=np.zeros(n),
+                          max_tau_applied=np.zeros(n), last_bad_Phi=np.full(n, -1),
+                          last_bad_pos=np.full(n, -1), diverged=np.zeros(n, dtype=bool),
+                          Phi_tol=Phi_tol, pos_tol=pos_tol)
+        div = res.diverged
+        for k in range(steps + 1):
+            t = k * h
+            ref = with_heading(self.traj.sample(t), self.pg.default_yaw)
+            phi, f, R_d, Omega_d, dOmega_d = self._position(R, b, v, W, ref)
+            Q = _matTmat(R_d, R)
+            QtWd = _matTvec(Q, Omega_d)
+            QtdWd = _matTvec(Q, dOmega_d)
+            if self.attitude == 'finite_time':
+                tau = self._finite_time(Q, W - QtWd, QtWd, QtdWd)
+            else:
+                tau = self._lee(Q, W, QtWd, QtdWd)
+            bad = ~np.isfinite(f + tau[0] + tau[1] + tau[2])
+            if bad.any():
+                div |= bad
+                f = np.where(bad, 0.0, f)
+                tau = np.where(bad, 0.0, tau)
+            wsq, fa, taua, sat = self._mix(f, tau)
+            Phi = principal_angle_soa(Q)
+            bt = b - ref.b[:, None]
+            pe = np.sqrt(_dot(bt, bt))
+            tn = np.sqrt(_dot(tau, tau))
+            ok = ~div
+            np.maximum(res.max_f_cmd, np.where(ok, f, -np.inf), out=res.max_f_cmd)
+            np.maximum(res.max_tau_cmd, np.where(ok, tn, 0.0), out=res.max_tau_cmd)
+            np.maximum(res.max_tau_applied, np.where(ok, np.sqrt(_dot(taua, taua)), 0.0),
+                       out=res.max_tau_applied)
+            res.last_bad_Phi[~(Phi < Phi_tol)] = k
+            res.last_bad_pos[~(pe < pos_tol)] = k
+            if k == 0:
+                res.Phi0 = Phi
+            if log:
+                row = {'b': b, 'v': v, 'R': R, 'Omega': W, 'R_d': R_d, 'Omega_d': Omega_d,
+                       'dOmega_d': dOmega_d, 'phi_c': phi, 'f_cmd': f, 'tau_cmd': tau,
+                       'f_applied': fa, 'tau_applied': taua, 'rotor_speed': np.sqrt(wsq),
+                       'Phi': Phi, 'pos_err': bt, 'vel_err': v - ref.v[:, None],
+                       's_d_branch': self.branch, 'saturated': sat}
+                for name in log:
+                    x = row[name]
+                    log[name][k] = np.moveaxis(x, tuple(range(x.ndim - 1)),
+                                               tuple(range(1, x.ndim))) if x.ndim > 1 else x
+            if progress is not None:
+                progress(k, steps)
+            if k == steps:
+                break
+            R, b, v, W, failed = self._lgvi(R, b, v, W, fa, taua)
+            newly = failed | ~np.isfinite(_dot(b, b) + _dot(v, v) + _dot(W, W) + R[0, 0])
+            if newly.any():
+                div |= newly
+                # freeze a diverged vehicle at a benign hover so it cannot poison the rest
+                R[:, :, newly] = np.eye(3)[:, :, None]
+                b[:, newly], v[:, newly], W[:, newly] = 0.0, 0.0, 0.0
+        res.Phi_final = Phi
+        res.pos_err_final = pe
+        res.switches = self.switches.copy()
+        res.final = BatchState(R=np.transpose(R, (2, 0, 1)).copy(), b=b.T.copy(),
+                               v=v.T.copy(), Omega=W.T.copy())
+        return res
