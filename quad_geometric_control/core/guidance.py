@@ -95,6 +95,15 @@ class Guidance:
             raise PlanRejected(f'waypoints: need an (n, 3) array of points, got shape {pts.shape}')
         if not np.all(np.isfinite(pts)):
             raise PlanRejected('waypoints: positions must be finite')
+        for name, seq in (('times', times_s), ('yaws', yaws_ned)):
+            if seq is None:
+                continue
+            arr = np.asarray(seq, dtype=float)
+            if arr.shape != (pts.shape[0],):
+                raise PlanRejected(f'waypoints: {name} must have one entry per point '
+                                   f'({pts.shape[0]}), got shape {arr.shape}')
+            if not np.all(np.isfinite(arr)):
+                raise PlanRejected(f'waypoints: {name} must be finite')
         now = self.sample(t_now)
         start_derivs = (now.v, now.a, now.j)
         if times_s is not None:
