@@ -13,8 +13,9 @@ Writes DIR/robustness.md (table), DIR/robustness.json (every number) and PNG plo
 (position error against time per scenario and law; RMS error per case). ``--quick``
 flies the paper helix and the waypoint course only (≤ 30 s). Progress on stderr.
 
-Columns: max ‖b − b_d‖ after the transient (t ≥ 1 s), RMS ‖b − b_d‖ over the last half,
-max Φ after the transient, fraction of steps with a saturated mixer, diverged (non-finite
+Columns: max and RMS of ‖b − b_d‖ over the last half of the run (the window of the
+DESIGN §8 RMS metric: the helix starts 1 m off its path and converges in ~2 s), max Φ after
+the transient (t ≥ 1 s), fraction of steps with a saturated mixer, diverged (non-finite
 state, a stage raising, or max error after the transient above :data:`DIVERGED_M`).
 """
 from __future__ import annotations
@@ -144,12 +145,13 @@ def evaluate(sc, attitude=None) -> tuple[dict, dict | None]:
     e = np.linalg.norm(log['pos_err'], axis=1)
     after = t >= TRANSIENT_S - 1e-9
     finite = all(np.all(np.isfinite(log[k])) for k in ('b', 'R', 'rotor_speed', 'tau_cmd'))
+    half = t >= 0.5 * t[-1] - 1e-9
     row.update(
-        max_pos_err_m=float(e[after].max()), rms_pos_err_m=m['rms_position_error_m'],
+        max_pos_err_m=float(e[half].max()), rms_pos_err_m=m['rms_position_error_m'],
         final_pos_err_m=m['final_position_error_m'],
         max_Phi_deg=float(np.degrees(log['Phi'][after].max())),
         saturated_fraction=m['saturated_fraction'])
-    if not finite or row['max_pos_err_m'] > DIVERGED_M:
+    if not finite or float(e[after].max()) > DIVERGED_M:
         row['diverged'] = True
         row['error'] = 'non-finite' if not finite else f'error > {DIVERGED_M} m'
     return row, log
@@ -194,7 +196,7 @@ def run_matrix(scenarios, cases=CASES, laws=None, progress=None, cfg_dir=None):
 
 
 def markdown_table(rows) -> str:
-    head = ('| scenario | law | case | max ‖b̃‖ after 1 s (m) | RMS ‖b̃‖ last half (m) | '
+    head = ('| scenario | law | case | max ‖b̃‖ last half (m) | RMS ‖b̃‖ last half (m) | '
             'max Φ after 1 s (deg) | saturated | diverged |\n'
             '|---|---|---|---:|---:|---:|---:|---|\n')
     lines = []
