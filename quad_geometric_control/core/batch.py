@@ -20,6 +20,7 @@ A vehicle whose state becomes non-finite, or whose LGVI Newton solve fails, is m
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 
@@ -108,7 +109,9 @@ class BatchResult:
 
 # --------------------------------------------------------------------------- SoA algebra
 def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    """a·b per vehicle, (3, N) × (3, N) → (N,). einsum's fused loops are 2–5× faster here
+    than the written-out sums (one pass, no temporaries; measured in docs/performance.md)."""
+    return np.einsum('in,in->n', a, b)
 
 
 def _cross(a, b):
@@ -130,32 +133,32 @@ def _ones_cross(r):
 
 def _matvec(M, x):
     """(M x)_i = Σ_j M_ij x_j for M (3,3,N), x (3,N)."""
-    return M[:, 0] * x[0] + M[:, 1] * x[1] + M[:, 2] * x[2]
+    return np.einsum('ijn,jn->in', M, x)
 
 
 def _matTvec(M, x):
     """(Mᵀ x)_j = Σ_k M_kj x_k."""
-    return M[0] * x[0] + M[1] * x[1] + M[2] * x[2]
+    return np.einsum('kjn,kn->jn', M, x)
 
 
 def _matmul(A, B):
     """(A B)_ij = Σ_k A_ik B_kj for (3,3,N) fields."""
-    return A[:, 0, None] * B[0, None] + A[:, 1, None] * B[1, None] + A[:, 2, None] * B[2, None]
+    return np.einsum('ikn,kjn->ijn', A, B)
 
 
 def _matTmat(A, B):
     """(Aᵀ B)_ij = Σ_k A_ki B_kj."""
-    return A[0][:, None] * B[0][None] + A[1][:, None] * B[1][None] + A[2][:, None] * B[2][None]
+    return np.einsum('kin,kjn->ijn', A, B)
 
 
 def _unit_derivs(u, du, ddu):
     """r = u/‖u‖ and its first two time derivatives (position_control.unit_vector_derivs)."""
-    n = np.sqrt(_dot(u, u))
-    r = u / n
+    inv = 1.0 / np.sqrt(_dot(u, u))
+    r = u * inv
     dn = _dot(r, du)
-    dr = (du - r * dn) / n
+    dr = (du - r * dn) * inv
     ddn = _dot(dr, du) + _dot(r, ddu)
-    ddr = (ddu - 2.0 * dr * dn - r * ddn) / n
+    ddr = (ddu - (2.0 * dn) * dr - r * ddn) * inv
     return r, dr, ddr
 
 
@@ -300,6 +303,7 @@ class BatchClosedLoop:
 
         self._RW = (R, W)  # the 'body' s_d reads the vehicle's own attitude
         s, ds, dds, c = self._select_branch(r3, dr3, ddr3, ref)
+        s = np.broadcast_to(s, r3.shape)
         if pg.omega_d_method == 'analytic':
             dc = _cross(dr3, s) + _cross(r3, ds)
             ddc = _cross(ddr3, s) + 2.0 * _cross(dr3, ds) + _cross(r3, dds)
@@ -309,74 +313,105 @@ class BatchClosedLoop:
         r1 = _cross(r2, r3)
         R_d = np.stack((r1, r2, r3), axis=1)
         if pg.omega_d_method == 'analytic':
+            # Ω_d^ = R_dᵀṘ_d: Ω_d = (r3·ṙ2, r1·ṙ3, r2·ṙ1), and with rᵢ·rⱼ = δᵢⱼ
+            # (so rᵢ·ṙⱼ = −ṙᵢ·rⱼ) r2·ṙ1 = −r1·ṙ2, which needs no ṙ1. Ω̇_d is the time
+            # derivative of those components — equal to the skew part of R_dᵀR̈_d − Ω_d^Ω_d^
+            # that position_control takes; R̈_d's first column is not needed.
             dr1 = _cross(dr2, r3) + _cross(r2, dr3)
-            ddr1 = _cross(ddr2, r3) + 2.0 * _cross(dr2, dr3) + _cross(r2, ddr3)
-            # Ω_d^ = R_dᵀṘ_d and Ω̇_d^ = skew(R_dᵀR̈_d − Ω_d^Ω_d^) = skew(R_dᵀR̈_d), since
-            # Ω_d^Ω_d^ is symmetric; only the off-diagonal column products are needed.
-            Omega_d = 0.5 * np.stack((_dot(r3, dr2) - _dot(r2, dr3), _dot(r1, dr3) - _dot(r3, dr1),
-                                      _dot(r2, dr1) - _dot(r1, dr2)))
-            dOmega_d = 0.5 * np.stack((_dot(r3, ddr2) - _dot(r2, ddr3),
-                                       _dot(r1, ddr3) - _dot(r3, ddr1),
-                                       _dot(r2, ddr1) - _dot(r1, ddr2)))
+            Omega_d = np.stack((_dot(r3, dr2), _dot(r1, dr3), -_dot(r1, dr2)))
+            dOmega_d = np.stack((_dot(dr3, dr2) + _dot(r3, ddr2), _dot(dr1, dr3) + _dot(r1, ddr3),
+                                 -(_dot(dr1, dr2) + _dot(r1, ddr2))))
         else:
             Omega_d, dOmega_d = self._finite_difference(R_d)
         return phi, f, R_d, Omega_d, dOmega_d
 
-    def _transverse(self, branch: int, r3, dr3, ddr3, ref):
-        """s_d, ṡ_d, s̈_d of one branch for all vehicles (position_control.transverse_vector)."""
+    def _candidates(self, r3, ref):
+        """s_d of both branches (values only) for every vehicle, (3, N) or (3, 1) each
+        (position_control.transverse_vector / body_transverse_vector)."""
         pg = self.pg
-        if pg.s_d_method == 'prop1':
-            s = _ones_cross(r3)
-            s[branch] += pg.mu
-            if self.pg.omega_d_method != 'analytic':
-                return s, None, None
-            return s, _ones_cross(dr3), _ones_cross(ddr3)
+        if pg.s_d_method == 'prop1':  # 𝟙 × r3d + μ e1, fallback 𝟙 × r3d + μ e2
+            s0 = _ones_cross(r3)
+            s1 = s0.copy()
+            s0[0] += pg.mu
+            s1[1] += pg.mu
+            return s0, s1
         if pg.s_d_method == 'prop2':
             from .position_control import A2, A2B
-            A = A2 if branch == 0 else A2B
-            return A @ r3, A @ dr3, A @ ddr3
-        if pg.s_d_method == 'body':  # position_control.body_transverse_vector
-            R, W = self._RW
-            e = np.zeros((3, 1))
-            e[branch] = 1.0
-            we = _cross(W, e)
-            return R[:, branch], _matvec(R, we), _matvec(R, _cross(W, we))
+            return A2 @ r3, A2B @ r3
+        if pg.s_d_method == 'body':  # the vehicle's own b1 (fallback b2)
+            R = self._RW[0]
+            return R[:, 0], R[:, 1]
         if pg.s_d_method != 'heading':
             raise ValueError(f'unsupported s_d method {pg.s_d_method!r}')
-        psi = ref.yaw if branch == 0 else ref.yaw + 0.5 * math.pi
-        c, sn = math.cos(psi), math.sin(psi)
-        b1 = np.array([[c], [sn], [0.0]])
-        b1p = np.array([[-sn], [c], [0.0]])
-        return (b1, b1p * ref.yaw_rate, b1p * ref.yaw_acc - b1 * (ref.yaw_rate * ref.yaw_rate))
+        c, sn = math.cos(ref.yaw), math.sin(ref.yaw)
+        return np.array([[c], [sn], [0.0]]), np.array([[-sn], [c], [0.0]])
+
+    def _derivs(self, use1, dr3, ddr3, ref):
+        """ṡ_d, s̈_d of the selected branch (use1: (N,) bool, fallback branch)."""
+        pg = self.pg
+        if pg.s_d_method == 'prop1':
+            return _ones_cross(dr3), _ones_cross(ddr3)
+        if pg.s_d_method == 'prop2':
+            from .position_control import A2, A2B
+            out = [A2 @ dr3, A2 @ ddr3]
+            if use1.any():
+                out = [np.where(use1, A2B @ x, y) for x, y in zip((dr3, ddr3), out)]
+            return tuple(out)
+        if pg.s_d_method == 'body':
+            # ṡ = R(Ω × e), s̈ = R(Ω × (Ω × e)) = Ω_e RΩ − |Ω|² R e (Ω̇ taken as 0)
+            R, W = self._RW
+            RW = _matvec(R, W)
+            ww = _dot(W, W)
+            d0 = R[:, 1] * W[2] - R[:, 2] * W[1]
+            dd0 = W[0] * RW - ww * R[:, 0]
+            if not use1.any():
+                return d0, dd0
+            d1 = R[:, 2] * W[0] - R[:, 0] * W[2]
+            dd1 = W[1] * RW - ww * R[:, 1]
+            return np.where(use1, d1, d0), np.where(use1, dd1, dd0)
+        out = []
+        for br in (0, 1):
+            psi = ref.yaw + 0.5 * math.pi * br
+            c, sn = math.cos(psi), math.sin(psi)
+            b1 = np.array([[c], [sn], [0.0]])
+            b1p = np.array([[-sn], [c], [0.0]])
+            out.append((b1p * ref.yaw_rate,
+                        b1p * ref.yaw_acc - b1 * (ref.yaw_rate * ref.yaw_rate)))
+        if not use1.any():
+            return out[0]
+        return tuple(np.where(use1, y, x) for x, y in zip(out[0], out[1]))
 
     def _select_branch(self, r3, dr3, ddr3, ref):
-        """Per-vehicle hysteresis switch on ‖r3d × s_d‖ (PositionController._select_branch)."""
+        """Per-vehicle hysteresis switch on ‖r3d × s_d‖ (PositionController._select_branch).
+
+        Returns s_d, ṡ_d, s̈_d (None, None with finite-difference Ω_d) and r3d × s_d.
+        ‖r3d × s‖² is taken as |r3d|²|s|² − (r3d·s)² (Lagrange's identity): two dots
+        instead of a cross product per candidate.
+        """
         pg = self.pg
-        c0 = self._transverse(0, r3, dr3, ddr3, ref)
-        x0 = _cross(r3, c0[0])
-        n0 = np.sqrt(_dot(x0, x0))
-        if self.pg.s_d_method == 'prop1':  # both branches share ṡ_d, s̈_d
-            s1 = _ones_cross(r3)
-            s1[1] += pg.mu
-            c1 = (s1,) + c0[1:]
-            x1 = _cross(r3, s1)
-        else:
-            c1 = self._transverse(1, r3, dr3, ddr3, ref)
-            x1 = _cross(r3, c1[0])
-        n1 = np.sqrt(_dot(x1, x1))
+        s0, s1 = self._candidates(r3, ref)
+        rr = _dot(r3, r3)
+
+        def norm(s):
+            ss = _dot(s, s) if s.shape[1] > 1 else float(np.sum(s * s))
+            rs = _dot(r3, np.broadcast_to(s, r3.shape))
+            return np.sqrt(np.maximum(rr * ss - rs * rs, 0.0))
+
+        n0, n1 = norm(s0), norm(s1)
         br = self.branch
         to1 = (br == 0) & (n0 < pg.s_d_switch) & (n1 > n0)
         to0 = (br == 1) & ((n0 > pg.s_d_return) | ((n1 < pg.s_d_switch) & (n0 > n1)))
-        br = np.where(to1, 1, np.where(to0, 0, br)).astype(np.int8)
-        self.switches += to1 | to0
-        self.branch = br
+        if to1.any() or to0.any():
+            br = np.where(to1, 1, np.where(to0, 0, br)).astype(np.int8)
+            self.switches += to1 | to0
+            self.branch = br
         use1 = br == 1
-        if not use1.any():
-            return c0 + (x0,)
-        if use1.all():
-            return c1 + (x1,)
-        return tuple(None if x is None else np.where(use1, y, x)
-                     for x, y in zip(c0 + (x0,), c1 + (x1,)))
+        s = np.where(use1, s1, s0) if use1.any() else s0
+        c = _cross(r3, np.broadcast_to(s, r3.shape))
+        if pg.omega_d_method != 'analytic':
+            return s, None, None, c
+        ds, dds = self._derivs(use1, dr3, ddr3, ref)
+        return s, ds, dds, c
 
     def _finite_difference(self, R_d):
         """Ω_d,k = log(R_d,k−1ᵀR_d,k)/h (eq. 45), Ω̇_d,k = (Ω_d,k − Ω_d,k−1)/h, warm start."""
@@ -473,11 +508,17 @@ class BatchClosedLoop:
             tol = pl.newton_tol * np.maximum(np.maximum(np.abs(a0), np.abs(a1)), np.abs(a2))
             active = np.ones(self.n, dtype=bool)
             it = 0
+            jdiag = m01 == 0.0 and m02 == 0.0 and m12 == 0.0  # skip the zero products
             while True:
                 s = f0 * a0 + f1 * a1 + f2 * a2
-                g0 = a0 + a1 * f2 - a2 * f1 + f0 * s - (m00 * f0 + m01 * f1 + m02 * f2)
-                g1 = a1 + a2 * f0 - a0 * f2 + f1 * s - (m01 * f0 + m11 * f1 + m12 * f2)
-                g2 = a2 + a0 * f1 - a1 * f0 + f2 * s - (m02 * f0 + m12 * f1 + m22 * f2)
+                if jdiag:
+                    g0 = a0 + a1 * f2 - a2 * f1 + f0 * (s - m00)
+                    g1 = a1 + a2 * f0 - a0 * f2 + f1 * (s - m11)
+                    g2 = a2 + a0 * f1 - a1 * f0 + f2 * (s - m22)
+                else:
+                    g0 = a0 + a1 * f2 - a2 * f1 + f0 * s - (m00 * f0 + m01 * f1 + m02 * f2)
+                    g1 = a1 + a2 * f0 - a0 * f2 + f1 * s - (m01 * f0 + m11 * f1 + m12 * f2)
+                    g2 = a2 + a0 * f1 - a1 * f0 + f2 * s - (m02 * f0 + m12 * f1 + m22 * f2)
                 active &= ~((np.abs(g0) <= tol) & (np.abs(g1) <= tol) & (np.abs(g2) <= tol))
                 if not active.any():
                     break
@@ -485,14 +526,17 @@ class BatchClosedLoop:
                     failed = active.copy()
                     break
                 d00 = s + f0 * a0 - m00
-                d01 = f0 * a1 - a2 - m01
-                d02 = f0 * a2 + a1 - m02
-                d10 = f1 * a0 + a2 - m01
                 d11 = s + f1 * a1 - m11
-                d12 = f1 * a2 - a0 - m12
-                d20 = f2 * a0 - a1 - m02
-                d21 = f2 * a1 + a0 - m12
                 d22 = s + f2 * a2 - m22
+                d01 = f0 * a1 - a2
+                d02 = f0 * a2 + a1
+                d10 = f1 * a0 + a2
+                d12 = f1 * a2 - a0
+                d20 = f2 * a0 - a1
+                d21 = f2 * a1 + a0
+                if not jdiag:
+                    d01, d02, d10 = d01 - m01, d02 - m02, d10 - m01
+                    d12, d20, d21 = d12 - m12, d20 - m02, d21 - m12
                 c00 = d11 * d22 - d12 * d21
                 c01 = d02 * d21 - d01 * d22
                 c02 = d01 * d12 - d02 * d11
@@ -506,12 +550,17 @@ class BatchClosedLoop:
                                + (d00 * d11 - d01 * d10) * g2)
                 f0, f1, f2 = n0, n1, n2
                 it += 1
-            t2 = f0 * f0 + f1 * f1 + f2 * f2
+            self.last_newton_iterations = it
+            q00, q11, q22 = f0 * f0, f1 * f1, f2 * f2
+            t2 = q00 + q11 + q22
             k2 = 2.0 / (1.0 + t2)
             s01, s02, s12 = f0 * f1, f0 * f2, f1 * f2
-            X = np.stack((np.stack((k2 * (f0 * f0 - t2), k2 * (s01 - f2), k2 * (s02 + f1))),
-                          np.stack((k2 * (s01 + f2), k2 * (f1 * f1 - t2), k2 * (s12 - f0))),
-                          np.stack((k2 * (s02 - f1), k2 * (s12 + f0), k2 * (f2 * f2 - t2)))))
+            X = np.empty((3, 3, self.n))
+            for (i, j), val in zip(((0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2), (2, 0),
+                                    (2, 1), (2, 2)),
+                                   (q00 - t2, s01 - f2, s02 + f1, s01 + f2, q11 - t2, s12 - f0,
+                                    s02 - f1, s12 + f0, q22 - t2)):
+                np.multiply(k2, val, out=X[i, j])
         else:
             p0, p1, p2 = h * W
             th2 = p0 * p0 + p1 * p1 + p2 * p2
@@ -540,15 +589,27 @@ class BatchClosedLoop:
         return Rn, b + h * v, vn, Wn, failed
 
     # -- driver ----------------------------------------------------------------------
+    def _block_kernel(self, lo: int, hi: int) -> 'BatchClosedLoop':
+        """A shallow copy that runs vehicles lo … hi−1 (its own s_d / history state)."""
+        ker = copy.copy(self)
+        ker.n = hi - lo
+        if self.kR.shape[1] > 1:
+            ker.kR, ker.kW = self.kR[:, lo:hi], self.kW[:, lo:hi]
+        ker.reset()
+        return ker
+
     def run(self, state0: BatchState, steps: int | None = None, log_fields=(),
             Phi_tol: float = math.radians(1.0), pos_tol: float = 0.05,
-            progress=None) -> BatchResult:
+            progress=None, block: int = 10000) -> BatchResult:
         """Simulate ``steps`` steps (default: the scenario's) from ``state0``.
 
         Control instants t_k = k h, k = 0 … steps; the command at t_steps is computed (and
         logged) but not integrated, as in run_closed_loop. ``log_fields``: names from
         :data:`LOG_FIELDS` to keep per step (memory: (steps+1)·N·size). ``Phi_tol`` (rad),
         ``pos_tol`` (m): thresholds of BatchResult.last_bad_*. ``progress``: callable(k, n).
+        ``block``: vehicles per block; each step runs the fleet block by block so the
+        temporaries stay in cache (on this machine an element costs ~0.4 ns in a 2000-long
+        array and ~1.3 ns in a 10⁴-long one; docs/performance.md).
         """
         n = self.n
         if state0.n != n:
@@ -559,13 +620,19 @@ class BatchClosedLoop:
         self.reset()
         steps = self.sc.sim.steps if steps is None else int(steps)
         h = self.h
-        R = np.ascontiguousarray(np.transpose(np.asarray(state0.R, float), (1, 2, 0)))
-        b = np.ascontiguousarray(np.asarray(state0.b, float).T)
-        v = np.ascontiguousarray(np.asarray(state0.v, float).T)
-        W = np.ascontiguousarray(np.asarray(state0.Omega, float).T)
+        R = np.asarray(state0.R, float)
+        b, v, W = (np.asarray(x, float) for x in (state0.b, state0.v, state0.Omega))
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(b)) and np.all(np.isfinite(v))
                 and np.all(np.isfinite(W))):
             raise ValueError('state0 must be finite')
+        block = max(1, int(block))
+        edges = list(range(0, n, block)) + [n]
+        blocks = []
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            blocks.append([lo, hi, self._block_kernel(lo, hi),
+                           np.ascontiguousarray(np.transpose(R[lo:hi], (1, 2, 0))),
+                           np.ascontiguousarray(b[lo:hi].T), np.ascontiguousarray(v[lo:hi].T),
+                           np.ascontiguousarray(W[lo:hi].T)])
         shapes = {'b': (3,), 'v': (3,), 'R': (3, 3), 'Omega': (3,), 'R_d': (3, 3),
                   'Omega_d': (3,), 'dOmega_d': (3,), 'phi_c': (3,), 'f_cmd': (),
                   'tau_cmd': (3,), 'f_applied': (), 'tau_applied': (3,), 'rotor_speed': (4,),
@@ -576,62 +643,76 @@ class BatchClosedLoop:
                           max_f_cmd=np.full(n, -np.inf), max_tau_cmd=np.zeros(n),
                           max_tau_applied=np.zeros(n), last_bad_Phi=np.full(n, -1),
                           last_bad_pos=np.full(n, -1), diverged=np.zeros(n, dtype=bool),
+                          Phi0=np.zeros(n), Phi_final=np.zeros(n), pos_err_final=np.zeros(n),
                           Phi_tol=Phi_tol, pos_tol=pos_tol)
-        div = res.diverged
         for k in range(steps + 1):
-            t = k * h
-            ref = with_heading(self.traj.sample(t), self.pg.default_yaw)
-            phi, f, R_d, Omega_d, dOmega_d = self._position(R, b, v, W, ref)
-            Q = _matTmat(R_d, R)
-            QtWd = _matTvec(Q, Omega_d)
-            QtdWd = _matTvec(Q, dOmega_d)
-            if self.attitude == 'finite_time':
-                tau = self._finite_time(Q, W - QtWd, QtWd, QtdWd)
-            else:
-                tau = self._lee(Q, W, QtWd, QtdWd)
-            bad = ~np.isfinite(f + tau[0] + tau[1] + tau[2])
-            if bad.any():
-                div |= bad
-                f = np.where(bad, 0.0, f)
-                tau = np.where(bad, 0.0, tau)
-            wsq, fa, taua, sat = self._mix(f, tau)
-            Phi = principal_angle_soa(Q)
-            bt = b - ref.b[:, None]
-            pe = np.sqrt(_dot(bt, bt))
-            tn = np.sqrt(_dot(tau, tau))
-            ok = ~div
-            np.maximum(res.max_f_cmd, np.where(ok, f, -np.inf), out=res.max_f_cmd)
-            np.maximum(res.max_tau_cmd, np.where(ok, tn, 0.0), out=res.max_tau_cmd)
-            np.maximum(res.max_tau_applied, np.where(ok, np.sqrt(_dot(taua, taua)), 0.0),
-                       out=res.max_tau_applied)
-            res.last_bad_Phi[~(Phi < Phi_tol)] = k
-            res.last_bad_pos[~(pe < pos_tol)] = k
-            if k == 0:
-                res.Phi0 = Phi
-            if log:
-                row = {'b': b, 'v': v, 'R': R, 'Omega': W, 'R_d': R_d, 'Omega_d': Omega_d,
-                       'dOmega_d': dOmega_d, 'phi_c': phi, 'f_cmd': f, 'tau_cmd': tau,
-                       'f_applied': fa, 'tau_applied': taua, 'rotor_speed': np.sqrt(wsq),
-                       'Phi': Phi, 'pos_err': bt, 'vel_err': v - ref.v[:, None],
-                       's_d_branch': self.branch, 'saturated': sat}
-                for name in log:
-                    x = row[name]
-                    log[name][k] = np.moveaxis(x, tuple(range(x.ndim - 1)),
-                                               tuple(range(1, x.ndim))) if x.ndim > 1 else x
+            ref = with_heading(self.traj.sample(k * h), self.pg.default_yaw)
+            for blk in blocks:
+                self._step_block(blk, ref, k, steps, res)
             if progress is not None:
                 progress(k, steps)
-            if k == steps:
-                break
-            R, b, v, W, failed = self._lgvi(R, b, v, W, fa, taua)
-            newly = failed | ~np.isfinite(_dot(b, b) + _dot(v, v) + _dot(W, W) + R[0, 0])
-            if newly.any():
-                div |= newly
-                # freeze a diverged vehicle at a benign hover so it cannot poison the rest
-                R[:, :, newly] = np.eye(3)[:, :, None]
-                b[:, newly], v[:, newly], W[:, newly] = 0.0, 0.0, 0.0
-        res.Phi_final = Phi
-        res.pos_err_final = pe
-        res.switches = self.switches.copy()
-        res.final = BatchState(R=np.transpose(R, (2, 0, 1)).copy(), b=b.T.copy(),
-                               v=v.T.copy(), Omega=W.T.copy())
+        res.switches = np.concatenate([blk[2].switches for blk in blocks])
+        res.final = BatchState(
+            R=np.concatenate([np.transpose(blk[3], (2, 0, 1)) for blk in blocks]),
+            b=np.concatenate([blk[4].T for blk in blocks]),
+            v=np.concatenate([blk[5].T for blk in blocks]),
+            Omega=np.concatenate([blk[6].T for blk in blocks]))
         return res
+
+    @staticmethod
+    def _step_block(blk, ref, k: int, steps: int, res: BatchResult) -> None:
+        """Control (and, unless k == steps, integrate) one block at t_k; update ``res``."""
+        lo, hi, ker, R, b, v, W = blk
+        phi, f, R_d, Omega_d, dOmega_d = ker._position(R, b, v, W, ref)
+        Q = _matTmat(R_d, R)
+        QtWd = _matTvec(Q, Omega_d)
+        QtdWd = _matTvec(Q, dOmega_d)
+        if ker.attitude == 'finite_time':
+            tau = ker._finite_time(Q, W - QtWd, QtWd, QtdWd)
+        else:
+            tau = ker._lee(Q, W, QtWd, QtdWd)
+        div = res.diverged[lo:hi]
+        bad = ~np.isfinite(f + tau[0] + tau[1] + tau[2])
+        if bad.any():
+            div |= bad
+            f = np.where(bad, 0.0, f)
+            tau = np.where(bad, 0.0, tau)
+        wsq, fa, taua, sat = ker._mix(f, tau)
+        Phi = principal_angle_soa(Q)
+        bt = b - ref.b[:, None]
+        pe = np.sqrt(_dot(bt, bt))
+        if div.any():
+            ok = ~div
+            f, Phi, pe = np.where(ok, f, -np.inf), np.where(ok, Phi, 0.0), np.where(ok, pe, 0.0)
+            tau, taua = np.where(ok, tau, 0.0), np.where(ok, taua, 0.0)
+        np.maximum(res.max_f_cmd[lo:hi], f, out=res.max_f_cmd[lo:hi])
+        np.maximum(res.max_tau_cmd[lo:hi], np.sqrt(_dot(tau, tau)), out=res.max_tau_cmd[lo:hi])
+        np.maximum(res.max_tau_applied[lo:hi], np.sqrt(_dot(taua, taua)),
+                   out=res.max_tau_applied[lo:hi])
+        res.last_bad_Phi[lo:hi][~(Phi < res.Phi_tol)] = k
+        res.last_bad_pos[lo:hi][~(pe < res.pos_tol)] = k
+        if k == 0:
+            res.Phi0[lo:hi] = Phi
+        if k == steps:
+            res.Phi_final[lo:hi] = Phi
+            res.pos_err_final[lo:hi] = pe
+        if res.log:
+            row = {'b': b, 'v': v, 'R': R, 'Omega': W, 'R_d': R_d, 'Omega_d': Omega_d,
+                   'dOmega_d': dOmega_d, 'phi_c': phi, 'f_cmd': f, 'tau_cmd': tau,
+                   'f_applied': fa, 'tau_applied': taua, 'rotor_speed': np.sqrt(wsq),
+                   'Phi': Phi, 'pos_err': bt, 'vel_err': v - ref.v[:, None],
+                   's_d_branch': ker.branch, 'saturated': sat}
+            for name, arr in res.log.items():
+                x = row[name]
+                arr[k, lo:hi] = (np.moveaxis(x, tuple(range(x.ndim - 1)), tuple(range(1, x.ndim)))
+                                 if x.ndim > 1 else x)
+        if k == steps:
+            return
+        R, b, v, W, failed = ker._lgvi(R, b, v, W, fa, taua)
+        newly = failed | ~np.isfinite(_dot(b, b) + _dot(v, v) + _dot(W, W) + R[0, 0])
+        if newly.any():
+            div |= newly
+            # freeze a diverged vehicle at a benign hover so it cannot poison the rest
+            R[:, :, newly] = np.eye(3)[:, :, None]
+            b[:, newly], v[:, newly], W[:, newly] = 0.0, 0.0, 0.0
+        blk[3:] = [R, b, v, W]
