@@ -32,7 +32,7 @@ from quad_geometric_control.ros.recorder_node import GRAPH_TOPICS, BagSink
 from quad_geometric_control.tools.bag_analysis import (AnalysisError, log_from_bag,
                                                        read_bag, recover_bag)
 from quad_geometric_control.tools.plots import FIGURES
-from test_recorder import fly, log_of, stop, wait_for
+from test_recorder import fast_discovery, fly, log_of, stop, wait_for  # noqa: F401
 
 SCENARIO = CONFIG / 'paper_helix.yaml'
 H_NS = 10_000_000
@@ -186,7 +186,7 @@ def test_sigkill_keeps_what_was_flushed(tmp_path, storage):
         assert sum(1 for _ in read_ros2_messages(str(fixed / 'fixed.mcap'))) == 2000
 
 
-def test_analyze_a_recorded_flight_equals_the_offline_run(tmp_path):
+def test_analyze_a_recorded_flight_equals_the_offline_run(tmp_path, fast_discovery):
     duration = 1.0
     sc = _scenario(duration)
     _, m_off = run_closed_loop(sc)

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import rclpy
 import yaml
 from rclpy.context import Context
@@ -38,10 +39,36 @@ SCENARIO = CONFIG / 'paper_helix.yaml'
 H_NS = 10_000_000
 CHAIN = ('odom', 'reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
 STAGE_TOPICS = ('reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
-RETRY_S = 1.0   # the simulator's re-send period of a waiting step, in these tests
+SETTLE_S = 1.0  # the simulator's wait after its start gate opens (as qgc-bringup)
 
 
 # -- helpers (test_bag_analysis uses them too) --------------------------------------------
+FAST_DISCOVERY_XML = '''<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com">
+  <participant profile_name="qgc_test_discovery" is_default_profile="true">
+    <rtps><builtin><discovery_config>
+      <initialAnnouncements><count>20</count><period><nanosec>100000000</nanosec></period>
+      </initialAnnouncements>
+      <leaseAnnouncement><nanosec>250000000</nanosec></leaseAnnouncement>
+      <leaseDuration><sec>5</sec></leaseDuration>
+    </discovery_config></builtin></rtps>
+  </participant>
+</profiles>
+'''
+
+
+@pytest.fixture
+def fast_discovery(tmp_path, monkeypatch):
+    """Fast DDS announces participants every 0.25 s instead of 3 s (for this test's
+    processes only). With ~10 participants starting at once on 2 CPUs, a participant
+    sometimes misses the others' first announcements and then finds them only at the
+    next periodic one - seen here as a reader matching a publisher 3 s late."""
+    xml = tmp_path / 'fastdds_discovery.xml'
+    xml.write_text(FAST_DISCOVERY_XML)
+    monkeypatch.setenv('FASTDDS_DEFAULT_PROFILES_FILE', str(xml))
+    return xml
+
+
 def start_recorder(tmp: Path, domain: int, name: str, namespace: str = '', **params):
     """The recorder as its own process; ``params`` as ``-p`` (no scenario block names it)."""
     cmd = [sys.executable, '-m', 'quad_geometric_control.ros.recorder_node', '--ros-args',
@@ -70,11 +97,6 @@ def wait_for(pred, timeout_s: float, probe=None) -> bool:
         else:
             time.sleep(0.02)
     return pred()
-
-
-def matched_all(tmp: Path, name: str, topics) -> bool:
-    text = log_of(tmp, name)
-    return all(f'{t}: 1 publisher(s) matched' in text for t in topics)
 
 
 def stop(p: subprocess.Popen, sig=signal.SIGINT, timeout_s: float = 15.0) -> int:
@@ -109,9 +131,6 @@ class RawProbe:
                 message_class(ros_type), t, lambda raw, t=t: self._on(t, raw), sub_qos,
                 raw=True)
 
-    def matched(self, topics) -> bool:
-        return all(self.subs[t].get_publisher_count() >= 1 for t in topics)
-
     def _on(self, topic: str, raw: bytes) -> None:
         self.raw[topic].append(raw)
         if topic == '/clock':
@@ -144,43 +163,31 @@ def odom_stamp(raw: bytes) -> int:
 
 def fly(tmp: Path, domain: int, recorders: dict, duration: float, namespace: str = '',
         probe: RawProbe | None = None):
-    """Start a lockstep flight so that every reader has matched every publisher before that
-    publisher's first message of the flight (a volatile reader that matches late misses
-    what went before - for ``ros2 bag record`` as much as for us):
+    """A lockstep flight whose every reader has matched every publisher before t_1.
 
-    1. the recorders (``recorders``: name → params), guidance, position and attitude
-       control; wait until the recorders and the probe matched the stages' publishers;
-    2. the simulator (re-sending odom t_0 every RETRY_S while it waits for a rotor
-       command); wait until they matched odom and /clock;
-    3. the mixer, which closes the loop at the simulator's next re-send of t_0 (<= RETRY_S
-       later, time for the recorders to match it too).
-
-    Returns (graph, recorder processes); the caller stops them (in a finally)."""
+    A volatile reader that matches a publisher late misses what went before (for
+    ``ros2 bag record`` as much as for us); on this loaded 2-core machine discovery took up
+    to 3 s. So the simulator's start gate holds t_0 until it sees every stage, recorder
+    and the probe subscribed to the chain topics, plus a settle time for the others to
+    find each other; meanwhile it re-sends t_0 (the copies of t_0 reach each reader from
+    its match on, so their number differs between readers; t_1 .. t_N are exact).
+    ``recorders``: name → params. Returns (graph, recorder processes); the caller stops
+    them (in a finally)."""
     g = Graph(domain, SCENARIO, tmp, namespace=namespace)
     procs = {n: start_recorder(tmp, domain, n, namespace, **p) for n, p in recorders.items()}
     g.procs.update({f'rec:{n}': p for n, p in procs.items()})  # close() stops them too
-    for name in ('guidance', 'position_control', 'attitude_control'):
-        g.start(name, f'{name}_node')
-
-    def matched(topics):
-        return all(matched_all(tmp, n, [f'{namespace}/{t}' if t[0] != '/' else t
-                                         for t in topics]) for n in procs) and (
-            probe is None or probe.matched([t for t in topics if t in probe.subs]))
-
-    def wait_matched(topics, what):
-        assert wait_for(lambda: matched(topics), 40.0, probe), \
-            f'recorders did not match {what}:\n' + '\n'.join(log_of(tmp, n) for n in procs)
-
-    wait_matched(('reference', 'attitude_target', 'wrench_cmd', 'planned_path'), 'the stages')
-    g.start('simulator', 'simulator_node', duration=duration, retry_s=RETRY_S,
-            stats_file=str(tmp / 'sim_stats.json'))
-    wait_matched(('odom', '/clock'), 'the simulator')
-    g.start('mixer', 'mixer_node')
+    g.start_controllers()
+    readers = len(procs) + (probe is not None)
+    gate = {'odom': 3, 'reference': 1, 'attitude_target': 1, 'wrench_cmd': 1, 'rotor_cmd': 1}
+    g.start('simulator', 'simulator_node', duration=duration, stats_file=str(
+        tmp / 'sim_stats.json'), start_gate=','.join(f'{t}:{k + readers}' for t, k in
+                                                     gate.items()),
+        start_settle_s=SETTLE_S)
     return g, procs
 
 
 # -- tests --------------------------------------------------------------------------------
-def test_flight_recorded_to_mcap_and_sqlite3(tmp_path):
+def test_flight_recorded_to_mcap_and_sqlite3(tmp_path, fast_discovery):
     domain, ns, duration = fresh_domain_id(), '/uav1', 1.0
     N = int(round(duration / 0.01))
     bags = {'rec_mcap': tmp_path / 'bag_mcap', 'rec_sqlite': tmp_path / 'bag_sqlite'}
@@ -225,18 +232,15 @@ def test_flight_recorded_to_mcap_and_sqlite3(tmp_path):
             assert stamps == set(range(0, (N + 1) * H_NS, H_NS)), (t, len(stamps))
         clocks = {clock_ns_from_cdr(m.raw) for m in c.on('/clock')}
         assert clocks == set(range(0, (N + 1) * H_NS, H_NS))
-        # raw counts equal what was published. fly() started the graph so that every
-        # reader, the probe included, matched the stages' publishers and the simulator's
-        # before their first message: the probe's counts are exact for reference,
-        # attitude_target, wrench_cmd, and for odom and /clock after t_0 (the simulator
-        # re-sends t_0 while the readers match it, each gets the copies sent after its
-        # match). rotor_cmd: the mixer starts last; the two recorders are compared below.
-        for t in ('reference', 'attitude_target', 'wrench_cmd'):
-            assert counts[f'{ns}/{t}'] == len(probe.raw[t]), (n, t)
-        for t, key, stamp in ((f'{ns}/odom', 'odom', odom_stamp),
-                              ('/clock', '/clock', clock_ns_from_cdr)):
-            assert sorted(m.raw for m in c.on(t) if stamp(m.raw) > 0) == \
-                sorted(r for r in probe.raw[key] if stamp(r) > 0), (n, t)
+        # raw counts equal what was published: every reader (the probe too) matched every
+        # publisher before t_1 (fly()), so from t_1 on the probe's copies are exactly the
+        # recorders'; copies of t_0 go out while the graph discovers itself (see fly()).
+        for t in CHAIN + ('/clock',):
+            topic = t if t.startswith('/') else f'{ns}/{t}'
+            stamp = clock_ns_from_cdr if t == '/clock' else (
+                lambda r, typ=c.topics[topic].msgtype: header_stamp(typ, r))
+            assert sorted(m.raw for m in c.on(topic) if stamp(m.raw) > 0) == \
+                sorted(r for r in probe.raw[t] if stamp(r) > 0), (n, t)
         # and the simulator's own invariant: each odom goes out with a /clock of its stamp
         odom_k = sorted(odom_stamp(m.raw) for m in c.on(f'{ns}/odom'))
         assert odom_k == sorted(clock_ns_from_cdr(m.raw) for m in c.on('/clock'))
@@ -277,18 +281,18 @@ def test_flight_recorded_to_mcap_and_sqlite3(tmp_path):
             assert {'history', 'depth', 'deadline', 'lifespan', 'liveliness',
                     'liveliness_lease_duration', 'avoid_ros_namespace_conventions'} <= set(q)
         assert by_name[f'{ns}/odom']['topic_metadata']['type'] == 'nav_msgs/msg/Odometry'
-    # both storages received the same bytes, but for the simulator's copies of t_0 (above)
+    # both storages received the same bytes, but for the copies of t_0 (above)
 
     def comparable(c):
-        sim0 = {(f'{ns}/odom', m.raw) for m in c.on(f'{ns}/odom')
-                if header_stamp('nav_msgs/msg/Odometry', m.raw) == 0} | \
-               {('/clock', m.raw) for m in c.on('/clock') if clock_ns_from_cdr(m.raw) == 0}
-        return sorted((m.topic, m.raw) for m in c.messages if (m.topic, m.raw) not in sim0)
+        def at_t0(m):
+            if m.topic == '/clock':
+                return clock_ns_from_cdr(m.raw) == 0
+            if m.topic.rsplit('/', 1)[-1] in CHAIN:
+                return header_stamp(c.topics[m.topic].msgtype, m.raw) == 0
+            return False
+        return sorted((m.topic, m.raw) for m in c.messages if not at_t0(m))
     a, b = (comparable(contents[n]) for n in bags)
     assert a == b
-    ca, cb = contents['rec_mcap'].counts(), contents['rec_sqlite'].counts()
-    assert {t: k for t, k in ca.items() if t not in (f'{ns}/odom', '/clock')} == \
-        {t: k for t, k in cb.items() if t not in (f'{ns}/odom', '/clock')}
     # the MCAP file reads with the independent mcap + mcap_ros2 reader, same contents
     from mcap_ros2.reader import read_ros2_messages
     mc = list(read_ros2_messages(str(bags['rec_mcap'] / 'bag_mcap.mcap')))
@@ -304,7 +308,7 @@ def test_flight_recorded_to_mcap_and_sqlite3(tmp_path):
                                              if k}
 
 
-def test_signals_mid_flight_leave_readable_bags(tmp_path):
+def test_signals_mid_flight_leave_readable_bags(tmp_path, fast_discovery):
     domain = fresh_domain_id()
     h_flush = 0.1
     bags = {n: tmp_path / n for n in ('int_mcap', 'term_sqlite', 'kill_mcap', 'kill_sqlite')}
@@ -320,18 +324,28 @@ def test_signals_mid_flight_leave_readable_bags(tmp_path):
     try:
         g, procs = fly(tmp_path, domain, params, 1000.0, probe=probe)
         assert wait_for(lambda: probe.sim_ns() >= 50 * H_NS, 60.0, probe), g.log('simulator')
+        sim = g.procs['simulator']
+        # 1. SIGKILL while the flight runs: what is left is the loss bound
         wall_kill = time.monotonic()
         t_kill = probe.sim_ns()
-        sigs = {'int_mcap': signal.SIGINT, 'term_sqlite': signal.SIGTERM,
-                'kill_mcap': signal.SIGKILL, 'kill_sqlite': signal.SIGKILL}
-        for n, s in sigs.items():
-            procs[n].send_signal(s)
+        for n in ('kill_mcap', 'kill_sqlite'):
+            procs[n].send_signal(signal.SIGKILL)
         t_kill_after = probe.sim_ns()
         wait_for(lambda: False, 0.3, probe)
-        assert g.procs['simulator'].poll() is None, 'the flight ended before the kill'
+        # 2. SIGINT / SIGTERM with the simulator paused (SIGSTOP), so that "the simulator's
+        #    time at the signal" is one number: the stamp of the last odom it published,
+        #    which the probe has had time to receive
+        sim.send_signal(signal.SIGSTOP)
+        wait_for(lambda: False, 0.5, probe)
+        t_stop = probe.sim_ns()
+        procs['int_mcap'].send_signal(signal.SIGINT)
+        procs['term_sqlite'].send_signal(signal.SIGTERM)
         rcs = {n: p.wait(timeout=15) for n, p in procs.items()}
+        sim.send_signal(signal.SIGCONT)
+        assert sim.poll() is None, 'the flight ended before the signals'
     finally:
         if g is not None:
+            g.procs['simulator'].send_signal(signal.SIGCONT)
             g.close()
         probe.close()
     assert rcs['int_mcap'] == 0 and rcs['term_sqlite'] == 0, rcs
@@ -340,17 +354,19 @@ def test_signals_mid_flight_leave_readable_bags(tmp_path):
         c = read_bag(bags[n])
         assert c.complete and (bags[n] / 'metadata.yaml').exists()
         assert 'bag closed' in log_of(tmp_path, n)
-        last = max(header_stamp('nav_msgs/msg/Odometry', m.raw) for m in c.on('/odom'))
-        # the simulator's time at the signal is what the probe had seen of /clock when
-        # the signal was sent (t_kill) - within one control step of the bag's last odom
-        assert t_kill - H_NS <= last <= max(t_kill, t_kill_after) + H_NS, (n, last, t_kill)
+        last = max(odom_stamp(m.raw) for m in c.on('/odom'))
+        # within one control step of the simulator's time at the signal (in fact equal:
+        # nothing the recorder had received is dropped when it closes)
+        assert t_stop - H_NS <= last <= t_stop, (n, last, t_stop)
+        stamps = sorted({odom_stamp(m.raw) for m in c.on('/odom')})
+        assert stamps == list(range(0, last + 1, H_NS))
     for n in ('kill_mcap', 'kill_sqlite'):
         c = read_bag(bags[n])
         assert not c.complete and not (bags[n] / 'metadata.yaml').exists()
         last = max(header_stamp('nav_msgs/msg/Odometry', m.raw) for m in c.on('/odom'))
         # the loss bound: whatever was received flush_period_s (wall) before the kill is
-        # on disk (plus a margin for the probe's own delivery delay)
-        t_bound = probe.sim_ns_at(wall_kill - h_flush - 0.05)
+        # on disk (plus 0.1 s for the recorder's delivery lag behind the probe)
+        t_bound = probe.sim_ns_at(wall_kill - h_flush - 0.1)
         assert t_bound - H_NS <= last <= t_kill_after + H_NS, (n, last, t_bound, t_kill)
         stamps = sorted({header_stamp('nav_msgs/msg/Odometry', m.raw) for m in c.on('/odom')})
         assert stamps == list(range(0, last + 1, H_NS))     # no hole in what was kept
@@ -396,14 +412,13 @@ def test_unwritable_paths_fail_at_start(tmp_path):
     assert list((tmp_path / 'exists').iterdir()) == []
 
 
-def test_disk_filling_up_while_recording_stops_cleanly(tmp_path):
+def test_disk_filling_up_while_recording_stops_cleanly(tmp_path, fast_discovery):
     """A 1 MB file system fills up mid-recording: the recorder says so, exits 1, and the
     bag keeps what was flushed before (readable as it is)."""
     mnt = tmp_path / 'small'
     mnt.mkdir()
     if subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=1m', 'tmpfs', str(mnt)],
                       capture_output=True).returncode != 0:
-        import pytest
         pytest.skip('cannot mount a small tmpfs here (needs root)')
     domain = fresh_domain_id()
     rec = pub = None
