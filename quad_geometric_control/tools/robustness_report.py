@@ -220,6 +220,7 @@ def write_plots(out: Path, rows, logs) -> list[str]:
     keys = sorted({(s, law) for s, law, _ in logs})
     for scen, law in keys:
         fig, ax = plt.subplots(figsize=(8, 4.5))
+        ax.set_prop_cycle(color=plt.cm.tab20(np.linspace(0.0, 1.0, len(CASES))))
         for case in CASES:
             if (scen, law, case.name) in logs:
                 t, e = logs[(scen, law, case.name)]
