@@ -25,13 +25,20 @@ definitions and RIHS01 hashes from the rosbags typestore of ROS 2 Kilted (identi
 Jazzy's for these types) so ``ros2 bag info/play``, Foxglove and PlotJuggler open it;
 offered QoS per topic in metadata (rosbag2 format version 9).
 
-Nothing lost: SIGINT/SIGTERM close the bag (index, footer, metadata.yaml) and log per-
-topic counts. On SIGKILL whatever was flushed stays on disk: at most the messages of the
-last ``flush_period_s`` of wall time are lost; the bag has no metadata.yaml then, and
-``tools.bag_analysis`` reads it as it is or rewrites it complete (``recover_bag``).
-A path that exists or cannot be written, or a full disk, is an error at start (exit 2,
-message on stderr), never a silent empty bag. A write error while recording (disk filled
-up) is logged, the bag is closed with what it has, and the node exits with status 1.
+Nothing lost: SIGINT/SIGTERM close the bag (index, footer, metadata.yaml) after taking
+what the middleware already delivered, and log per-topic counts. On SIGKILL whatever was
+flushed stays on disk: lost are at most the messages received in the last
+``flush_period_s`` of wall time (default 0.2 s; plus what the middleware had not handed
+over yet). Such a bag has no metadata.yaml (MCAP: no footer either); ``tools.bag_analysis``
+/ ``qgc-analyze`` read it as it is, and ``recover_bag`` / ``qgc-analyze --recover``
+rewrite it complete. A path that exists or cannot be created, or a disk with less than
+``min_free_mb`` free, is an error at start (exit 2, message on stderr), never a silent
+empty bag. A write error while recording (disk filled up) is logged, recording stops,
+the bag keeps what was flushed, and the node exits with status 1.
+
+Like ``ros2 bag record``, the recorder only gets messages published after it matched the
+publisher (the graph's topics are volatile, except the latched ones): start it before the
+flight, and let the simulator's ``start_gate`` count it (``qgc-bringup`` does).
 """
 from __future__ import annotations
 
