@@ -589,6 +589,22 @@ class BatchClosedLoop:
         return Rn, b + h * v, vn, Wn, failed
 
     # -- driver ----------------------------------------------------------------------
+    def desired_attitude(self, b, v, t: float = 0.0, R=None, Omega=None) -> np.ndarray:
+        """R_d (N, 3, 3) that eq. (17)–(21) give at time t for positions b and velocities
+        v (N, 3), NED; R (N,3,3), Omega (N,3) default to hover (I, 0) and matter only for
+        the 'body' s_d. Uses a fresh s_d branch (primary) and leaves this loop's state
+        untouched."""
+        ker = self._block_kernel(0, self.n)
+        n = self.n
+        R = np.repeat(np.eye(3)[None], n, 0) if R is None else np.asarray(R, float)
+        W = np.zeros((n, 3)) if Omega is None else np.asarray(Omega, float)
+        ref = with_heading(self.traj.sample(t), self.pg.default_yaw)
+        R_d = ker._position(np.ascontiguousarray(np.transpose(R, (1, 2, 0))),
+                            np.ascontiguousarray(np.asarray(b, float).T),
+                            np.ascontiguousarray(np.asarray(v, float).T),
+                            np.ascontiguousarray(W.T), ref)[2]
+        return np.transpose(R_d, (2, 0, 1)).copy()
+
     def _block_kernel(self, lo: int, hi: int) -> 'BatchClosedLoop':
         """A shallow copy that runs vehicles lo … hi−1 (its own s_d / history state)."""
         ker = copy.copy(self)

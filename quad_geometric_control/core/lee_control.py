@@ -105,7 +105,7 @@ class LeeAttitudeController:
 
 
 def match_peak_torque(sc, R0=None, steps: int | None = None, nominal: LeeGains = LEE_NOMINAL,
-                      s_range=(1e-3, 1e3), n_grid: int = 41):
+                      s_range=(0.05, 50.0), n_grid: int = 31):
     """Lee gains whose peak commanded ‖τ‖ equals the finite-time law's on a manoeuvre.
 
     The manoeuvre is the scenario ``sc`` (trajectory, initial state; ``R0`` (3,3)
@@ -131,18 +131,23 @@ def match_peak_torque(sc, R0=None, steps: int | None = None, nominal: LeeGains =
                         v=np.repeat(st1.v, n, 0), Omega=np.repeat(st1.Omega, n, 0))
         return BatchClosedLoop(sc, n, attitude='lee', lee_gains=gains).run(st, steps).max_tau_cmd
 
-    grid = np.geomspace(s_range[0], s_range[1], n_grid)
-    pk = peaks(grid)
-    for _ in range(2):
-        above = np.flatnonzero(pk >= target)
-        if above.size == 0 or above[0] == 0:
+    def bracket(grid, pk):
+        # upward crossings pk[i-1] < target <= pk[i]; the one nearest the nominal gains
+        # (s = 1) — very soft gains let the vehicle tumble, and the peak torque of a
+        # tumbling flight is not monotone in s
+        up = np.flatnonzero((pk[:-1] < target) & (pk[1:] >= target)) + 1
+        if up.size == 0:
             raise ValueError(f'match_peak_torque: target peak {target:.4g} N m not bracketed by '
                              f'scales {grid[0]:.3g}..{grid[-1]:.3g} (Lee peaks '
                              f'{pk.min():.4g}..{pk.max():.4g} N m)')
-        i = int(above[0])
-        if _ == 0:
-            grid = np.geomspace(grid[i - 1], grid[i], n_grid)
-            pk = peaks(grid)
+        return int(up[np.argmin(np.abs(np.log(grid[up])))])
+
+    grid = np.geomspace(s_range[0], s_range[1], n_grid)
+    pk = peaks(grid)
+    i = bracket(grid, pk)
+    grid = np.geomspace(grid[i - 1], grid[i], n_grid)
+    pk = peaks(grid)
+    i = bracket(grid, pk)
     lo, hi = grid[i - 1], grid[i]
     w = (target - pk[i - 1]) / (pk[i] - pk[i - 1]) if pk[i] > pk[i - 1] else 1.0
     s = float(math.exp(math.log(lo) + w * (math.log(hi) - math.log(lo))))
