@@ -23,6 +23,8 @@ import numpy as np
 
 from . import disturbances as dist
 from .attitude_control import FiniteTimeAttitudeController, attitude_errors
+from .fast_control import (FastControlMixin, FastFiniteTimeAttitudeController, FastMixer,
+                           FastPositionController)
 from .lgvi import LGVI
 from .metrics import compute_metrics
 from .mixer import Mixer
@@ -32,7 +34,7 @@ from .so3 import matrix_from_quat_wxyz, principal_angle
 from .trajectory import trajectory_from_config
 from .types import FlatOutput, RigidBodyState
 
-__all__ = ['Stages', 'build_stages', 'with_heading', 'initial_state', 'run_closed_loop',
+__all__ = ['Stages', 'FastStages', 'build_stages', 'with_heading', 'initial_state', 'run_closed_loop',
            'LOG_FIELDS']
 
 
@@ -66,15 +68,30 @@ class Stages:
         return ref, target, f, tau, mix
 
 
-def build_stages(sc: Scenario, trajectory=None, attitude=None) -> Stages:
+class FastStages(FastControlMixin, Stages):
+    """Stages whose ``control`` is the fast step of core/fast_control.py (same results)."""
+
+
+def build_stages(sc: Scenario, trajectory=None, attitude=None, fast: bool = True) -> Stages:
     """Stages for a scenario; ``trajectory`` / ``attitude`` override the configured ones
-    (e.g. a baseline attitude law with the same ``update(state, target)`` contract)."""
+    (e.g. a baseline attitude law with the same ``update(state, target)`` contract).
+
+    ``fast`` (default) builds the float implementations of core/fast_control.py, which
+    agree with the reference stages to round-off (test/test_fast_path.py) and run ~10×
+    faster; ``fast=False`` builds the reference stages (the paper's equations on arrays).
+    """
     veh = sc.vehicle
     traj = trajectory if trajectory is not None else trajectory_from_config(sc.trajectory)
+    plant = LGVI(veh.mass, veh.J, sc.sim.h, g=veh.g, method=sc.sim.integrator)
+    if fast:
+        pos = FastPositionController(veh.mass, veh.g, sc.position, sc.sim.h)
+        att = (attitude if attitude is not None
+               else FastFiniteTimeAttitudeController(veh.J, sc.attitude))
+        return FastStages(traj, pos, att, FastMixer(veh.rotor), plant,
+                          sc.position.default_yaw)
     pos = PositionController(veh.mass, veh.g, sc.position, sc.sim.h)
     att = attitude if attitude is not None else FiniteTimeAttitudeController(veh.J, sc.attitude)
     mixer = Mixer(veh.rotor)
-    plant = LGVI(veh.mass, veh.J, sc.sim.h, g=veh.g, method=sc.sim.integrator)
     return Stages(traj, pos, att, mixer, plant, sc.position.default_yaw)
 
 

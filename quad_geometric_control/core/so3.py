@@ -22,7 +22,8 @@ import numpy as np
 
 __all__ = [
     'hat', 'vee', 'cross', 'exp_so3', 'log_so3', 'principal_angle', 'skew_part',
-    'quat_wxyz_from_matrix', 'matrix_from_quat_wxyz', 'quat_xyzw_from_matrix',
+    'quat_wxyz_from_matrix', 'quat_wxyz_from_elements', 'log_so3_elements',
+    'matrix_from_quat_wxyz', 'quat_xyzw_from_matrix',
     'matrix_from_quat_xyzw', 'is_rotation', 'project_to_so3', 'se3_matrix',
 ]
 
@@ -87,15 +88,24 @@ def log_so3(R) -> np.ndarray:
     well conditioned at every angle, including near 0 (where ``acos`` of the trace loses
     all precision, NOTES.md item 17) and near π (where the skew part vanishes).
     """
-    q = quat_wxyz_from_matrix(R)
-    w, x, y, z = q[0], q[1], q[2], q[3]
+    return np.array(log_so3_elements(R[0][0], R[0][1], R[0][2], R[1][0], R[1][1], R[1][2],
+                                     R[2][0], R[2][1], R[2][2]))
+
+
+def log_so3_elements(r00, r01, r02, r10, r11, r12, r20, r21, r22) -> tuple:
+    """:func:`log_so3` of the matrix given row by row as nine floats; returns a 3-tuple.
+
+    The scalar form lets the fast control path (core/fast_control.py) take the log map
+    without building small arrays; :func:`log_so3` calls it, so both agree bit for bit.
+    """
+    w, x, y, z = quat_wxyz_from_elements(r00, r01, r02, r10, r11, r12, r20, r21, r22)
     s = math.sqrt(x * x + y * y + z * z)
     if s < 1e-12:
         # θ ≈ 2 s/w; factor 2/w to first order (error O(s³))
         k = 2.0 / w
     else:
         k = 2.0 * math.atan2(s, w) / s
-    return np.array([k * x, k * y, k * z])
+    return (k * x, k * y, k * z)
 
 
 def principal_angle(Q) -> float:
@@ -104,9 +114,10 @@ def principal_angle(Q) -> float:
     Computed as the norm of the rotation vector (the log map), which equals the paper's
     formula but keeps full relative precision for Φ ≪ 1 (NOTES.md item 17).
     """
-    q = quat_wxyz_from_matrix(Q)
-    s = math.sqrt(q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    return 2.0 * math.atan2(s, q[0])
+    w, x, y, z = quat_wxyz_from_elements(Q[0][0], Q[0][1], Q[0][2], Q[1][0], Q[1][1],
+                                         Q[1][2], Q[2][0], Q[2][1], Q[2][2])
+    s = math.sqrt(x * x + y * y + z * z)
+    return 2.0 * math.atan2(s, w)
 
 
 def quat_wxyz_from_matrix(R) -> np.ndarray:
@@ -115,9 +126,12 @@ def quat_wxyz_from_matrix(R) -> np.ndarray:
     Shepperd's method: the largest of the four squared components is taken from the
     diagonal, the others from off-diagonal sums, so the result is accurate everywhere.
     """
-    r00, r01, r02 = R[0][0], R[0][1], R[0][2]
-    r10, r11, r12 = R[1][0], R[1][1], R[1][2]
-    r20, r21, r22 = R[2][0], R[2][1], R[2][2]
+    return np.array(quat_wxyz_from_elements(R[0][0], R[0][1], R[0][2], R[1][0], R[1][1],
+                                            R[1][2], R[2][0], R[2][1], R[2][2]))
+
+
+def quat_wxyz_from_elements(r00, r01, r02, r10, r11, r12, r20, r21, r22) -> tuple:
+    """:func:`quat_wxyz_from_matrix` of the matrix given row by row; returns (w, x, y, z)."""
     tr = r00 + r11 + r22
     if tr >= r00 and tr >= r11 and tr >= r22:
         s = 2.0 * math.sqrt(max(1.0 + tr, 0.0))
@@ -134,7 +148,7 @@ def quat_wxyz_from_matrix(R) -> np.ndarray:
     if w < 0.0:
         w, x, y, z = -w, -x, -y, -z
     n = math.sqrt(w * w + x * x + y * y + z * z)
-    return np.array([w / n, x / n, y / n, z / n])
+    return (w / n, x / n, y / n, z / n)
 
 
 def matrix_from_quat_wxyz(q) -> np.ndarray:
