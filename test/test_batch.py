@@ -1,0 +1,180 @@
+"""core/batch.py: the fleet closed loop equals the single-vehicle path, vehicle by vehicle.
+
+Every vehicle of a batch run is compared with core.closed_loop.run_closed_loop of a
+scenario holding that vehicle's initial state, on every logged signal, to 1e-9 — for each
+s_d method (with hysteresis switches actually happening), both Ω_d methods, both LGVI
+methods, both attitude laws, and with the mixer saturating. The tolerance is 1e-9 relative
+to the signal's scale (max(1, max |signal|)): torques reach 10²–10³ N·m with the
+unregularised law. Horizons are short (0.6–1.5 s) because the paper's set (ε = 0,
+finite-difference Ω̇_d, saturated yaw in every sample) amplifies round-off chaotically: the
+two paths drift apart from 1e-16 to ~1e-9 in about a second, which is sensitivity of the
+loop, not a difference of algorithm (the other sets stay at 1e-13). The SoA kernels (LGVI step,
+principal angle, rotation log) are checked against the scalar core functions.
+"""
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from quad_geometric_control.core.batch import (
+    BatchClosedLoop, BatchState, principal_angle_soa, rotation_log_soa)
+from quad_geometric_control.core.closed_loop import build_stages, run_closed_loop
+from quad_geometric_control.core.lee_control import LEE_NOMINAL, LeeAttitudeController
+from quad_geometric_control.core.lgvi import LGVI
+from quad_geometric_control.core.params import (
+    read_param_file, scenario_from_flat, validated_groups)
+from quad_geometric_control.core.so3 import (
+    exp_so3, log_so3, principal_angle, quat_wxyz_from_matrix)
+from quad_geometric_control.core.types import RigidBodyState
+
+CONFIG = Path(__file__).resolve().parents[1] / 'config'
+FIELDS = ('b', 'v', 'R', 'Omega', 'R_d', 'Omega_d', 'dOmega_d', 'phi_c', 'f_cmd', 'tau_cmd',
+          'f_applied', 'tau_applied', 'rotor_speed', 'Phi', 'pos_err', 'vel_err',
+          's_d_branch', 'saturated')
+
+
+def _scenario(name, **groups):
+    raw = read_param_file(CONFIG / name)
+    for grp, vals in groups.items():
+        raw.setdefault(grp, {}).update(vals)
+    return scenario_from_flat(validated_groups(raw), name=name)
+
+
+def _states(sc, rng, n, att=1.0, pos=0.3, vel=0.3, rate=0.5, offset=(0.0, 0.0, 0.0)):
+    R = np.array([exp_so3(rng.normal(size=3) * att) for _ in range(n)])
+    b = sc.sim.b0 + np.asarray(offset) + rng.normal(size=(n, 3)) * pos
+    return BatchState(R=R, b=b, v=rng.normal(size=(n, 3)) * vel,
+                      Omega=rng.normal(size=(n, 3)) * rate)
+
+
+def _single(sc, st, i, steps, law):
+    sim = replace(sc.sim, T=steps * sc.sim.h, b0=st.b[i], v0=st.v[i], Omega0=st.Omega[i],
+                  quat0_wxyz=quat_wxyz_from_matrix(st.R[i]))
+    sci = replace(sc, sim=sim)
+    att = LeeAttitudeController(sc.vehicle.J, LEE_NOMINAL) if law == 'lee' else None
+    log, _ = run_closed_loop(sci, stages=build_stages(sci, attitude=att))
+    return log
+
+
+CASES = {
+    # name: (config, overrides, law, steps, state options)
+    'paper: prop1, finite-difference, explicit': (
+        'paper_helix.yaml', {}, 'finite_time', 60, {}),
+    'tuned: body s_d, analytic, implicit, h = 1 ms': (
+        'helix_tuned.yaml', {}, 'finite_time', 200, {}),
+    'heading s_d, Lee law': (
+        'waypoint_flight.yaml', {}, 'lee', 150, {}),
+    'prop1 switching (thrust beyond horizontal)': (
+        'helix_tuned.yaml', {'position_control': {'s_d.method': 'prop1'}}, 'finite_time', 150,
+        {'offset': (2.0, 0.5, -1.2), 'pos': 0.03, 'vel': 0.03, 'att': 0.3}),
+    'prop2 switching (54.7 deg tilt)': (
+        'waypoint_flight.yaml', {'position_control': {'s_d.method': 'prop2'}}, 'finite_time',
+        150, {'offset': (-0.6, 0.6, -0.6), 'pos': 0.4}),
+    'prop2, finite-difference, Lee law': (
+        'paper_helix.yaml', {'position_control': {'s_d.method': 'prop2'}}, 'lee', 150,
+        {'pos': 0.5}),
+}
+
+
+@pytest.mark.parametrize('case', sorted(CASES))
+def test_batch_equals_single_vehicle(case):
+    cfg, over, law, steps, opts = CASES[case]
+    sc = _scenario(cfg, **over)
+    st = _states(sc, np.random.default_rng(7), 5, **opts)
+    res = BatchClosedLoop(sc, 5, attitude=law).run(st, steps, log_fields=FIELDS)
+    worst = 0.0
+    for i in range(st.n):
+        log = _single(sc, st, i, steps, law)
+        for name in FIELDS:
+            ref = np.asarray(log[name], float)
+            d = float(np.max(np.abs(ref - res.log[name][:, i])))
+            scale = max(1.0, float(np.max(np.abs(ref))))
+            assert d <= 1e-9 * scale, f'{case}: vehicle {i}, {name} differs by {d:.3e}'
+            worst = max(worst, d)
+    # the final states and the per-vehicle summaries agree with the logs
+    assert np.allclose(res.Phi0, res.log['Phi'][0]) and np.allclose(res.Phi_final,
+                                                                     res.log['Phi'][-1])
+    assert np.allclose(res.max_tau_cmd, np.linalg.norm(res.log['tau_cmd'], axis=2).max(0))
+    if 'switching' in case:
+        assert res.switches.sum() > 0, 'the case must exercise the s_d hysteresis'
+        assert np.any(res.log['s_d_branch'] == 1)
+    assert not res.diverged.any()
+
+
+def test_saturation_is_exercised_and_equal():
+    """Large attitude errors: the priority mixer saturates, and still agrees per vehicle."""
+    sc = _scenario('waypoint_flight.yaml')
+    st = _states(sc, np.random.default_rng(3), 4, att=2.5, rate=2.0)
+    res = BatchClosedLoop(sc, 4).run(st, 120, log_fields=FIELDS)
+    assert res.log['saturated'].mean() > 0.2
+    for i in range(st.n):
+        log = _single(sc, st, i, 120, 'finite_time')
+        for name in ('R', 'Omega', 'tau_applied', 'f_applied', 'rotor_speed'):
+            assert np.max(np.abs(log[name] - res.log[name][:, i])) <= 1e-9, name
+
+
+def test_blocks_do_not_change_results():
+    sc = _scenario('helix_tuned.yaml', position_control={'s_d.method': 'prop2'})
+    st = _states(sc, np.random.default_rng(5), 7, offset=(-0.6, 0.6, -0.6), pos=0.4)
+    a = BatchClosedLoop(sc, 7).run(st, 80)
+    b = BatchClosedLoop(sc, 7).run(st, 80, block=3)
+    assert np.array_equal(a.switches, b.switches)
+    for name in ('R', 'b', 'v', 'Omega'):
+        assert np.max(np.abs(getattr(a.final, name) - getattr(b.final, name))) <= 1e-12
+
+
+@pytest.mark.parametrize('method', ['implicit', 'explicit'])
+def test_soa_lgvi_step_equals_scalar_step(method):
+    sc = _scenario('waypoint_flight.yaml', simulator={'integrator': method})
+    rng = np.random.default_rng(11)
+    n = 50
+    st = _states(sc, rng, n, rate=3.0)
+    f = rng.uniform(0.0, 100.0, n)
+    tau = rng.normal(size=(n, 3)) * 2.0
+    loop = BatchClosedLoop(sc, n)
+    R, b, v, W, failed = loop._lgvi(np.transpose(st.R, (1, 2, 0)).copy(), st.b.T.copy(),
+                                    st.v.T.copy(), st.Omega.T.copy(), f, tau.T.copy())
+    assert not failed.any()
+    plant = LGVI(sc.vehicle.mass, sc.vehicle.J, sc.sim.h, g=sc.vehicle.g, method=method)
+    for i in range(n):
+        s1 = plant.step(RigidBodyState(R=st.R[i], b=st.b[i], v=st.v[i], Omega=st.Omega[i]),
+                        f[i], tau[i])
+        assert np.max(np.abs(s1.R - R[:, :, i])) < 1e-14
+        assert np.max(np.abs(s1.Omega - W[:, i])) < 1e-13
+        assert np.max(np.abs(s1.v - v[:, i])) < 1e-14
+        assert np.max(np.abs(s1.b - b[:, i])) < 1e-15
+
+
+def test_soa_angle_and_log_match_scalar_everywhere():
+    rng = np.random.default_rng(2)
+    angles = np.concatenate([[0.0, 1e-12, 1e-7, 1e-3, 1.0, 3.0],
+                             np.pi - np.array([1e-3, 1e-6, 1e-9, 0.0])])
+    Rs = []
+    for a in angles:
+        ax = rng.normal(size=3)
+        Rs.append(exp_so3(a * ax / np.linalg.norm(ax)))
+    Rs += [exp_so3(rng.normal(size=3)) for _ in range(30)]
+    M = np.transpose(np.array(Rs), (1, 2, 0))
+    phi = principal_angle_soa(M)
+    logs = rotation_log_soa(M)
+    for i, R in enumerate(Rs):
+        assert abs(phi[i] - principal_angle(R)) < 1e-12
+        ref = log_so3(R)
+        # near π the log is ±axis·π: compare the rotations they give
+        assert np.max(np.abs(exp_so3(logs[:, i]) - exp_so3(ref))) < 1e-12
+
+
+def test_bad_inputs_are_named():
+    sc = _scenario('waypoint_flight.yaml')
+    st = BatchState.from_scenario(sc, 3)
+    with pytest.raises(ValueError, match='vehicles'):
+        BatchClosedLoop(sc, 2).run(st, 2)
+    bad = BatchState(R=st.R, b=st.b.copy(), v=st.v, Omega=st.Omega)
+    bad.b[1, 0] = np.nan
+    with pytest.raises(ValueError, match='finite'):
+        BatchClosedLoop(sc, 3).run(bad, 2)
+    with pytest.raises(ValueError, match='log_fields'):
+        BatchClosedLoop(sc, 3).run(st, 2, log_fields=('nope',))
+    with pytest.raises(ValueError, match='attitude'):
+        BatchClosedLoop(sc, 3, attitude='pid')
