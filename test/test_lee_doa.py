@@ -1,0 +1,127 @@
+"""The Lee–Leok–McClamroch baseline (core/lee_control.py) and the qgc-doa study.
+
+* e_R and e_Ω against scipy's rotation vector (|e_R| = sin Φ about the error axis);
+* zero tracking error gives exactly the feed-forward torque Ω × JΩ + J Ω̇_d;
+* the law flies the paper's helix through the ordinary closed loop (build_stages accepts it);
+* gains matched to the finite-time law's peak torque do match it, on the damping-ratio curve;
+* the study's attitude samples are Haar-uniform, with the near-180° stratum;
+* ``qgc-doa`` on a small N: our law converges from every initial error below 179° —
+  hover reference, config/waypoint_flight.yaml gains (κ = 2, p = 1.1, k_p = 4.5,
+  L_Ω = 3.5 I, heading s_d, h = 0.01 s), c_τf = 0.016 m, horizon 10 s, converged =
+  Φ < 1° and ‖b̃‖ < 5 cm from some t_c ≤ 9 s on; it also converges within 0.1° of 180°.
+"""
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from quad_geometric_control.core.closed_loop import build_stages, run_closed_loop
+from quad_geometric_control.core.lee_control import (
+    LEE_NOMINAL, LeeAttitudeController, LeeGains, lee_errors, lee_torque)
+from quad_geometric_control.core.params import load_scenario
+from quad_geometric_control.core.so3 import cross, exp_so3
+from quad_geometric_control.core.types import AttitudeTarget, RigidBodyState
+from quad_geometric_control.tools import doa_study
+
+CONFIG = Path(__file__).resolve().parents[1] / 'config'
+J = np.diag([0.0820, 0.0845, 0.1377])
+
+
+def test_lee_errors_against_scipy_rotation_vector():
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        R_d = Rotation.random(random_state=rng).as_matrix()
+        R = Rotation.random(random_state=rng).as_matrix()
+        W, W_d = rng.normal(size=3), rng.normal(size=3)
+        e_R, e_W, Q, _ = lee_errors(R, W, R_d, W_d)
+        rv = Rotation.from_matrix(R_d.T @ R).as_rotvec()
+        phi = np.linalg.norm(rv)
+        assert np.allclose(e_R, math.sin(phi) * rv / phi, atol=1e-12)
+        assert np.allclose(e_W, W - (R_d.T @ R).T @ W_d, atol=1e-12)
+
+
+def test_zero_error_gives_exact_feedforward_torque():
+    rng = np.random.default_rng(5)
+    R = exp_so3(rng.normal(size=3))
+    W, dW = rng.normal(size=3), rng.normal(size=3)
+    tau = lee_torque(R, W, R, W, dW, J, LEE_NOMINAL)
+    assert np.allclose(tau, cross(W, J @ W) + J @ dW, atol=1e-13)
+
+
+def test_lee_gains_are_validated():
+    with pytest.raises(ValueError, match='k_R'):
+        LeeGains(k_R=-1.0)
+    with pytest.raises(ValueError, match='k_Omega'):
+        LeeGains(k_Omega=(1.0, float('nan'), 1.0))
+
+
+def test_lee_controller_names_bad_input():
+    ctl = LeeAttitudeController(J)
+    st = RigidBodyState(R=np.eye(3), b=np.zeros(3), v=np.zeros(3), Omega=np.zeros(3))
+    tgt = AttitudeTarget(R_d=np.eye(3), Omega_d=np.array([np.nan, 0, 0]),
+                         dOmega_d=np.zeros(3), phi_c=np.zeros(3), f=40.0)
+    with pytest.raises(ValueError, match='Omega_d'):
+        ctl.update(st, tgt)
+
+
+def test_lee_law_converges_on_the_paper_helix():
+    """config/helix_tuned.yaml (paper's helix, start 1 m off, h = 1 ms) with the Lee law
+    at Lee et al.'s gains: measured 1.15 mm RMS, Φ < 0.1° from 1.42 s, < 0.075° after 2 s."""
+    sc = load_scenario(CONFIG / 'helix_tuned.yaml')
+    stages = build_stages(sc, attitude=LeeAttitudeController(sc.vehicle.J, LEE_NOMINAL))
+    log, m = run_closed_loop(sc, stages=stages)
+    assert m['rms_position_error_m'] < 2e-3
+    assert m['final_position_error_m'] < 2e-3
+    assert m['t_attitude_0p1deg_s'] is not None and m['t_attitude_0p1deg_s'] < 2.0
+    assert np.degrees(log['Phi'][log['t'] >= 2.0].max()) < 0.1
+    # and not by accident: the initial error is large
+    assert log['pos_err'][0, 0] == pytest.approx(1.0)
+
+
+def test_matched_gains_give_the_same_peak_torque():
+    sc = doa_study.study_scenario(horizon=3.0)
+    gains, info = doa_study.matched_lee_gains(sc)
+    assert info['peak_torque_lee_Nm'] == pytest.approx(info['peak_torque_finite_time_Nm'],
+                                                       rel=0.01)
+    kR, kW = gains.diag()
+    kR0, kW0 = LEE_NOMINAL.diag()
+    # on the constant-damping-ratio curve k_Omega / sqrt(k_R) = const
+    assert np.allclose(kW / np.sqrt(kR), kW0 / np.sqrt(kR0))
+    assert info['scale'] != pytest.approx(1.0, abs=0.05)  # matching did something
+
+
+def test_attitude_samples_are_haar_uniform():
+    ic = doa_study.sample_initial_conditions(np.random.default_rng(9), 40000, near_pi=0.0)
+    ang = np.radians(ic['angle_deg'])
+    # Haar measure on SO(3): P(Φ ≤ θ) = (θ − sin θ)/π
+    for th in (0.5, math.pi / 2, 2.5, 3.0):
+        assert np.mean(ang <= th) == pytest.approx((th - math.sin(th)) / math.pi, abs=0.01)
+    assert np.allclose(np.einsum('nij,nkj->nik', ic['Q0'], ic['Q0']), np.eye(3), atol=1e-12)
+    rv = Rotation.from_matrix(ic['Q0']).as_rotvec()
+    assert np.allclose(np.mean(rv / np.linalg.norm(rv, axis=1)[:, None], axis=0), 0, atol=0.02)
+    near = doa_study.sample_initial_conditions(np.random.default_rng(9), 1000, near_pi=0.1)
+    assert np.sum(near['angle_deg'] > 179.9) >= 100
+    same = doa_study.sample_initial_conditions(np.random.default_rng(9), 1000, near_pi=0.1)
+    assert np.array_equal(same['Q0'], near['Q0']) and np.array_equal(same['db'], near['db'])
+
+
+def test_doa_command_small_n(tmp_path):
+    rc = doa_study.main(['--n', '96', '--seed', '0', '--out', str(tmp_path), '--horizon', '10'])
+    assert rc == 0
+    doc = json.loads((tmp_path / 'doa.json').read_text())
+    assert (tmp_path / 'doa.png').stat().st_size > 10000
+    ft = doc['laws']['finite_time']
+    assert ft['fraction_converged_phi0_below_179deg'] == 1.0
+    near = [b for b in ft['by_initial_error'] if b['phi0_deg'][0] == 179.9][0]
+    assert near['n'] >= 4 and near['fraction_converged'] == 1.0
+    assert ft['n_diverged'] == 0
+    assert ft['convergence_time_s']['max'] <= 9.0
+    # the samples did start far away: Φ(0) spans up to within 0.1° of 180°
+    assert doc['initial_error_deg']['max'] > 179.9
+    lee = doc['laws']['lee']
+    assert 0.0 < lee['fraction_converged'] <= 1.0
+    assert doc['lee_gains_matched']['peak_torque_lee_Nm'] == pytest.approx(
+        doc['lee_gains_matched']['peak_torque_finite_time_Nm'], rel=0.01)
