@@ -27,6 +27,8 @@ CLI = [
     ('qgc-analyze', 'quad_geometric_control.tools.analyze_cli:main'),
     ('qgc-bench', 'quad_geometric_control.tools.bench:main'),
     ('qgc-robustness', 'quad_geometric_control.tools.robustness_report:main'),
+    ('qgc-doa', 'quad_geometric_control.tools.doa_study:main'),
+    ('qgc-compare', 'quad_geometric_control.tools.compare_laws:main'),
 ]
 
 setup(

@@ -125,3 +125,19 @@ def test_doa_command_small_n(tmp_path):
     assert 0.0 < lee['fraction_converged'] <= 1.0
     assert doc['lee_gains_matched']['peak_torque_lee_Nm'] == pytest.approx(
         doc['lee_gains_matched']['peak_torque_finite_time_Nm'], rel=0.01)
+
+
+def test_compare_courses_waypoints_converted_to_ned():
+    from quad_geometric_control.core.trajectory import trajectory_from_config
+    from quad_geometric_control.tools import compare_laws
+
+    cs = compare_laws.courses()
+    assert list(cs) == ['helix (paper gains)', 'helix (tuned)', 'waypoint course']
+    wp = cs['waypoint course']
+    pts = np.asarray(wp.trajectory['points'])
+    # from the hover point (NED z = -1), then waypoints_square.yaml's ENU [1, 0, 1.5] →
+    # NED [0, 1, -1.5] …, ending back above the origin
+    assert np.allclose(pts[0], [0.0, 0.0, -1.0]) and np.allclose(pts[1], [0.0, 1.0, -1.5])
+    traj = trajectory_from_config(wp.trajectory)
+    assert wp.sim.T >= traj.t_end + 3.0
+    assert np.allclose(traj.sample(traj.t_end).b, [0.0, 0.0, -1.0])
