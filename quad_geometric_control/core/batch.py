@@ -623,9 +623,10 @@ class BatchClosedLoop:
         logged) but not integrated, as in run_closed_loop. ``log_fields``: names from
         :data:`LOG_FIELDS` to keep per step (memory: (steps+1)·N·size). ``Phi_tol`` (rad),
         ``pos_tol`` (m): thresholds of BatchResult.last_bad_*. ``progress``: callable(k, n).
-        ``block``: vehicles per block; each step runs the fleet block by block so the
-        temporaries stay in cache (on this machine an element costs ~0.4 ns in a 2000-long
-        array and ~1.3 ns in a 10⁴-long one; docs/performance.md).
+        ``block``: vehicles per block; each step runs the fleet block by block, which keeps
+        the temporaries of a 10⁵-vehicle fleet to a size the memory system handles well
+        (10⁴ is the measured optimum here: smaller blocks pay numpy's per-call overhead
+        more often, larger ones run slower per element; docs/performance.md).
         """
         n = self.n
         if state0.n != n:
