@@ -118,8 +118,8 @@ def test_position_stage_agrees_with_reference(s_d, omega_d):
     assert branches == {0, 1} and flips > 5
 
 
-def test_position_stage_diagonal_gains_give_bit_identical_R_d():
-    """R_d is taken from the same norms as the reference (see fast_control._norm_np)."""
+def test_position_stage_R_d_within_a_few_ulps():
+    """R_d differs from the reference only by the rounding of its two norms."""
     rng = np.random.default_rng(7)
     for s_d in S_D_METHODS:
         gains = PositionGains(s_d_method=s_d)
@@ -127,7 +127,8 @@ def test_position_stage_diagonal_gains_give_bit_identical_R_d():
         ref_ctl = PositionController(MASS, G, gains, 0.01)
         for k in range(200):
             st, rf = _state(rng, 0.01 * k), _ref(rng, 0.01 * k, with_yaw=True)
-            assert np.array_equal(fast.update(st, rf).R_d, ref_ctl.update(st, rf).R_d)
+            d = fast.update(st, rf).R_d - ref_ctl.update(st, rf).R_d
+            assert np.max(np.abs(d)) <= 4 * np.finfo(float).eps
 
 
 def _bad_inputs():

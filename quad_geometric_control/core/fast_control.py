@@ -32,7 +32,7 @@ import math
 
 import numpy as np
 
-from .attitude_control import AttitudeGains, FiniteTimeAttitudeController, _reg_pow
+from .attitude_control import AttitudeGains, FiniteTimeAttitudeController
 from .mixer import Mixer, MixResult
 from .position_control import PositionController, _raise_non_finite
 from .so3 import log_so3_elements
@@ -96,20 +96,6 @@ def _frozen(cls, **fields):
     return obj
 
 
-def _norm_np(x0, x1, x2):
-    """‖x‖ and x as an array, with the norm taken by numpy's dot exactly as the reference.
-
-    The reference's dot products go through BLAS, which rounds differently (fused
-    multiply-adds); r3d = φ̄_c/‖φ̄_c‖ and r2d = c/‖c‖ are the only places where that bit
-    reaches R_d, and the attitude law is stiff in R_d (one ulp of R_d moved τ by ~1e-12
-    N·m on the tuned helix, Q by far less), so these two norms are taken the reference's
-    way and R_d comes out bit for bit equal (for diagonal P, L_v). The ~1 µs it costs
-    keeps whole closed-loop runs within ~1e-13 of the reference instead of ~1e-10.
-    """
-    x = _array((x0, x1, x2))
-    return _sqrt(float(x @ x)), x
-
-
 def _unit_derivs(n, u0, u1, u2, du0, du1, du2, dd0, dd1, dd2):
     """r = u/‖u‖ and ṙ, r̈ from u, u̇, ü and n = ‖u‖ (position_control.unit_vector_derivs),
     as 9 floats."""
@@ -148,9 +134,12 @@ class FastPositionController(PositionController):
 
     def __init__(self, mass: float, g: float, gains, h: float):
         super().__init__(mass, g, gains, h)
-        self._pxly = _gain_sum(_mat9(self.P), _mat9(self.L_v))
-        self._code = _METHOD_CODE[gains.s_d_method]
-        self._analytic = gains.omega_d_method == 'analytic'
+        # everything update() reads, in one tuple (attribute look-ups add up at this size)
+        self._consts = (self.m, self.g, float(gains.f_min), float(gains.f_max),
+                        float(gains.default_yaw), float(gains.mu), float(gains.s_d_switch),
+                        float(gains.s_d_return), _METHOD_CODE[gains.s_d_method],
+                        gains.omega_d_method == 'analytic',
+                        _gain_sum(_mat9(self.P), _mat9(self.L_v)))
 
     def reset(self) -> None:
         super().reset()
@@ -167,11 +156,11 @@ class FastPositionController(PositionController):
             _raise_non_finite(state, ref)
 
     def _update(self, state, ref):
-        gm = self.gains
+        (m, g, f_min, f_max, default_yaw, mu, s_d_switch, s_d_return, code, analytic,
+         pxly) = self._consts
         t = float(state.t)
         if t < self._prev_t:  # simulation reset: finite differences would spike
             self.reset()
-        m, g = self.m, self.g
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = state.R.tolist()
         x0, x1, x2 = state.b.tolist()
         v0, v1, v2 = state.v.tolist()
@@ -180,36 +169,33 @@ class FastPositionController(PositionController):
         d0, d1, d2 = ref.v.tolist()
         vt0, vt1, vt2 = v0 - d0, v1 - d1, v2 - d2
         ad0, ad1, ad2 = ref.a.tolist()
-        pxly = self._pxly
 
         # eq. (17): φ̄_c = m g e3 + P b̃ + L_v ṽ − m a_d
         pl0, pl1, pl2 = pxly(bt0, bt1, bt2, vt0, vt1, vt2, m * g)
         p0 = pl0 - m * ad0
         p1 = pl1 - m * ad1
         p2 = pl2 - m * ad2
-        n_phi, phi_arr = _norm_np(p0, p1, p2)
+        n_phi = _sqrt(p0 * p0 + p1 * p1 + p2 * p2)
         n_u = n_phi  # ‖φ̄_c‖ of the φ̄_c that r3d normalises (eq. 19)
         if not math.isfinite(n_phi):  # else NaN would fall through to the φ̄_c = 0 branch
             _raise_non_finite(state, ref)
-        f_min, f_max = gm.f_min, gm.f_max
         if n_phi > f_max:
             k = f_max / n_phi
             p0, p1, p2 = p0 * k, p1 * k, p2 * k
             n_phi = f_max
-            n_u, phi_arr = _norm_np(p0, p1, p2)
+            n_u = _sqrt(p0 * p0 + p1 * p1 + p2 * p2)
         if not n_phi > 1e-9:
             # φ̄_c = 0 leaves r3d undefined (eq. 19): keep the hover direction.
             p0, p1, p2 = 0.0, 0.0, 1e-9
-            n_u, phi_arr = _norm_np(p0, p1, p2)
+            n_u = 1e-9
         # eq. (18): f = (R e3)·φ̄_c, clamped
         f = min(max(r02 * p0 + r12 * p1 + r22 * p2, f_min), f_max)
 
         if ref.yaw is None:
-            yaw, yaw_rate, yaw_acc = gm.default_yaw, 0.0, 0.0
+            yaw, yaw_rate, yaw_acc = default_yaw, 0.0, 0.0
         else:
             yaw, yaw_rate, yaw_acc = float(ref.yaw), float(ref.yaw_rate), float(ref.yaw_acc)
 
-        analytic = self._analytic
         if analytic:
             # φ̄̇_c and φ̄̈_c along the model a = g e3 − (f/m) R e3 (our derivation).
             fm = f / m
@@ -241,7 +227,6 @@ class FastPositionController(PositionController):
             du0 = du1 = du2 = dd0 = dd1 = dd2 = 0.0
 
         # s_d with hysteresis on ‖r3d × s_d‖ (our addition; NOTES items 4–5)
-        code, mu = self._code, gm.mu
         mu_a = mu_b = mu
         if code == _HEADING:
             c_a, s_a = math.cos(yaw), math.sin(yaw)
@@ -258,11 +243,13 @@ class FastPositionController(PositionController):
         ya = y0, y1, y2
         y0, y1, y2 = u1 * q2 - u2 * q1, u2 * q0 - u0 * q2, u0 * q1 - u1 * q0
         n1 = _sqrt(y0 * y0 + y1 * y1 + y2 * y2)
-        if self.branch == 0 and n0 < gm.s_d_switch and n1 > n0:
-            self.branch, self.switches = 1, self.switches + 1
-        elif self.branch == 1 and (n0 > gm.s_d_return or n1 < gm.s_d_switch and n0 > n1):
-            self.branch, self.switches = 0, self.switches + 1
         branch = self.branch
+        if branch == 0 and n0 < s_d_switch and n1 > n0:
+            branch = 1
+            self.branch, self.switches = branch, self.switches + 1
+        elif branch == 1 and (n0 > s_d_return or n1 < s_d_switch and n0 > n1):
+            branch = 0
+            self.branch, self.switches = branch, self.switches + 1
         if branch == 0:  # (q, y) = (s_d, r3d × s_d) of the active branch
             (q0, q1, q2), (y0, y1, y2) = qa, ya
             cs, sn = c_a, s_a
@@ -271,7 +258,7 @@ class FastPositionController(PositionController):
 
         if not analytic:
             # eq. (20)–(21) without derivatives: the finite difference needs R_d only
-            n = _norm_np(y0, y1, y2)[0]
+            n = _sqrt(y0 * y0 + y1 * y1 + y2 * y2)
             h0, h1, h2 = y0 / n, y1 / n, y2 / n                     # r2d
             g0, g1, g2 = h1 * u2 - h2 * u1, h2 * u0 - h0 * u2, h0 * u1 - h1 * u0   # r1d
             R9 = (g0, h0, u0, g1, h1, u1, g2, h2, u2)
@@ -316,7 +303,7 @@ class FastPositionController(PositionController):
             ey1 = (dd2 * q0 - dd0 * q2) + 2.0 * (du2 * ds0 - du0 * ds2) + (u2 * es0 - u0 * es2)
             ey2 = (dd0 * q1 - dd1 * q0) + 2.0 * (du0 * ds1 - du1 * ds0) + (u0 * es1 - u1 * es0)
             (h0, h1, h2, dh0, dh1, dh2, eh0, eh1, eh2) = _unit_derivs(
-                _norm_np(y0, y1, y2)[0], y0, y1, y2, dy0, dy1, dy2, ey0, ey1, ey2)
+                _sqrt(y0 * y0 + y1 * y1 + y2 * y2), y0, y1, y2, dy0, dy1, dy2, ey0, ey1, ey2)
             # eq. (21): r1d = r2d × r3d and its derivatives
             g0, g1, g2 = h1 * u2 - h2 * u1, h2 * u0 - h0 * u2, h0 * u1 - h1 * u0
             dg0 = (dh1 * u2 - dh2 * u1) + (h1 * du2 - h2 * du1)
@@ -342,7 +329,7 @@ class FastPositionController(PositionController):
         self._prev_t = t
         return _frozen(
             AttitudeTarget, R_d=_array((R9[0:3], R9[3:6], R9[6:9])), Omega_d=_array((W0, W1, W2)),
-            dOmega_d=_array((X0, X1, X2)), phi_c=phi_arr, f=f, t=t,
+            dOmega_d=_array((X0, X1, X2)), phi_c=_array((p0, p1, p2)), f=f, t=t,
             s_d_branch=branch)
 
     def _finite_difference9(self, R9):
@@ -389,9 +376,12 @@ def _torque(q, o0, o1, o2, c0, c1, c2, X0, X1, X2, J, L, K, kappa, a, eps, k_p):
     w0 = k2 * (o0 * q11 - o1 * q10) - k3 * (o2 * q20 - o0 * q22)
     w1 = -k1 * (o0 * q01 - o1 * q00) + k3 * (o1 * q22 - o2 * q21)
     w2 = k1 * (o2 * q00 - o0 * q02) - k2 * (o1 * q12 - o2 * q11)
-    # eq. (30): z_K = s/(sᵀs + ε²)^{1−1/p}; 0 where the denominator is 0 (see _reg_pow)
+    # eq. (30): z_K = s/(sᵀs + ε²)^{1−1/p}; 0 where the denominator is 0
+    # (attitude_control._reg_pow, written out here and below)
+    eps2 = eps * eps
     ss = s0 * s0 + s1 * s1 + s2 * s2
-    d_s = _reg_pow(ss, a, eps)
+    base = ss + eps2
+    d_s = base ** a if base != 0.0 else 0.0
     if d_s != 0.0:
         z0, z1, z2 = s0 / d_s, s1 / d_s, s2 / d_s
     else:
@@ -405,7 +395,6 @@ def _torque(q, o0, o1, o2, c0, c1, c2, X0, X1, X2, J, L, K, kappa, a, eps, k_p):
     # eq. (34) derivative term H_ε(s) w/(sᵀs + ε²)^{1−1/p}, H = I − 2(1−1/p) s sᵀ/(sᵀs+ε²);
     # set to 0 where singular (ε = 0, s = 0: NOTES item 13)
     if d_s != 0.0:
-        base = ss + eps * eps
         k = (2.0 * a / base) * (s0 * w0 + s1 * w1 + s2 * w2)
         h0, h1, h2 = (w0 - k * s0) / d_s, (w1 - k * s1) / d_s, (w2 - k * s2) / d_s
     else:
@@ -414,7 +403,8 @@ def _torque(q, o0, o1, o2, c0, c1, c2, X0, X1, X2, J, L, K, kappa, a, eps, k_p):
     l0 = L[0] * y0 + L[1] * y1 + L[2] * y2
     l1 = L[3] * y0 + L[4] * y1 + L[5] * y2
     l2 = L[6] * y0 + L[7] * y1 + L[8] * y2
-    d_psi = _reg_pow(y0 * l0 + y1 * l1 + y2 * l2, a, eps)
+    base_psi = (y0 * l0 + y1 * l1 + y2 * l2) + eps2
+    d_psi = base_psi ** a if base_psi != 0.0 else 0.0
     if d_psi != 0.0:
         l0, l1, l2 = l0 / d_psi, l1 / d_psi, l2 / d_psi
     else:
@@ -517,7 +507,7 @@ class FastMixer(Mixer):
 
     def mix(self, f: float, tau) -> MixResult:
         """Rotor speeds for the wrench [f, τ] (eq. 44), saturated by priority."""
-        t0, t1, t2 = float(tau[0]), float(tau[1]), float(tau[2])
+        t0, t1, t2 = tau.tolist() if type(tau) is np.ndarray else (float(x) for x in tau)
         f = float(f)
         if not math.isfinite(f + t0 + t1 + t2):
             return super().mix(f, tau)  # raises the reference's ValueError naming f or tau
@@ -529,12 +519,13 @@ class FastMixer(Mixer):
         u2 = c0 * f + c1 * t0 + c2 * t1 + c3 * t2
         u3 = d0 * f + d1 * t0 + d2 * t1 + d3 * t2
         if (lo <= u0 <= hi and lo <= u1 <= hi and lo <= u2 <= hi and lo <= u3 <= hi):
-            w = (u0, u1, u2, u3)
+            w0, w1, w2, w3 = u0, u1, u2, u3
             sat = False
         else:
             sat = True
             # per-rotor contributions of each channel (columns of K⁻¹)
-            rp0, rp1, rp2, rp3 = a1 * t0 + a2 * t1, b1 * t0 + b2 * t1, c1 * t0 + c2 * t1, d1 * t0 + d2 * t1
+            rp0, rp1 = a1 * t0 + a2 * t1, b1 * t0 + b2 * t1
+            rp2, rp3 = c1 * t0 + c2 * t1, d1 * t0 + d2 * t1
             cy0, cy1, cy2, cy3 = a3 * t2, b3 * t2, c3 * t2, d3 * t2
             # 1. roll/pitch must fit in the band by themselves
             rp_max, rp_min = max(rp0, rp1, rp2, rp3), min(rp0, rp1, rp2, rp3)
@@ -545,24 +536,39 @@ class FastMixer(Mixer):
                 rp_max, rp_min = max(rp0, rp1, rp2, rp3), min(rp0, rp1, rp2, rp3)
             # 2. collective: the common mode closest to the request (K⁻¹[:,0] is uniform)
             base = min(max(a0 * f, lo - rp_min), hi - rp_max)
-            w_rp = (base + rp0, base + rp1, base + rp2, base + rp3)
+            w0, w1, w2, w3 = base + rp0, base + rp1, base + rp2, base + rp3
             # 3. yaw: the largest fraction α ∈ [0, 1] that keeps every rotor in band
+            #    (written out rotor by rotor: a loop over tuples costs more than the math)
             alpha = 1.0
-            for wi, c in zip(w_rp, (cy0, cy1, cy2, cy3)):
-                if c > 0.0:
-                    alpha = min(alpha, (hi - wi) / c)
-                elif c < 0.0:
-                    alpha = min(alpha, (lo - wi) / c)
-            alpha = max(alpha, 0.0)
-            # the clip only removes round-off
-            w = (min(max(w_rp[0] + alpha * cy0, lo), hi), min(max(w_rp[1] + alpha * cy1, lo), hi),
-                 min(max(w_rp[2] + alpha * cy2, lo), hi), min(max(w_rp[3] + alpha * cy3, lo), hi))
+            if cy0 > 0.0:
+                alpha = min(alpha, (hi - w0) / cy0)
+            elif cy0 < 0.0:
+                alpha = min(alpha, (lo - w0) / cy0)
+            if cy1 > 0.0:
+                alpha = min(alpha, (hi - w1) / cy1)
+            elif cy1 < 0.0:
+                alpha = min(alpha, (lo - w1) / cy1)
+            if cy2 > 0.0:
+                alpha = min(alpha, (hi - w2) / cy2)
+            elif cy2 < 0.0:
+                alpha = min(alpha, (lo - w2) / cy2)
+            if cy3 > 0.0:
+                alpha = min(alpha, (hi - w3) / cy3)
+            elif cy3 < 0.0:
+                alpha = min(alpha, (lo - w3) / cy3)
+            if alpha < 0.0:
+                alpha = 0.0
+            # the clip (np.clip: min(max(x, lo), hi)) only removes round-off
+            w0, w1, w2, w3 = w0 + alpha * cy0, w1 + alpha * cy1, w2 + alpha * cy2, w3 + alpha * cy3
+            w0 = hi if w0 > hi else (lo if w0 < lo else w0)
+            w1 = hi if w1 > hi else (lo if w1 < lo else w1)
+            w2 = hi if w2 > hi else (lo if w2 < lo else w2)
+            w3 = hi if w3 > hi else (lo if w3 < lo else w3)
         K = self._K16
-        w0, w1, w2, w3 = w
         u = _array((u0, u1, u2, u3))
         return _frozen(
             MixResult, omega=_array((_sqrt(w0), _sqrt(w1), _sqrt(w2), _sqrt(w3))),
-            omega_sq=u if not sat else _array(w),
+            omega_sq=u if not sat else _array((w0, w1, w2, w3)),
             f=K[0] * w0 + K[1] * w1 + K[2] * w2 + K[3] * w3,
             tau=_array((K[4] * w0 + K[5] * w1 + K[6] * w2 + K[7] * w3,
                         K[8] * w0 + K[9] * w1 + K[10] * w2 + K[11] * w3,
