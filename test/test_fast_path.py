@@ -7,7 +7,10 @@ bit — the reference's numpy products use BLAS, whose fused multiply-adds round
 * per call, over thousands of seeded random states and references and every option
   (s_d method, Ω_d method, hysteresis, ε, the literal p = 0.75, thrust clamps, full and
   diagonal gains): R_d, Ω_d, Ω̇_d, φ̄_c, f, τ and the mixer's outputs agree to 1e-12
-  relative to max(1, |value|); the s_d branch, switch count and saturation flag exactly;
+  relative to max(1, ‖value‖); the s_d branch, switch count and saturation flag exactly.
+  τ from a state (Q, ω recomputed) is compared where the law is well conditioned: within
+  round-off of s_K = 0 or ψ = 0 it is not (a test below shows one ulp of R moving the
+  reference's τ by > 1e-6), and there τ is compared from the same Q, ω;
 * whole closed-loop runs of config/paper_helix.yaml and config/helix_tuned.yaml: every
   logged signal agrees to 1e-10 of its peak magnitude. (On the tuned set that is near the
   floor: the loop itself amplifies round-off ~1e6 over 5 s — one ulp in b(0) moves the
@@ -23,7 +26,7 @@ import numpy as np
 import pytest
 
 from quad_geometric_control.core.attitude_control import (
-    AttitudeGains, FiniteTimeAttitudeController, attitude_errors, finite_time_torque)
+    AttitudeGains, FiniteTimeAttitudeController, finite_time_torque, psi_vec, s_K, z_K)
 from quad_geometric_control.core.closed_loop import (
     FastStages, Stages, build_stages, run_closed_loop)
 from quad_geometric_control.core.fast_control import (
@@ -195,11 +198,33 @@ def test_attitude_torque_agrees_with_reference(p, eps):
         for Q, omega, Wd, dWd in _attitude_cases(rng):
             tau = finite_time_torque(Q, omega, Wd, dWd, J, gains)
             _close(fast_finite_time_torque(Q, omega, Wd, dWd, J, gains), tau, 'tau')
-            # the controller: from a state and a target
+            # the controller, from a state and a target: Q and ω are recomputed and round
+            # differently (scalar vs BLAS products), so only where the law is well
+            # conditioned — not within ~1e-3 of s_K = 0 or ψ = 0 (see below)
+            s = s_K(Q, gains.K)
+            psi = psi_vec(omega, z_K(s, gains.a, gains.eps), gains.kappa)
+            if min(np.linalg.norm(s), np.linalg.norm(psi)) < 1e-3:
+                continue
             R_d = _rotation(rng)
             st = RigidBodyState(R=R_d @ Q, b=np.zeros(3), v=np.zeros(3), Omega=omega + Q.T @ Wd)
             tg = AttitudeTarget(R_d=R_d, Omega_d=Wd, dOmega_d=dWd, phi_c=np.zeros(3), f=40.0)
             _close(fast.update(st, tg), ref_ctl.update(st, tg), 'controller tau')
+
+
+def test_attitude_law_is_ill_conditioned_at_the_equilibrium():
+    """Why the state-level comparison above skips s_K ≈ 0: there the reference itself
+    moves by far more than 1e-12 when R changes by one ulp (p near 2, ε = 0: z_K takes
+    the direction of the rounding error), so no other rounding can be expected to agree."""
+    gains = AttitudeGains(p=1.9, eps=0.0)
+    ctl = FiniteTimeAttitudeController(J_PAPER, gains)
+    R_d = matrix_from_quat_wxyz([1.0, 0.2, -0.3, 0.1])
+    tg = AttitudeTarget(R_d=R_d, Omega_d=np.zeros(3), dOmega_d=np.zeros(3),
+                        phi_c=np.zeros(3), f=40.0)
+    st = RigidBodyState(R=R_d.copy(), b=np.zeros(3), v=np.zeros(3), Omega=np.zeros(3))
+    R1 = R_d.copy()
+    R1[0, 1] = np.nextafter(R1[0, 1], 1.0)
+    moved = np.max(np.abs(ctl.update(replace(st, R=R1), tg) - ctl.update(st, tg)))
+    assert moved > 1e-6
 
 
 @pytest.mark.filterwarnings('ignore::RuntimeWarning')

@@ -440,18 +440,32 @@ def _torque(q, o0, o1, o2, c0, c1, c2, X0, X1, X2, J, L, K, kappa, a, eps, k_p):
     return t0 - k_p * s0 - l0, t1 - k_p * s1 - l1, t2 - k_p * s2 - l2
 
 
-def _attitude_errors_np(R, Omega, R_d, Omega_d):
-    """Q = R_dᵀR (9 floats, row-major), QᵀΩ_d and ω = Ω − QᵀΩ_d (3 floats each).
+def _attitude_errors9(R, Omega, R_d, Omega_d):
+    """Q = R_dᵀR (9 floats, row-major), ω = Ω − QᵀΩ_d and c = QᵀΩ_d (3 floats each).
 
-    The two products are numpy's, as in attitude_control.attitude_errors, so Q and ω are
-    bit for bit the reference's: eq. (30) and the damping term are nearly discontinuous
-    at s_K = 0 and ψ = 0 (z_K ~ s/|s|^{2(1−1/p)}), where one ulp of Q would change the
-    direction of τ. The ~1 µs this costs over scalar products buys that.
+    Scalar products, not numpy's: inside the control step each small numpy product costs
+    ~1.5 µs (measured: ~3.4 µs for these two). Q and ω then differ from the reference's
+    in the last bit, which matters only where the law itself is ill-conditioned — at
+    s_K, ψ within round-off of 0 with p near 2, where z_K ~ s/|s|^{2(1−1/p)} takes the
+    direction of the rounding error (see test/test_fast_path.py).
     """
-    Q = R_d.T @ R
-    c0, c1, c2 = (Q.T @ Omega_d).tolist()
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = R_d.tolist()
+    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = R.tolist()
+    q00 = a00 * b00 + a10 * b10 + a20 * b20
+    q01 = a00 * b01 + a10 * b11 + a20 * b21
+    q02 = a00 * b02 + a10 * b12 + a20 * b22
+    q10 = a01 * b00 + a11 * b10 + a21 * b20
+    q11 = a01 * b01 + a11 * b11 + a21 * b21
+    q12 = a01 * b02 + a11 * b12 + a21 * b22
+    q20 = a02 * b00 + a12 * b10 + a22 * b20
+    q21 = a02 * b01 + a12 * b11 + a22 * b21
+    q22 = a02 * b02 + a12 * b12 + a22 * b22
+    W0, W1, W2 = Omega_d.tolist()
     w0, w1, w2 = Omega.tolist()
-    return Q.ravel().tolist(), w0 - c0, w1 - c1, w2 - c2, c0, c1, c2
+    c0 = q00 * W0 + q10 * W1 + q20 * W2
+    c1 = q01 * W0 + q11 * W1 + q21 * W2
+    c2 = q02 * W0 + q12 * W1 + q22 * W2
+    return (q00, q01, q02, q10, q11, q12, q20, q21, q22), w0 - c0, w1 - c1, w2 - c2, c0, c1, c2
 
 
 def fast_finite_time_torque(Q, omega, Omega_d, dOmega_d, J, gains: AttitudeGains) -> np.ndarray:
@@ -459,7 +473,7 @@ def fast_finite_time_torque(Q, omega, Omega_d, dOmega_d, J, gains: AttitudeGains
     :func:`attitude_control.finite_time_torque` (arrays in, (3,) N·m FRD out)."""
     Q = np.asarray(Q, dtype=float)
     o0, o1, o2 = (float(x) for x in omega)
-    c0, c1, c2 = (Q.T @ np.asarray(Omega_d, dtype=float)).tolist()  # numpy's, as the reference
+    c0, c1, c2 = (Q.T @ np.asarray(Omega_d, dtype=float)).tolist()  # as the reference
     X0, X1, X2 = (float(x) for x in dOmega_d)
     return _array(_torque(_mat9(Q), o0, o1, o2, c0, c1, c2, X0, X1, X2, _mat9(J),
                           _mat9(gains.L_Omega), tuple(float(k) for k in gains.K),
@@ -481,8 +495,8 @@ class FastFiniteTimeAttitudeController(FiniteTimeAttitudeController):
 
     def update(self, state: RigidBodyState, target: AttitudeTarget) -> np.ndarray:
         try:
-            q, o0, o1, o2, c0, c1, c2 = _attitude_errors_np(state.R, state.Omega, target.R_d,
-                                                            target.Omega_d)
+            q, o0, o1, o2, c0, c1, c2 = _attitude_errors9(state.R, state.Omega, target.R_d,
+                                                          target.Omega_d)
             X0, X1, X2 = target.dOmega_d.tolist()
             kappa, a, eps, k_p = self._consts
             t0, t1, t2 = _torque(q, o0, o1, o2, c0, c1, c2, X0, X1, X2, self._J9, self._L9,
