@@ -328,7 +328,7 @@ class FastPositionController(PositionController):
             _raise_non_finite(state, ref)
         self._prev_t = t
         return _frozen(
-            AttitudeTarget, R_d=_array((R9[0:3], R9[3:6], R9[6:9])), Omega_d=_array((W0, W1, W2)),
+            AttitudeTarget, R_d=_array(R9).reshape(3, 3), Omega_d=_array((W0, W1, W2)),
             dOmega_d=_array((X0, X1, X2)), phi_c=_array((p0, p1, p2)), f=f, t=t,
             s_d_branch=branch)
 
