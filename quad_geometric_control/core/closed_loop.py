@@ -34,8 +34,8 @@ from .so3 import matrix_from_quat_wxyz, principal_angle
 from .trajectory import trajectory_from_config
 from .types import FlatOutput, RigidBodyState
 
-__all__ = ['Stages', 'FastStages', 'build_stages', 'with_heading', 'initial_state', 'run_closed_loop',
-           'LOG_FIELDS']
+__all__ = ['Stages', 'FastStages', 'build_stages', 'with_heading', 'initial_state',
+           'run_closed_loop', 'LOG_FIELDS']
 
 
 def with_heading(ref: FlatOutput, default_yaw: float) -> FlatOutput:

@@ -3,7 +3,7 @@
 The reference stages (:mod:`.position_control`, :mod:`.attitude_control`, :mod:`.mixer`)
 are written with 3-vectors and 3×3 matrices as numpy arrays, which reads like the paper
 but costs ~0.5–2 µs per tiny array operation (STYLE habit 7): one control step made
-~150 small arrays and took ~170–260 µs. Here every stage is written out on scalars
+~150 small arrays and took ~150–190 µs here (docs/performance.md: ~29 µs this way). Here every stage is written out on scalars
 (floats, tuples, ``math.sqrt``), and numpy arrays are made only for the outputs that the
 stage contract hands on (``AttitudeTarget``, τ, ``MixResult``).
 
@@ -18,8 +18,9 @@ reference's ``ValueError`` naming the field.
 The equations are the reference's, in the same order of operations where it matters:
 
 * :class:`FastPositionController` — eq. (17)–(21) (φ̄_c, f, r3d, s_d by Prop. 1 eq. 22,
-  Prop. 2 eq. 25 or a heading, with the hysteresis switch), Ω_d and Ω̇_d analytic or by
-  the finite difference of eq. (45);
+  Prop. 2 eq. 25, a heading or the body heading, with the hysteresis switch), Ω_d and
+  Ω̇_d analytic or by the finite difference of eq. (45) (one term that is zero in exact
+  arithmetic is left out of the analytic Ω̇_d, see the comment there);
 * :func:`fast_finite_time_torque` / :class:`FastFiniteTimeAttitudeController` — eq. (27)
   s_K, (31) w, (30) z_K, (33) ψ, (34) H, (32) τ, with the ε regularisation;
 * :class:`FastMixer` — eq. (44) inverse with the same saturation priority;
@@ -592,11 +593,13 @@ class FastMixer(Mixer):
 
 # ============================================================================== stages
 class FastControlMixin:
-    """Mixed into ``closed_loop.Stages`` as ``FastStages`` (which lives there: this module
-    must not import closed_loop, which imports it). ``control(state)`` of ``Stages`` without its two avoidable costs: the heading is
-    filled in by constructing the FlatOutput directly (``dataclasses.replace`` costs
-    ~8 µs), and f is taken from the target, where the position stage computed it with
-    eq. (18) from the same φ̄_c and R (``Stages.control`` evaluates it a second time)."""
+    """``Stages.control`` without its two avoidable costs, mixed into ``Stages`` as
+    ``closed_loop.FastStages`` (defined there: closed_loop imports this module).
+
+    The heading is filled in by building the FlatOutput directly (``dataclasses.replace``
+    costs ~8 µs), and f is taken from the target, where the position stage computed it by
+    eq. (18) from the same φ̄_c and R (``Stages.control`` evaluates it a second time).
+    """
 
     def control(self, state: RigidBodyState):
         """Guidance + position + attitude + mixer at ``state.t``. Returns
