@@ -361,14 +361,14 @@ class FastPositionController(PositionController):
 
 
 # ============================================================================ attitude
-def _torque(q, o0, o1, o2, c0, c1, c2, X0, X1, X2, J, L, K, kappa, a, eps, k_p):
-    """τ of eq. (32) on floats: q is Q row-major (9), ω, c = QᵀΩ_d, Ω̇_d (3 each), J and L
-    row-major (9), K (3).
+def _torque(q, o0, o1, o2, c0, c1, c2, X0, X1, X2, consts):
+    """τ of eq. (32) on floats: q is Q row-major (9), ω, c = QᵀΩ_d, Ω̇_d (3 each);
+    consts = (J, L_Ω row-major (9 each), K (3), κ, 1 − 1/p, ε, k_p).
 
     Term by term as :func:`attitude_control.finite_time_torque`; returns a 3-tuple.
     """
+    J, L, (k1, k2, k3), kappa, a, eps, k_p = consts
     q00, q01, q02, q10, q11, q12, q20, q21, q22 = q
-    k1, k2, k3 = K
     # eq. (27): s_K = Σ k_i (Qᵀe_i) × e_i
     s0 = k2 * (-q12) + k3 * q21
     s1 = k1 * q02 + k3 * (-q20)
@@ -476,10 +476,13 @@ def fast_finite_time_torque(Q, omega, Omega_d, dOmega_d, J, gains: AttitudeGains
     o0, o1, o2 = (float(x) for x in omega)
     c0, c1, c2 = (Q.T @ np.asarray(Omega_d, dtype=float)).tolist()  # as the reference
     X0, X1, X2 = (float(x) for x in dOmega_d)
-    return _array(_torque(_mat9(Q), o0, o1, o2, c0, c1, c2, X0, X1, X2, _mat9(J),
-                          _mat9(gains.L_Omega), tuple(float(k) for k in gains.K),
-                          float(gains.kappa), float(gains.a), float(gains.eps),
-                          float(gains.k_p)))
+    return _array(_torque(_mat9(Q), o0, o1, o2, c0, c1, c2, X0, X1, X2,
+                          _torque_consts(J, gains)))
+
+
+def _torque_consts(J, gains: AttitudeGains) -> tuple:
+    return (_mat9(J), _mat9(gains.L_Omega), tuple(float(k) for k in gains.K),
+            float(gains.kappa), float(gains.a), float(gains.eps), float(gains.k_p))
 
 
 class FastFiniteTimeAttitudeController(FiniteTimeAttitudeController):
@@ -488,20 +491,14 @@ class FastFiniteTimeAttitudeController(FiniteTimeAttitudeController):
 
     def __init__(self, J, gains: AttitudeGains):
         super().__init__(J, gains)
-        self._J9 = _mat9(self.J)
-        self._L9 = _mat9(gains.L_Omega)
-        self._K = tuple(float(k) for k in gains.K)
-        self._consts = (float(gains.kappa), float(gains.a), float(gains.eps),
-                        float(gains.k_p))
+        self._consts = _torque_consts(self.J, gains)
 
     def update(self, state: RigidBodyState, target: AttitudeTarget) -> np.ndarray:
         try:
             q, o0, o1, o2, c0, c1, c2 = _attitude_errors9(state.R, state.Omega, target.R_d,
                                                           target.Omega_d)
             X0, X1, X2 = target.dOmega_d.tolist()
-            kappa, a, eps, k_p = self._consts
-            t0, t1, t2 = _torque(q, o0, o1, o2, c0, c1, c2, X0, X1, X2, self._J9, self._L9,
-                                 self._K, kappa, a, eps, k_p)
+            t0, t1, t2 = _torque(q, o0, o1, o2, c0, c1, c2, X0, X1, X2, self._consts)
         except (ZeroDivisionError, OverflowError):
             t0 = t1 = t2 = math.nan  # numpy would have given a non-finite τ: name the input
         if not math.isfinite(t0 + t1 + t2):
