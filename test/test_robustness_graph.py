@@ -27,6 +27,9 @@ DISTURBED = {
     'odom_noise.delay_steps': 1.0,
 }
 
+# subscribers per topic: the stages, plus the probe on odom and reference
+GATE = 'odom:4,reference:2,attitude_target:1,wrench_cmd:1,rotor_cmd:1'
+
 
 def test_disturbed_helix_graph_equals_offline(tmp_path):
     domain = fresh_domain_id()
@@ -45,7 +48,9 @@ def test_disturbed_helix_graph_equals_offline(tmp_path):
     g = Graph(domain, scen, tmp_path)
     try:
         g.start_controllers()
-        g.start('simulator', 'simulator_node', duration=duration, **DISTURBED)
+        # leave t_0 only once every stage and the probe subscribe (discovery under load)
+        g.start('simulator', 'simulator_node', duration=duration, start_gate=GATE,
+                start_settle_s=0.5, **DISTURBED)
         ok = probe.spin_until(lambda: N * 10_000_000 in probe.odom, 120.0)
         assert ok, f'only {len(probe.odom)} of {N + 1} steps; sim log:\n' + g.log('simulator')
     finally:
