@@ -77,7 +77,8 @@ def _gain_sum(P, L):
     def pxly_full(x0, x1, x2, y0, y1, y2, c=0.0):
         return ((P[0] * x0 + P[1] * x1 + P[2] * x2) + (L[0] * y0 + L[1] * y1 + L[2] * y2),
                 (P[3] * x0 + P[4] * x1 + P[5] * x2) + (L[3] * y0 + L[4] * y1 + L[5] * y2),
-                (c + (P[6] * x0 + P[7] * x1 + P[8] * x2)) + (L[6] * y0 + L[7] * y1 + L[8] * y2))
+                (c + (P[6] * x0 + P[7] * x1 + P[8] * x2))
+                + (L[6] * y0 + L[7] * y1 + L[8] * y2))
     return pxly_full
 
 
@@ -130,7 +131,8 @@ class FastPositionController(PositionController):
     """:class:`PositionController` (eq. 17–21, Ω_d, Ω̇_d) on floats; same contract and state.
 
     ``update(state, ref) -> AttitudeTarget``. Parameters as the reference: mass m (kg),
-    g (m/s²), :class:`PositionGains`, step h (s).
+    g (m/s²), :class:`PositionGains`, step h (s). The gains are read once, here (the
+    reference reads ``self.gains`` on every call): build a new controller to change them.
     """
 
     def __init__(self, mass: float, g: float, gains, h: float):
@@ -487,7 +489,8 @@ def _torque_consts(J, gains: AttitudeGains) -> tuple:
 
 class FastFiniteTimeAttitudeController(FiniteTimeAttitudeController):
     """:class:`FiniteTimeAttitudeController` (eq. 32) on floats; ``update(state, target)
-    -> tau`` (3,), N·m, FRD. Parameters as the reference: J (3,3) kg·m², AttitudeGains."""
+    -> tau`` (3,), N·m, FRD. Parameters as the reference: J (3,3) kg·m², AttitudeGains
+    (read once, at construction)."""
 
     def __init__(self, J, gains: AttitudeGains):
         super().__init__(J, gains)
