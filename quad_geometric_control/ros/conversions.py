@@ -33,7 +33,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
 
 from ..core import frames
-from ..core.so3 import matrix_from_quat_xyzw, quat_xyzw_from_matrix
+from ..core.so3 import quat_wxyz_from_elements
 from ..core.types import AttitudeTarget, FlatOutput, RigidBodyState
 
 WORLD_FRAME = 'map'
@@ -49,8 +49,12 @@ class MessageError(ValueError):
 # -- time -------------------------------------------------------------------------------
 def time_msg(t_ns: int) -> Time:
     """builtin_interfaces/Time from integer nanoseconds."""
-    t_ns = int(t_ns)
-    return Time(sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
+    sec, nanosec = divmod(int(t_ns), 1_000_000_000)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def _set_stamp(header, t_ns: int) -> None:
+    header.stamp.sec, header.stamp.nanosec = divmod(int(t_ns), 1_000_000_000)
 
 
 def stamp_ns(stamp) -> int:
@@ -64,31 +68,52 @@ def ns_to_s(t_ns: int) -> float:
 
 
 # -- small pieces -----------------------------------------------------------------------
-def _vec(v) -> Vector3:
-    return Vector3(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+# The per-message paths below work on Python floats, not numpy: a 3-vector costs ~0.3 µs
+# as floats and several µs as an array operation (measured, docs/performance.md "ROS
+# graph speed"). The frame maps are sign changes and swaps, so they are exact; the
+# quaternion and matrix formulas are those of core/so3.py, element by element
+# (test_conversions_fast.py checks them against core/frames.py and core/so3.py).
+def _floats3(v) -> list:
+    return v.tolist() if isinstance(v, np.ndarray) else [float(v[0]), float(v[1]), float(v[2])]
 
 
-def _arr(v, name: str) -> np.ndarray:
-    a = np.array([v.x, v.y, v.z], dtype=float)
-    if not np.all(np.isfinite(a)):
-        raise MessageError(f'{name} must be finite, got {a.tolist()}')
-    return a
+def _set_vec(msg_vec, x: float, y: float, z: float) -> None:
+    msg_vec.x, msg_vec.y, msg_vec.z = x, y, z
 
 
-def _quat_msg(q_xyzw) -> Quaternion:
-    return Quaternion(x=float(q_xyzw[0]), y=float(q_xyzw[1]), z=float(q_xyzw[2]),
-                      w=float(q_xyzw[3]))
+def _finite3(v, name: str) -> tuple:
+    """(x, y, z) floats of a Vector3/Point, or MessageError naming the field."""
+    x, y, z = v.x, v.y, v.z
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        raise MessageError(f'{name} must be finite, got {[x, y, z]}')
+    return x, y, z
 
 
-def _R_from_quat_msg(q, name: str) -> np.ndarray:
-    """R_enu_flu from a geometry_msgs quaternion (normalised; zero/NaN rejected)."""
-    qa = np.array([q.x, q.y, q.z, q.w], dtype=float)
-    n = float(np.linalg.norm(qa))
-    if not np.all(np.isfinite(qa)) or n < 1e-6:
-        raise MessageError(f'{name} must be a finite non-zero quaternion, got {qa.tolist()}')
+def _set_quat_from_R_ned_frd(msg_q, R_ned_frd) -> None:
+    """Orientation of ``R_enu_flu = A R B`` (frames.R_enu_flu_from_R_ned_frd) as the
+    w ≥ 0 quaternion of so3.quat_wxyz_from_matrix, into a geometry_msgs Quaternion."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R_ned_frd.tolist()
+    w, x, y, z = quat_wxyz_from_elements(r10, -r11, -r12, r00, -r01, -r02, -r20, r21, r22)
+    msg_q.x, msg_q.y, msg_q.z, msg_q.w = x, y, z, w
+
+
+def _R_ned_frd_from_quat_msg(q, name: str) -> list:
+    """R_ned_frd (rows, floats) of a geometry_msgs ENU/FLU quaternion: so3's
+    matrix_from_quat_xyzw (normalising), then ``A R B``. Zero/NaN/non-unit rejected."""
+    x, y, z, w = q.x, q.y, q.z, q.w
+    n2 = w * w + x * x + y * y + z * z
+    if not (math.isfinite(n2) and n2 >= 1e-12):
+        raise MessageError(f'{name} must be a finite non-zero quaternion, got {[x, y, z, w]}')
+    n = math.sqrt(n2)
     if abs(n - 1.0) > 1e-3:
         raise MessageError(f'{name} is not a unit quaternion (norm {n:.6f})')
-    return matrix_from_quat_xyzw(qa)
+    s = 2.0 / n2
+    # R_enu_flu, row by row (so3.matrix_from_quat_wxyz) ...
+    e00, e01, e02 = 1.0 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y)
+    e10, e11, e12 = s * (x * y + w * z), 1.0 - s * (x * x + z * z), s * (y * z - w * x)
+    e20, e21, e22 = s * (x * z - w * y), s * (y * z + w * x), 1.0 - s * (x * x + y * y)
+    # ... then A R B: rows 0 and 1 swapped, row 2 negated, columns 1 and 2 negated.
+    return [[e10, -e11, -e12], [e00, -e01, -e02], [-e20, e21, e22]]
 
 
 def check_frame(header, expected: str, name: str) -> None:
@@ -110,15 +135,22 @@ def odom_from_state(state: RigidBodyState, t_ns: int, frame_id: str = WORLD_FRAM
                     child_frame_id: str = BODY_FRAME) -> Odometry:
     """nav_msgs/Odometry (ENU/FLU) of a core state (NED/FRD)."""
     msg = Odometry()
-    msg.header.stamp = time_msg(t_ns)
+    _set_stamp(msg.header, t_ns)
     msg.header.frame_id = frame_id
     msg.child_frame_id = child_frame_id
-    b = frames.enu_from_ned(state.b)
-    msg.pose.pose.position = Point(x=float(b[0]), y=float(b[1]), z=float(b[2]))
-    R_enu_flu = frames.R_enu_flu_from_R_ned_frd(state.R)
-    msg.pose.pose.orientation = _quat_msg(quat_xyzw_from_matrix(R_enu_flu))
-    msg.twist.twist.linear = _vec(frames.flu_from_frd(state.R.T @ state.v))
-    msg.twist.twist.angular = _vec(frames.flu_from_frd(state.Omega))
+    pose = msg.pose.pose
+    b0, b1, b2 = _floats3(state.b)
+    _set_vec(pose.position, b1, b0, -b2)                      # enu_from_ned
+    R = np.asarray(state.R, dtype=float)
+    _set_quat_from_R_ned_frd(pose.orientation, R)
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    v0, v1, v2 = _floats3(state.v)
+    twist = msg.twist.twist
+    # ν = Rᵀ v (FRD), sent FLU
+    _set_vec(twist.linear, r00 * v0 + r10 * v1 + r20 * v2,
+             -(r01 * v0 + r11 * v1 + r21 * v2), -(r02 * v0 + r12 * v1 + r22 * v2))
+    w0, w1, w2 = _floats3(state.Omega)
+    _set_vec(twist.angular, w0, -w1, -w2)                      # flu_from_frd
     return msg
 
 
@@ -129,16 +161,18 @@ def state_from_odom(msg: Odometry, frame_id: str = WORLD_FRAME,
     if msg.child_frame_id != child_frame_id:
         raise MessageError(f'odom.child_frame_id must be {child_frame_id!r}, '
                            f'got {msg.child_frame_id!r}')
-    p = msg.pose.pose.position
-    b_enu = np.array([p.x, p.y, p.z], dtype=float)
-    if not np.all(np.isfinite(b_enu)):
-        raise MessageError(f'odom.pose.position must be finite, got {b_enu.tolist()}')
-    R_ned_frd = frames.R_ned_frd_from_R_enu_flu(
-        _R_from_quat_msg(msg.pose.pose.orientation, 'odom.pose.orientation'))
-    nu_frd = frames.frd_from_flu(_arr(msg.twist.twist.linear, 'odom.twist.linear'))
-    Omega = frames.frd_from_flu(_arr(msg.twist.twist.angular, 'odom.twist.angular'))
-    return RigidBodyState(R=R_ned_frd, b=frames.ned_from_enu(b_enu), v=R_ned_frd @ nu_frd,
-                          Omega=Omega, t=ns_to_s(stamp_ns(msg.header.stamp)))
+    pose, twist = msg.pose.pose, msg.twist.twist
+    px, py, pz = _finite3(pose.position, 'odom.pose.position')
+    R = _R_ned_frd_from_quat_msg(pose.orientation, 'odom.pose.orientation')
+    lx, ly, lz = _finite3(twist.linear, 'odom.twist.linear')
+    ax, ay, az = _finite3(twist.angular, 'odom.twist.angular')
+    n0, n1, n2 = lx, -ly, -lz                                   # frd_from_flu
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    return RigidBodyState(
+        R=np.array(R), b=np.array([py, px, -pz]),
+        v=np.array([r00 * n0 + r01 * n1 + r02 * n2, r10 * n0 + r11 * n1 + r12 * n2,
+                    r20 * n0 + r21 * n1 + r22 * n2]),              # v = R ν
+        Omega=np.array([ax, -ay, -az]), t=ns_to_s(stamp_ns(msg.header.stamp)))
 
 
 # -- reference --------------------------------------------------------------------------
@@ -147,24 +181,33 @@ def reference_msg(ref: FlatOutput, t_ns: int, frame_id: str = WORLD_FRAME):
     if ref.yaw is None:
         raise MessageError('reference.yaw must be set (use closed_loop.with_heading)')
     msg = MultiDOFJointTrajectory()
-    msg.header.stamp = time_msg(t_ns)
+    _set_stamp(msg.header, t_ns)
     msg.header.frame_id = frame_id
     msg.joint_names = [BODY_FRAME, JERK_SNAP_JOINT]
     yaw_enu = frames.yaw_enu_from_yaw_ned(ref.yaw)
-    b = frames.enu_from_ned(ref.b)
     pt = MultiDOFJointTrajectoryPoint()
-    pt.transforms = [Transform(translation=_vec(b), rotation=yaw_quat_enu(yaw_enu)),
-                     Transform()]
+    tf = Transform()
+    b0, b1, b2 = _floats3(ref.b)
+    _set_vec(tf.translation, b1, b0, -b2)
+    tf.rotation.z, tf.rotation.w = math.sin(0.5 * yaw_enu), math.cos(0.5 * yaw_enu)
+    pt.transforms = [tf, Transform()]
+    vel, jerk, acc, snap = Twist(), Twist(), Twist(), Twist()
+    for tw, v in ((vel, ref.v), (jerk, ref.j), (acc, ref.a), (snap, ref.s)):
+        x, y, z = _floats3(v)
+        _set_vec(tw.linear, y, x, -z)                          # enu_from_ned
     # ENU yaw = π/2 − NED yaw: rates change sign.
-    pt.velocities = [Twist(linear=_vec(frames.enu_from_ned(ref.v)),
-                           angular=Vector3(z=-float(ref.yaw_rate))),
-                     Twist(linear=_vec(frames.enu_from_ned(ref.j)))]
-    pt.accelerations = [Twist(linear=_vec(frames.enu_from_ned(ref.a)),
-                              angular=Vector3(z=-float(ref.yaw_acc))),
-                        Twist(linear=_vec(frames.enu_from_ned(ref.s)))]
-    pt.time_from_start = Duration()
+    vel.angular.z = -float(ref.yaw_rate)
+    acc.angular.z = -float(ref.yaw_acc)
+    pt.velocities = [vel, jerk]
+    pt.accelerations = [acc, snap]
     msg.points = [pt]
     return msg
+
+
+def _ned3(v, name: str) -> np.ndarray:
+    """NED array of an ENU Vector3 message field (ned_from_enu), finite-checked."""
+    x, y, z = _finite3(v, name)
+    return np.array([y, x, -z])
 
 
 def flat_from_reference(msg, frame_id: str = WORLD_FRAME) -> FlatOutput:
@@ -179,11 +222,11 @@ def flat_from_reference(msg, frame_id: str = WORLD_FRAME) -> FlatOutput:
     yaw_enu = yaw_from_quat_enu(tr.rotation)
     return FlatOutput(
         t=ns_to_s(stamp_ns(msg.header.stamp)),
-        b=frames.ned_from_enu(_arr(tr.translation, 'reference.position')),
-        v=frames.ned_from_enu(_arr(pt.velocities[0].linear, 'reference.velocity')),
-        a=frames.ned_from_enu(_arr(pt.accelerations[0].linear, 'reference.acceleration')),
-        j=frames.ned_from_enu(_arr(pt.velocities[1].linear, 'reference.jerk')),
-        s=frames.ned_from_enu(_arr(pt.accelerations[1].linear, 'reference.snap')),
+        b=_ned3(tr.translation, 'reference.position'),
+        v=_ned3(pt.velocities[0].linear, 'reference.velocity'),
+        a=_ned3(pt.accelerations[0].linear, 'reference.acceleration'),
+        j=_ned3(pt.velocities[1].linear, 'reference.jerk'),
+        s=_ned3(pt.accelerations[1].linear, 'reference.snap'),
         yaw=frames.yaw_ned_from_yaw_enu(yaw_enu),
         yaw_rate=-float(pt.velocities[0].angular.z),
         yaw_acc=-float(pt.accelerations[0].angular.z))
@@ -193,16 +236,24 @@ def flat_from_reference(msg, frame_id: str = WORLD_FRAME) -> FlatOutput:
 def attitude_target_msg(target: AttitudeTarget, b_d_ned, mass: float, t_ns: int,
                         frame_id: str = WORLD_FRAME):
     msg = MultiDOFJointTrajectory()
-    msg.header.stamp = time_msg(t_ns)
+    _set_stamp(msg.header, t_ns)
     msg.header.frame_id = frame_id
     msg.joint_names = [BODY_FRAME]
     pt = MultiDOFJointTrajectoryPoint()
-    R_enu_flu = frames.R_enu_flu_from_R_ned_frd(target.R_d)
-    pt.transforms = [Transform(translation=_vec(frames.enu_from_ned(b_d_ned)),
-                               rotation=_quat_msg(quat_xyzw_from_matrix(R_enu_flu)))]
-    pt.velocities = [Twist(angular=_vec(frames.flu_from_frd(target.Omega_d)))]
-    pt.accelerations = [Twist(linear=_vec(frames.enu_from_ned(target.phi_c / mass)),
-                              angular=_vec(frames.flu_from_frd(target.dOmega_d)))]
+    tf = Transform()
+    b0, b1, b2 = _floats3(b_d_ned)
+    _set_vec(tf.translation, b1, b0, -b2)
+    _set_quat_from_R_ned_frd(tf.rotation, np.asarray(target.R_d, dtype=float))
+    pt.transforms = [tf]
+    vel, acc = Twist(), Twist()
+    w0, w1, w2 = _floats3(target.Omega_d)
+    _set_vec(vel.angular, w0, -w1, -w2)                        # flu_from_frd
+    a0, a1, a2 = _floats3(target.phi_c / mass)
+    _set_vec(acc.linear, a1, a0, -a2)                          # enu_from_ned
+    d0, d1, d2 = _floats3(target.dOmega_d)
+    _set_vec(acc.angular, d0, -d1, -d2)
+    pt.velocities = [vel]
+    pt.accelerations = [acc]
     msg.points = [pt]
     return msg
 
@@ -214,55 +265,61 @@ def target_from_attitude_msg(msg, mass: float, frame_id: str = WORLD_FRAME) -> A
     if len(msg.points) != 1 or len(msg.points[0].transforms) != 1:
         raise MessageError('attitude_target must hold one point with one joint')
     pt = msg.points[0]
-    R_d = frames.R_ned_frd_from_R_enu_flu(
-        _R_from_quat_msg(pt.transforms[0].rotation, 'attitude_target.rotation'))
+    R_d = _R_ned_frd_from_quat_msg(pt.transforms[0].rotation, 'attitude_target.rotation')
+    wx, wy, wz = _finite3(pt.velocities[0].angular, 'attitude_target.Omega_d')
+    dx, dy, dz = _finite3(pt.accelerations[0].angular, 'attitude_target.dOmega_d')
     return AttitudeTarget(
-        R_d=R_d,
-        Omega_d=frames.frd_from_flu(_arr(pt.velocities[0].angular, 'attitude_target.Omega_d')),
-        dOmega_d=frames.frd_from_flu(_arr(pt.accelerations[0].angular,
-                                          'attitude_target.dOmega_d')),
-        phi_c=mass * frames.ned_from_enu(_arr(pt.accelerations[0].linear,
-                                              'attitude_target.phi_c')),
+        R_d=np.array(R_d),
+        Omega_d=np.array([wx, -wy, -wz]),
+        dOmega_d=np.array([dx, -dy, -dz]),
+        phi_c=mass * _ned3(pt.accelerations[0].linear, 'attitude_target.phi_c'),
         f=0.0, t=ns_to_s(stamp_ns(msg.header.stamp)))
 
 
 # -- wrench and rotors --------------------------------------------------------------------
 def wrench_msg(f: float, tau_frd, t_ns: int, frame_id: str = BODY_FRAME) -> WrenchStamped:
     msg = WrenchStamped()
-    msg.header.stamp = time_msg(t_ns)
+    _set_stamp(msg.header, t_ns)
     msg.header.frame_id = frame_id
-    msg.wrench.force = Vector3(z=float(f))
-    msg.wrench.torque = _vec(frames.flu_from_frd(tau_frd))
+    msg.wrench.force.z = float(f)
+    t0, t1, t2 = _floats3(tau_frd)
+    _set_vec(msg.wrench.torque, t0, -t1, -t2)                   # flu_from_frd
     return msg
 
 
 def wrench_from_msg(msg: WrenchStamped, frame_id: str = BODY_FRAME):
     """(f, τ_frd) from wrench_cmd."""
     check_frame(msg.header, frame_id, 'wrench_cmd')
-    force = _arr(msg.wrench.force, 'wrench_cmd.force')
-    return float(force[2]), frames.frd_from_flu(_arr(msg.wrench.torque, 'wrench_cmd.torque'))
+    _, _, fz = _finite3(msg.wrench.force, 'wrench_cmd.force')
+    tx, ty, tz = _finite3(msg.wrench.torque, 'wrench_cmd.torque')
+    return fz, np.array([tx, -ty, -tz])
 
 
 def rotor_msg(omega, t_ns: int, thrust=None) -> JointState:
     msg = JointState()
-    msg.header.stamp = time_msg(t_ns)
+    _set_stamp(msg.header, t_ns)
     msg.name = list(ROTOR_NAMES)
-    msg.velocity = [float(w) for w in omega]
+    msg.velocity = omega.tolist() if isinstance(omega, np.ndarray) else [float(w) for w in omega]
     if thrust is not None:
-        msg.effort = [float(x) for x in thrust]
+        msg.effort = (thrust.tolist() if isinstance(thrust, np.ndarray)
+                      else [float(x) for x in thrust])
     return msg
 
 
 def rotor_speeds_from_msg(msg: JointState) -> np.ndarray:
     """ω̄ (4,) in rotor order from rotor_cmd (names may come in any order)."""
-    if sorted(msg.name) != sorted(ROTOR_NAMES) or len(msg.velocity) != len(msg.name):
+    names, vel = list(msg.name), msg.velocity
+    if len(vel) != len(names) or sorted(names) != sorted(ROTOR_NAMES):
         raise MessageError(f'rotor_cmd must name {list(ROTOR_NAMES)} with one velocity each, '
-                           f'got names {list(msg.name)} and {len(msg.velocity)} velocities')
-    by_name = dict(zip(msg.name, msg.velocity))
-    w = np.array([by_name[n] for n in ROTOR_NAMES], dtype=float)
-    if not np.all(np.isfinite(w)) or np.any(w < 0.0):
-        raise MessageError(f'rotor_cmd.velocity must be finite and >= 0, got {w.tolist()}')
-    return w
+                           f'got names {names} and {len(vel)} velocities')
+    if tuple(names) == ROTOR_NAMES:
+        w = list(vel)
+    else:
+        by_name = dict(zip(names, vel))
+        w = [by_name[n] for n in ROTOR_NAMES]
+    if not all(math.isfinite(x) and x >= 0.0 for x in w):
+        raise MessageError(f'rotor_cmd.velocity must be finite and >= 0, got {w}')
+    return np.array(w, dtype=float)
 
 
 # -- paths ------------------------------------------------------------------------------

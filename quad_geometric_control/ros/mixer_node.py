@@ -12,7 +12,7 @@ from sensor_msgs.msg import JointState
 from ..core.mixer import Mixer
 from . import conversions as cv
 from . import qos
-from .node_base import QgcNode, run_node
+from .node_base import LogThrottle, QgcNode, run_node
 
 
 class MixerNode(QgcNode):
@@ -20,6 +20,7 @@ class MixerNode(QgcNode):
         super().__init__('mixer', None, **kwargs)
         self.mixer = Mixer(self.scenario.vehicle.rotor)
         self.saturated_count = 0
+        self._saturation_log = LogThrottle(2.0)
         self.pub = self.create_publisher(JointState, 'rotor_cmd', qos.STATE)
         self.create_subscription(WrenchStamped, 'wrench_cmd', self._on_wrench, qos.STATE)
 
@@ -32,10 +33,11 @@ class MixerNode(QgcNode):
         res = self.mixer.mix(f, tau)
         if res.saturated:
             self.saturated_count += 1
-            self.get_logger().warning(
-                f'rotor saturation: asked f={f:.2f} N tau={tau.round(3).tolist()} N m, '
-                f'gave f={res.f:.2f} N tau={res.tau.round(3).tolist()} N m',
-                throttle_duration_sec=2.0)
+            if self._saturation_log.ready():
+                self.get_logger().warning(
+                    f'rotor saturation: asked f={f:.2f} N tau={tau.round(3).tolist()} N m, '
+                    f'gave f={res.f:.2f} N tau={res.tau.round(3).tolist()} N m '
+                    f'({self.saturated_count} saturated commands so far)')
         thrust = self.mixer.rotor.k_f * res.omega_sq
         self.pub.publish(cv.rotor_msg(res.omega, cv.stamp_ns(msg.header.stamp), thrust))
 

@@ -5,7 +5,9 @@ Nodes stay thin: declare parameters, convert messages, call core, publish.
 """
 from __future__ import annotations
 
+import math
 import sys
+import time
 from typing import Callable
 
 import rclpy
@@ -112,13 +114,13 @@ class QgcNode(Node):
     def start_watchdog(self, timeout_s: float, last_input_wall: Callable[[], float | None],
                        what: str) -> None:
         """Warn (once per outage) when ``what`` has not arrived for ``timeout_s`` of wall
-        time; the node then publishes nothing until it returns (it is event-driven)."""
-        steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._steady = steady
+        time; the node then publishes nothing until it returns (it is event-driven).
+        ``last_input_wall`` returns a :meth:`wall_now` reading."""
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
 
         def check():
             last = last_input_wall()
-            now = steady.now().nanoseconds * 1e-9
+            now = self.wall_now()
             if last is None:
                 return
             if now - last > timeout_s:
@@ -131,10 +133,34 @@ class QgcNode(Node):
                 self.get_logger().info(f'{what} is back')
                 self._stale_logged = False
 
-        self.create_timer(WATCHDOG_PERIOD_S, check, clock=steady)
+        self.create_timer(WATCHDOG_PERIOD_S, check, clock=self._steady)
 
-    def wall_now(self) -> float:
-        return Clock(clock_type=ClockType.STEADY_TIME).now().nanoseconds * 1e-9
+    @staticmethod
+    def wall_now() -> float:
+        """Steady (monotonic) wall time, s: the clock of the watchdog timer, read without
+        building an rclpy Clock and Time per message (0.04 µs instead of ~3 µs)."""
+        return time.monotonic()
+
+
+class LogThrottle:
+    """At most one log line per ``period_s`` of wall time; the message is only built then.
+
+    For per-message warning paths (e.g. rotor saturation at every step). rclpy's own
+    ``throttle_duration_sec`` is applied after the logger has located its caller with
+    ``inspect`` (reading the source file), ~0.3 ms per call here (measured) even when
+    nothing is printed.
+    """
+
+    def __init__(self, period_s: float):
+        self.period_s = float(period_s)
+        self._next = -math.inf
+
+    def ready(self) -> bool:
+        now = time.monotonic()
+        if now < self._next:
+            return False
+        self._next = now + self.period_s
+        return True
 
 
 class StampCache:
@@ -157,15 +183,45 @@ class StampCache:
         self.stamp_ns, self.msg = stamp_ns, msg
 
 
-def make_executor(kind: str = 'events'):
-    """'events' (rclpy's EventsExecutor: fastest here, measured) or 'single'."""
+# How long one slice of the events executor's spin may block (s). A slice that ends
+# without work costs one wake-up; the bound is what makes it block at all (see spin()).
+SPIN_SLICE_S = 1.0
+
+
+def make_executor(kind: str = 'events', context=None):
+    """'events' (rclpy's EventsExecutor, the default: measured faster per hop and per
+    node, docs/performance.md "ROS graph speed") or 'single' (SingleThreadedExecutor)."""
     if kind == 'events':
         try:
             from rclpy.experimental import EventsExecutor
-            return EventsExecutor()
+            return EventsExecutor(context=context)
         except ImportError:  # older rclpy
             pass
-    return SingleThreadedExecutor()
+    elif kind != 'single':
+        raise ValueError(f"executor must be 'events' or 'single', got {kind!r}")
+    return SingleThreadedExecutor(context=context)
+
+
+def spin(executor, context=None) -> None:
+    """Spin until the context shuts down (SIGINT/SIGTERM through rclpy's handler, or
+    ``rclpy.shutdown()``); ends with ExternalShutdownException like ``Executor.spin``.
+
+    The events executor is spun in bounded slices, never with its own ``spin()``: that
+    waits on a condition variable until ``steady_clock::time_point::max()``, and the
+    PyPI wheels are built without ``pthread_cond_clockwait``, so libstdc++ converts the
+    deadline to the system clock, overflows, and the wait returns at once: a busy loop
+    (80–100 % of a core when idle, measured), in which SIGINT/SIGTERM never ended the
+    spin either. With a finite deadline the wait blocks (0 % idle) and a signal ends
+    the slice; rclpy has shut the context down by then, so the loop ends with
+    ExternalShutdownException (measured: both signals, exit status 0).
+    """
+    if isinstance(executor, SingleThreadedExecutor):
+        executor.spin()
+        return
+    context = context if context is not None else executor.context
+    while context.ok():
+        executor.spin_once(timeout_sec=SPIN_SLICE_S)
+    raise ExternalShutdownException()
 
 
 def run_node(factory: Callable[..., Node], args=None, executor_kind: str | None = None) -> int:
@@ -175,12 +231,12 @@ def run_node(factory: Callable[..., Node], args=None, executor_kind: str | None 
     # into a context shutdown, which ends spin() with ExternalShutdownException.
     rclpy.init(args=args)
     node = None
-    kind = executor_kind or os.environ.get('QGC_EXECUTOR', 'single')
+    kind = executor_kind or os.environ.get('QGC_EXECUTOR', 'events')
     try:
         node = factory()
         executor = make_executor(kind)
         executor.add_node(node)
-        executor.spin()
+        spin(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ParameterError as exc:
@@ -193,6 +249,14 @@ def run_node(factory: Callable[..., Node], args=None, executor_kind: str | None 
                 node.on_shutdown()
             except AttributeError:
                 pass
+            node.get_logger().info(cpu_report(kind))
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def cpu_report(executor_kind: str) -> str:
+    """The process's CPU time so far, one parseable line (read by ``qgc-bench``)."""
+    import resource
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return f'cpu: user={ru.ru_utime:.3f} s system={ru.ru_stime:.3f} s executor={executor_kind}'
