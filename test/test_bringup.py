@@ -83,7 +83,7 @@ def test_two_vehicles_in_namespaces_do_not_cross_talk(tmp_path):
         for ns, start in (('/uav1', '[1.0, 0.0, 0.0]'), ('/uav2', '[0.0, 1.0, 0.0]')):
             g = Graph(domain, CONFIG / 'paper_helix.yaml', tmp_path, namespace=ns)
             g.start_controllers()
-            g.start('simulator', 'simulator_node', duration=1.0,
+            g.start('simulator', 'simulator_node', duration=1.0, start_gate='odom:4',
                     **{'initial.position_ned': [float(x) for x in start.strip('[]').split(',')]})
             graphs.append(g)
         assert spin_until(ex, lambda: len(got['/uav1']) >= 101 and len(got['/uav2']) >= 101,
@@ -136,7 +136,7 @@ def test_respawned_node_resumes_without_a_jump(tmp_path):
         cv.stamp_ns(m.header.stamp), cv.state_from_odom(m).b), qos.STATE)
     cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup', str(scen), '--out',
            str(tmp_path / 'run'), '--no-record', '--respawn', '--duration', str(duration),
-           '--domain-id', str(domain), '--timeout', '150']
+           '--domain-id', str(domain), '--timeout', '150', '--extra-odom-subscribers', '1']
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          env=graph_env(domain), cwd=REPO)
     try:

@@ -61,6 +61,11 @@ class Probe:
         rclpy.shutdown(context=self.ctx)
 
 
+# The simulator leaves t_0 only once the three stages and the probe subscribe to odom
+# (and position control and the probe to reference): discovery can take seconds here.
+PROBE_GATE = 'odom:4,reference:2'
+
+
 @pytest.fixture
 def domain():
     return fresh_domain_id()
@@ -77,7 +82,7 @@ def test_helix_lockstep_equals_offline(tmp_path, domain):
     g = Graph(domain, scen, tmp_path)
     try:
         g.start_controllers()
-        g.start('simulator', 'simulator_node', duration=duration)
+        g.start('simulator', 'simulator_node', duration=duration, start_gate=PROBE_GATE)
         ok = probe.spin_until(lambda: N * 10_000_000 in probe.odom, 120.0)
         assert ok, f'only {len(probe.odom)} of {N + 1} steps arrived; sim log:\n' + g.log(
             'simulator')
@@ -114,7 +119,7 @@ def test_waypoint_flight_replan_and_rejection(tmp_path, domain):
     g = Graph(domain, scen, tmp_path)
     try:
         g.start_controllers()
-        g.start('simulator', 'simulator_node', duration=30.0)
+        g.start('simulator', 'simulator_node', duration=30.0, start_gate=PROBE_GATE)
         assert probe.spin_until(lambda: probe.latest_t() >= 0.5, 60.0), g.log('simulator')
         # 1. invalid Paths are rejected, the hover keeps flying
         bad = _path(WAYPOINTS_ENU, frame='odom')
@@ -167,7 +172,7 @@ def test_stale_odometry_is_reported(tmp_path, domain):
     g = Graph(domain, scen, tmp_path)
     try:
         g.start_controllers()
-        sim = g.start('simulator', 'simulator_node', duration=100.0)
+        sim = g.start('simulator', 'simulator_node', duration=100.0, start_gate=PROBE_GATE)
         assert probe.spin_until(lambda: probe.latest_t() >= 0.2, 60.0), g.log('simulator')
         sim.kill()
         sim.wait()

@@ -206,6 +206,9 @@ def main(argv=None) -> int:
     ap.add_argument('--respawn', action='store_true', help='restart a node that dies')
     ap.add_argument('--domain-id', type=int, default=None, help='ROS_DOMAIN_ID for the graph')
     ap.add_argument('--timeout', type=float, default=None, help='wall-clock limit [s]')
+    ap.add_argument('--extra-odom-subscribers', type=int, default=0,
+                    help='lockstep: also wait for this many more odom subscribers (e.g. a '
+                         'tool of yours) before leaving t_0')
     args = ap.parse_args(argv)
 
     from ..core.params import ParameterError, load_scenario
@@ -229,7 +232,7 @@ def main(argv=None) -> int:
         sim_params['duration'] = float(args.duration)
     # Leave t_0 only when every stage (and the recorder) subscribes to its inputs.
     rec = 0 if args.no_record else 1
-    sim_params['start_gate'] = (f'odom:{3 + rec},reference:{1 + rec},attitude_target:{1 + rec},'
+    sim_params['start_gate'] = (f'odom:{3 + rec + args.extra_odom_subscribers},reference:{1 + rec},attitude_target:{1 + rec},'
                                 f'wrench_cmd:{1 + rec},rotor_cmd:{1 + rec}')
     sim_params['start_settle_s'] = 1.0 if rec else 0.0
     names = ['guidance', 'position_control', 'attitude_control', 'mixer']
