@@ -127,7 +127,9 @@ class SimulatorNode(QgcNode):
                                                  clock=self._steady)
 
     def _exit(self) -> None:
-        raise SystemExit(0)
+        # A context shutdown ends spin() like SIGINT does (run_node returns 0); raising
+        # SystemExit from a callback would be logged as a fatal callback exception.
+        self.context.try_shutdown()
 
     # -- start gate ---------------------------------------------------------------------
     @staticmethod
@@ -171,7 +173,8 @@ class SimulatorNode(QgcNode):
         if rem == 0 and k_msg in self._published_wall:
             if self.mode == 'lockstep' and k_msg != self.k:
                 return  # an answer to an older, re-published step
-            self.latencies_s.append(self._wall() - self._published_wall[k_msg])
+            if self.mode != 'lockstep' or k_msg > 0:  # t_0 waits for discovery, not the chain
+                self.latencies_s.append(self._wall() - self._published_wall[k_msg])
         if self.mode != 'lockstep':
             self._last_cmd = omega
             return
@@ -180,6 +183,10 @@ class SimulatorNode(QgcNode):
         if self.k == 0 and not self._started():
             return  # the retry timer re-publishes t_0 until the graph is complete
         self._late_warned = False
+        if self.k == 0:
+            # The run's speed is measured from the graph's first answer: the wait for
+            # t_0 is discovery and the start gate, not stepping.
+            self._t_start_wall = self._wall()
         if self.N is not None and self.k >= self.N:
             self._finish()
             return
