@@ -10,7 +10,7 @@ from geometry_msgs.msg import WrenchStamped
 from nav_msgs.msg import Odometry
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
-from ..core.attitude_control import FiniteTimeAttitudeController
+from ..core.fast_control import FastFiniteTimeAttitudeController as FiniteTimeAttitudeController
 from ..core.position_control import thrust_magnitude
 from . import conversions as cv
 from . import qos

@@ -9,7 +9,7 @@ from __future__ import annotations
 from geometry_msgs.msg import WrenchStamped
 from sensor_msgs.msg import JointState
 
-from ..core.mixer import Mixer
+from ..core.fast_control import FastMixer as Mixer
 from . import conversions as cv
 from . import qos
 from .node_base import LogThrottle, QgcNode, run_node

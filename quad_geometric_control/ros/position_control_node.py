@@ -10,7 +10,7 @@ from __future__ import annotations
 from nav_msgs.msg import Odometry
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
-from ..core.position_control import PositionController
+from ..core.fast_control import FastPositionController as PositionController
 from . import conversions as cv
 from . import qos
 from .node_base import QgcNode, StampCache, run_node
