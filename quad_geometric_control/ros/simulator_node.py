@@ -42,7 +42,7 @@ from .node_base import QgcNode, run_node
 
 class SimulatorNode(QgcNode):
     def __init__(self, **kwargs):
-        super().__init__('simulator', 'simulator', **kwargs)
+        super().__init__('simulator', 'simulator', reads_clock=False, **kwargs)
         sc = self.scenario
         sm = sc.flat['simulator']
         self.mode = sm['mode']
