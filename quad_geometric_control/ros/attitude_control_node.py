@@ -19,7 +19,7 @@ from .node_base import QgcNode, StampCache, run_node
 
 class AttitudeControlNode(QgcNode):
     def __init__(self, **kwargs):
-        super().__init__('attitude_control', 'attitude_control', **kwargs)
+        super().__init__('attitude_control', 'attitude_control', reads_clock=False, **kwargs)
         self._make_stage()
         self._cache = StampCache()
         self._odom = {}

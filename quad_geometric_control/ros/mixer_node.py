@@ -17,7 +17,7 @@ from .node_base import LogThrottle, QgcNode, run_node
 
 class MixerNode(QgcNode):
     def __init__(self, **kwargs):
-        super().__init__('mixer', None, **kwargs)
+        super().__init__('mixer', None, reads_clock=False, **kwargs)
         self.mixer = Mixer(self.scenario.vehicle.rotor)
         self.saturated_count = 0
         self._saturation_log = LogThrottle(2.0)

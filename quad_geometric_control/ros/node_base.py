@@ -51,9 +51,21 @@ def _descriptor(spec) -> ParameterDescriptor:
 class QgcNode(Node):
     """Base class: declares the shared parameters and the node's own group from the
     core schema, validates them (on start and on every set), and builds the
-    :class:`Scenario` the core stages are made from (``self.scenario``)."""
+    :class:`Scenario` the core stages are made from (``self.scenario``).
 
-    def __init__(self, node_name: str, group: str | None, **kwargs):
+    ``reads_clock=False`` is for a stage whose only time is the stamp of its input (the
+    event-driven controllers) or that owns time (the simulator): it never reads
+    ``get_clock()``, so it does not follow ``/clock`` (``use_sim_time`` is forced false
+    and its clock is the system clock). That saves one ``/clock`` callback per step in
+    the node and one delivery per step in the simulator's publish (measured: ~0.13 ms
+    of CPU per node per step, docs/performance.md "ROS graph speed")."""
+
+    def __init__(self, node_name: str, group: str | None, reads_clock: bool = True,
+                 **kwargs):
+        if not reads_clock:
+            overrides = [p for p in kwargs.get('parameter_overrides') or []
+                         if p.name != 'use_sim_time']
+            kwargs['parameter_overrides'] = overrides + [Parameter('use_sim_time', value=False)]
         super().__init__(node_name, **kwargs)
         self._groups = ['shared'] + ([group] if group else [])
         for g in self._groups:

@@ -18,7 +18,7 @@ from .node_base import QgcNode, StampCache, run_node
 
 class PositionControlNode(QgcNode):
     def __init__(self, **kwargs):
-        super().__init__('position_control', 'position_control', **kwargs)
+        super().__init__('position_control', 'position_control', reads_clock=False, **kwargs)
         self._make_stage()
         self._cache = StampCache()
         self._odom = {}   # stamp_ns -> state (only the newest few kept)

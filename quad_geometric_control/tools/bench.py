@@ -55,21 +55,91 @@ def core_figures(scenario: str) -> dict:
     return out
 
 
-def graph_figures(scenario: str, duration: float, h: float, mode: str) -> dict:
-    """One bring-up run (no recording); returns the simulator's statistics."""
+GRAPH_NODES = ('guidance', 'position_control', 'attitude_control', 'mixer', 'simulator')
+
+
+def graph_figures(scenario: str, duration: float, h: float, mode: str,
+                  domain_id: int | None = None, executor: str | None = None) -> dict:
+    """One bring-up run (no recording): the simulator's statistics, plus ``cpu_s``, each
+    node process's CPU time (user + system, start-up included) from its exit log line."""
+    import contextlib
+    import io
+    import os
+    import re
+
+    import yaml
+
     from .bringup import main as bringup
-    with tempfile.TemporaryDirectory() as d:
-        merged = Path(d) / 'scenario.yaml'
-        import yaml
-        doc = yaml.safe_load(Path(scenario).read_text())
-        doc['/**']['ros__parameters']['h'] = float(h)
-        merged.write_text(yaml.safe_dump(doc))
-        rc = bringup([str(merged), '--out', str(Path(d) / 'run'), '--no-record', '--duration',
-                      str(duration), '--mode', mode, '--timeout', '300'])
-        stats_path = Path(d) / 'run' / 'sim_stats.json'
-        if rc != 0 or not stats_path.exists():
-            return {'error': f'bring-up failed with status {rc}'}
-        return json.loads(stats_path.read_text())
+    old_executor = os.environ.get('QGC_EXECUTOR')
+    if executor:
+        os.environ['QGC_EXECUTOR'] = executor
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            merged = Path(d) / 'scenario.yaml'
+            doc = yaml.safe_load(Path(scenario).read_text())
+            doc['/**']['ros__parameters']['h'] = float(h)
+            merged.write_text(yaml.safe_dump(doc))
+            argv = [str(merged), '--out', str(Path(d) / 'run'), '--no-record', '--duration',
+                    str(duration), '--mode', mode, '--timeout', '300']
+            if domain_id is not None:
+                argv += ['--domain-id', str(domain_id)]
+            with contextlib.redirect_stdout(io.StringIO()):
+                rc = bringup(argv)
+            stats_path = Path(d) / 'run' / 'sim_stats.json'
+            if rc != 0 or not stats_path.exists():
+                return {'error': f'bring-up failed with status {rc}'}
+            out = json.loads(stats_path.read_text())
+            cpu = {}
+            for n in GRAPH_NODES:
+                log = Path(d) / 'run' / 'logs' / f'{n}.log'
+                m = re.search(r'cpu: user=([\d.]+) s system=([\d.]+) s',
+                              log.read_text(errors='replace') if log.exists() else '')
+                if m:
+                    cpu[n] = float(m.group(1)) + float(m.group(2))
+            out['cpu_s'] = cpu
+            return out
+    finally:
+        if executor:
+            if old_executor is None:
+                os.environ.pop('QGC_EXECUTOR', None)
+            else:
+                os.environ['QGC_EXECUTOR'] = old_executor
+
+
+def _median(values):
+    vals = [v for v in values if v is not None]
+    return float(np.median(vals)) if vals else None
+
+
+def graph_suite(scenario: str, repeats: int, domain_id: int | None,
+                executors=(None,)) -> dict:
+    """The graph figures, each the median of ``repeats`` bring-ups: lockstep real-time
+    factor at h = 0.01 and 0.002 (2 s of the helix; speed counted from the graph's first
+    answer), free-running odom → rotor_cmd latency at 250 Hz (h = 0.004, 4 s), and each
+    node's CPU over the h = 0.002 run. Several ``executors`` (QGC_EXECUTOR values; None:
+    the default) are interleaved run by run, so that they share the machine's load."""
+    runs = {ex: {'l1': [], 'l2': [], 'med': [], 'p99': [], 'cpu': []} for ex in executors}
+    for _ in range(repeats):
+        for ex in executors:
+            r = runs[ex]
+            r['l1'].append(graph_figures(scenario, 2.0, 0.01, 'lockstep', domain_id, ex)
+                           .get('realtime_factor'))
+            s2 = graph_figures(scenario, 2.0, 0.002, 'lockstep', domain_id, ex)
+            r['l2'].append(s2.get('realtime_factor'))
+            r['cpu'].append(s2.get('cpu_s', {}))
+            s3 = graph_figures(scenario, 4.0, 0.004, 'free_running', domain_id, ex)
+            r['med'].append(s3.get('latency_median_ms'))
+            r['p99'].append(s3.get('latency_p99_ms'))
+    out = {}
+    for ex, r in runs.items():
+        sfx = f'_{ex}' if ex else ''
+        out.update({f'lockstep_realtime_factor{sfx}': _median(r['l1']),
+                    f'lockstep_realtime_factor_h0p002{sfx}': _median(r['l2']),
+                    f'chain_latency_median_ms{sfx}': _median(r['med']),
+                    f'chain_latency_p99_ms{sfx}': _median(r['p99'])})
+        for n in GRAPH_NODES:
+            out[f'cpu_s_{n}{sfx}'] = _median([c.get(n) for c in r['cpu']])
+    return out
 
 
 def main(argv=None) -> int:
@@ -78,16 +148,18 @@ def main(argv=None) -> int:
     ap.add_argument('--no-ros', action='store_true', help='core figures only')
     ap.add_argument('--scenario', default=str(Path(__file__).resolve().parents[2] / 'config'
                                               / 'paper_helix.yaml'))
+    ap.add_argument('--repeats', type=int, default=3,
+                    help='bring-ups per graph figure; the median is reported (default 3)')
+    ap.add_argument('--domain-id', type=int, default=None,
+                    help='ROS_DOMAIN_ID of the benchmark graphs (default: the environment\'s)')
+    ap.add_argument('--compare-executors', action='store_true',
+                    help='also run the graph figures with QGC_EXECUTOR=events and =single')
     args = ap.parse_args(argv)
     fig = core_figures(args.scenario)
     fig['batch_vehicle_steps_per_s'] = None  # batch closed loop: not built yet (issue 6)
     if not args.no_ros:
-        for h, key in ((0.01, 'lockstep_realtime_factor'), (0.002, 'lockstep_realtime_factor_h0p002')):
-            s = graph_figures(args.scenario, 2.0, h, 'lockstep')
-            fig[key] = s.get('realtime_factor')
-        s = graph_figures(args.scenario, 4.0, 0.004, 'free_running')
-        fig['chain_latency_median_ms'] = s.get('latency_median_ms')
-        fig['chain_latency_p99_ms'] = s.get('latency_p99_ms')
+        fig.update(graph_suite(args.scenario, args.repeats, args.domain_id,
+                               ('events', 'single') if args.compare_executors else (None,)))
     for k, v in fig.items():
         print(f'{k:36s} {v if v is None else round(v, 3)}')
     if args.json:
