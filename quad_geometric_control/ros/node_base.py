@@ -11,6 +11,7 @@ import time
 from typing import Callable
 
 import rclpy
+import rclpy.logging
 from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
                                 SetParametersResult)
 from rclpy.clock import Clock, ClockType
@@ -261,7 +262,9 @@ def run_node(factory: Callable[..., Node], args=None, executor_kind: str | None 
                 node.on_shutdown()
             except AttributeError:
                 pass
-            node.get_logger().info(cpu_report(kind))
+            # Not the node's logger: the context is shut down by now, and that one would
+            # also try to publish on /rosout.
+            rclpy.logging.get_logger(f'{node.get_logger().name}.exit').info(cpu_report(kind))
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
