@@ -40,6 +40,9 @@ from . import qos
 from .node_base import QgcNode, run_node
 
 
+LATENCY_WINDOW_STEPS = 200  # odom publish times kept for matching rotor_cmd answers
+
+
 class SimulatorNode(QgcNode):
     def __init__(self, **kwargs):
         super().__init__('simulator', 'simulator', reads_clock=False, **kwargs)
@@ -112,7 +115,9 @@ class SimulatorNode(QgcNode):
         self.k += 1
         self.state = replace(self.state, t=cv.ns_to_s(self.t_ns(self.k)))
         self._odom_state = self.world.measure(self.state)
-        self._published_wall.pop(self.k - 2, None)
+        # Keep a window of publish times: in free-running mode an answer more than two
+        # steps late must still count in the latency statistics, not vanish from them.
+        self._published_wall.pop(self.k - LATENCY_WINDOW_STEPS, None)
 
     def _finish(self) -> None:
         self.done = True
