@@ -158,7 +158,11 @@ class SimulatorNode(QgcNode):
             ns = self.get_namespace().rstrip('/')
             for topic, count in self._gate.items():
                 name = topic if topic.startswith('/') else f'{ns}/{topic}'
-                if self.count_subscribers(name) < count:
+                # odom is ours: count the readers our writer has matched (the graph's
+                # count can come first, and a reader not yet matched misses steps)
+                n = (self.pub_odom.get_subscription_count() if topic == 'odom'
+                     else self.count_subscribers(name))
+                if n < count:
                     return False
             self._gate_open_wall = now
             self.get_logger().info(f'start gate open: {self._gate}')
