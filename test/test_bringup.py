@@ -86,7 +86,8 @@ def test_two_vehicles_in_namespaces_do_not_cross_talk(tmp_path):
             g.start('simulator', 'simulator_node', duration=1.0, start_gate='odom:4',
                     **{'initial.position_ned': [float(x) for x in start.strip('[]').split(',')]})
             graphs.append(g)
-        assert spin_until(ex, lambda: len(got['/uav1']) >= 101 and len(got['/uav2']) >= 101,
+        last = 100 * 10_000_000
+        assert spin_until(ex, lambda: last in got['/uav1'] and last in got['/uav2'],
                           120.0), {k: len(v) for k, v in got.items()}
         for g in graphs:
             g.procs['simulator'].wait(timeout=30)
@@ -98,14 +99,23 @@ def test_two_vehicles_in_namespaces_do_not_cross_talk(tmp_path):
         node.destroy_node()
         rclpy.shutdown(context=ctx)
     assert got['/'] == {}  # nothing leaked into the root namespace
-    b1 = np.array([got['/uav1'][k] for k in sorted(got['/uav1'])])
-    b2 = np.array([got['/uav2'][k] for k in sorted(got['/uav2'])])
-    np.testing.assert_allclose(b1[0], [1.0, 0.0, 0.0])
-    np.testing.assert_allclose(b2[0], [0.0, 1.0, 0.0])
-    # each vehicle flew its own loop toward the same helix (start 0.6 m from b_d(0)) and
-    # each one's odometry came only from its own simulator (exactly 101 distinct stamps)
-    assert len(b1) == len(b2) == 101
-    assert not np.allclose(b1, b2)
+    # each vehicle's odometry is exactly its own closed loop (offline run from its own
+    # start) at every stamp the probe saw — a message from the other vehicle would be
+    # 1 m off. The probe may have matched a few steps late, never missed later ones.
+    from dataclasses import replace
+
+    from quad_geometric_control.core.closed_loop import run_closed_loop
+    from quad_geometric_control.core.params import load_scenario
+    base = load_scenario(CONFIG / 'paper_helix.yaml')
+    for ns, start in (('/uav1', [1.0, 0.0, 0.0]), ('/uav2', [0.0, 1.0, 0.0])):
+        sc = replace(base, sim=replace(base.sim, T=1.0, b0=np.array(start)))
+        log, _ = run_closed_loop(sc)
+        stamps = sorted(got[ns])
+        assert stamps == list(range(stamps[0], 100 * 10_000_000 + 1, 10_000_000))
+        assert len(stamps) >= 80
+        idx = [s_ // 10_000_000 for s_ in stamps]
+        b = np.array([got[ns][s_] for s_ in stamps])
+        np.testing.assert_allclose(b, log['b'][idx], atol=1e-6, err_msg=ns)
 
 
 def test_respawned_node_resumes_without_a_jump(tmp_path):

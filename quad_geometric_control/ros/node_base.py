@@ -12,14 +12,18 @@ from typing import Callable
 
 import rclpy
 import rclpy.logging
+from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import (FloatingPointRange, ParameterDescriptor, ParameterType,
                                 SetParametersResult)
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from . import conversions as cv
+from . import qos
 from ..core.params import (SCHEMA, ParameterError, Scenario, scenario_from_flat,
                            validate_value, validated_groups)
 
@@ -174,6 +178,61 @@ class LogThrottle:
             return False
         self._next = now + self.period_s
         return True
+
+
+class StampedStage(QgcNode):
+    """A stage with two inputs joined on the odometry stamp: odom plus one more.
+
+    Subclasses call :meth:`setup_inputs` and implement :meth:`compute` (state, other,
+    t_ns) -> message. Inputs that fail conversion are logged (throttled) and dropped; the
+    output for t_k is published only when both inputs carry t_k, once computed and then
+    re-published from the cache for a repeated stamp (see :class:`StampCache`). Nothing
+    is published without fresh odometry, so stale inputs never produce commands.
+    """
+
+    def setup_inputs(self, other_type, other_topic: str, other_convert, out_type,
+                     out_topic: str) -> None:
+        self._cache = StampCache()
+        self._latest = {'odom': (None, None), 'other': (None, None)}
+        self._last_wall: float | None = None
+        self._other_topic = other_topic
+        self._other_convert = other_convert
+        self.pub = self.create_publisher(out_type, out_topic, qos.STATE)
+        self.create_subscription(Odometry, 'odom', self._on_odom, qos.STATE)
+        self.create_subscription(other_type, other_topic, self._on_other, qos.STATE)
+        self.start_watchdog(1.0, lambda: self._last_wall, 'odom')
+
+    def compute(self, state, other, t_ns: int):
+        raise NotImplementedError
+
+    def _on_odom(self, msg) -> None:
+        try:
+            state = cv.state_from_odom(msg)
+        except cv.MessageError as exc:
+            self.get_logger().error(f'odom ignored: {exc}', throttle_duration_sec=1.0)
+            return
+        self._last_wall = self.wall_now()
+        self._put('odom', cv.stamp_ns(msg.header.stamp), state)
+
+    def _on_other(self, msg) -> None:
+        try:
+            value = self._other_convert(msg)
+        except cv.MessageError as exc:
+            self.get_logger().error(f'{self._other_topic} ignored: {exc}',
+                                    throttle_duration_sec=1.0)
+            return
+        self._put('other', cv.stamp_ns(msg.header.stamp), value)
+
+    def _put(self, which: str, t_ns: int, value) -> None:
+        self._latest[which] = (t_ns, value)
+        (t_odom, state), (t_other, other) = self._latest['odom'], self._latest['other']
+        if t_odom != t_ns or t_other != t_ns:
+            return
+        out = self._cache.hit(t_ns)
+        if out is None:
+            out = self.compute(state, other, t_ns)
+            self._cache.store(t_ns, out)
+        self.pub.publish(out)
 
 
 class StampCache:
