@@ -378,3 +378,31 @@ def test_body_heading_keeps_the_vehicles_yaw():
     np.testing.assert_allclose(tg.R_d, R, atol=1e-12)
     np.testing.assert_allclose(tg.Omega_d, 0.0, atol=1e-12)
     del _replace
+
+
+def test_time_jump_backwards_resets_the_finite_differences():
+    """A simulation reset (t jumps back) restarts the eq. (45) finite differences from
+    the warm start instead of differencing across the jump (which would spike Ω_d, Ω̇_d)."""
+    from quad_geometric_control.core.fast_control import FastPositionController
+    from quad_geometric_control.core.position_control import PositionController, PositionGains
+    from quad_geometric_control.core.so3 import exp_so3
+    from quad_geometric_control.core.types import FlatOutput, RigidBodyState
+    gains = PositionGains(s_d_method='heading', omega_d_method='finite_difference')
+    for cls in (PositionController, FastPositionController):
+        pc = cls(4.34, 9.81, gains, 0.01)
+        ref = FlatOutput(t=0.0, b=np.zeros(3), v=np.zeros(3), a=np.zeros(3), yaw=0.0)
+        for k in range(5):
+            st = RigidBodyState(R=np.eye(3), b=np.array([0.01 * k, 0.0, 0.0]), v=np.zeros(3),
+                                Omega=np.zeros(3), t=0.01 * k)
+            out = pc.update(st, ref)
+        assert np.linalg.norm(out.Omega_d) > 0.0  # the history is in use
+        # reset: back to t = 0 with a very different state (a 1 m jump in position)
+        st = RigidBodyState(R=exp_so3([0.3, 0.0, 0.0]), b=np.array([1.0, 1.0, 0.0]),
+                            v=np.zeros(3), Omega=np.zeros(3), t=0.0)
+        out = pc.update(st, ref)
+        np.testing.assert_array_equal(out.Omega_d, 0.0)
+        np.testing.assert_array_equal(out.dOmega_d, 0.0)
+        st = RigidBodyState(R=st.R, b=st.b, v=st.v, Omega=st.Omega, t=0.01)
+        out = pc.update(st, ref)
+        np.testing.assert_array_equal(out.dOmega_d, 0.0)   # warm start, second sample
+        assert np.linalg.norm(out.Omega_d) < 1.0           # no Ω_d/h spike across the jump
