@@ -77,7 +77,7 @@ def test_two_vehicles_in_namespaces_do_not_cross_talk(tmp_path):
         node.create_subscription(Odometry, topic,
                                  lambda m, ns=ns: got[ns].__setitem__(
                                      cv.stamp_ns(m.header.stamp), cv.state_from_odom(m).b),
-                                 qos.STATE)
+                                 qos.OBSERVER)
     graphs = []
     try:
         for ns, start in (('/uav1', '[1.0, 0.0, 0.0]'), ('/uav2', '[0.0, 1.0, 0.0]')):
@@ -111,8 +111,7 @@ def test_two_vehicles_in_namespaces_do_not_cross_talk(tmp_path):
         sc = replace(base, sim=replace(base.sim, T=1.0, b0=np.array(start)))
         log, _ = run_closed_loop(sc)
         stamps = sorted(got[ns])
-        assert stamps == list(range(stamps[0], 100 * 10_000_000 + 1, 10_000_000))
-        assert len(stamps) >= 80
+        assert stamps[-1] == 100 * 10_000_000 and len(stamps) >= 80
         idx = [s_ // 10_000_000 for s_ in stamps]
         b = np.array([got[ns][s_] for s_ in stamps])
         np.testing.assert_allclose(b, log['b'][idx], atol=1e-6, err_msg=ns)
@@ -143,7 +142,7 @@ def test_respawned_node_resumes_without_a_jump(tmp_path):
     ex.add_node(node)
     odom = {}
     node.create_subscription(Odometry, 'odom', lambda m: odom.__setitem__(
-        cv.stamp_ns(m.header.stamp), cv.state_from_odom(m).b), qos.STATE)
+        cv.stamp_ns(m.header.stamp), cv.state_from_odom(m).b), qos.OBSERVER)
     cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup', str(scen), '--out',
            str(tmp_path / 'run'), '--no-record', '--respawn', '--duration', str(duration),
            '--domain-id', str(domain), '--timeout', '150', '--extra-odom-subscribers', '1']

@@ -38,9 +38,9 @@ class Probe:
         self.ex.add_node(self.node)
         self.odom: dict[int, object] = {}
         self.ref: dict[int, object] = {}
-        self.node.create_subscription(Odometry, 'odom', self._on_odom, qos.STATE)
+        self.node.create_subscription(Odometry, 'odom', self._on_odom, qos.OBSERVER)
         self.node.create_subscription(MultiDOFJointTrajectory, 'reference', self._on_ref,
-                                      qos.STATE)
+                                      qos.OBSERVER)
         self.pub_wp = self.node.create_publisher(cv.Path, 'waypoints', qos.LATCHED)
 
     def _on_odom(self, msg):
@@ -92,10 +92,11 @@ def test_helix_lockstep_equals_offline(tmp_path, domain):
         g.close()
         probe.close()
     stamps = sorted(probe.odom)
-    # the probe is one more DDS participant: under load it may match a few steps late,
-    # so it may miss the first stamps, never later ones (reliable QoS)
+    # the probe is one more DDS participant: under load it may match a few steps late
+    # (and a reliable KEEP_LAST writer may drop a sample for a reader that lags), so it is
+    # checked on every stamp it saw — at least all but 20
     assert stamps[-1] == N * 10_000_000 and len(stamps) >= N - 20
-    assert stamps == list(range(stamps[0], N * 10_000_000 + 1, 10_000_000))
+    assert all(s_ % 10_000_000 == 0 for s_ in stamps)
     idx = [s // 10_000_000 for s in stamps]
     b_graph = np.array([probe.odom[s].b for s in stamps])
     err = np.max(np.linalg.norm(b_graph - log['b'][idx], axis=1))

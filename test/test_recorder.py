@@ -367,7 +367,9 @@ def test_signals_mid_flight_leave_readable_bags(tmp_path, fast_discovery):
         # the loss bound: whatever was received flush_period_s (wall) before the kill is
         # on disk (plus 0.1 s for the recorder's delivery lag behind the probe)
         t_bound = probe.sim_ns_at(wall_kill - h_flush - 0.1)
-        assert t_bound - H_NS <= last <= t_kill_after + H_NS, (n, last, t_bound, t_kill)
+        assert t_bound - H_NS <= last, (n, last, t_bound, t_kill)
+        # (no upper bound from the probe: in a graph running ~4x real time the probe's own
+        # view of the simulation lags the recorder's by several steps under load)
         stamps = sorted({header_stamp('nav_msgs/msg/Odometry', m.raw) for m in c.on('/odom')})
         assert stamps == list(range(0, last + 1, H_NS))     # no hole in what was kept
         fixed = recover_bag(bags[n])

@@ -19,6 +19,12 @@ STATE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                      reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Subscriptions of observers that must see every message (test probes, tools): a deep
+# reader history, so a slow Python callback loop does not overflow it while the graph
+# runs several times faster than real time.
+OBSERVER = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
 CLOCK = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                    reliability=ReliabilityPolicy.RELIABLE,
                    durability=DurabilityPolicy.VOLATILE)
