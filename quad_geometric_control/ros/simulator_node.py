@@ -22,6 +22,7 @@ stop the graph. ``stats_file`` receives a JSON summary on exit.
 from __future__ import annotations
 
 import json
+from collections import deque
 import time
 from dataclasses import replace
 
@@ -41,6 +42,9 @@ from .node_base import QgcNode, run_node
 
 
 LATENCY_WINDOW_STEPS = 200  # odom publish times kept for matching rotor_cmd answers
+
+
+LATENCY_SAMPLES = 100_000  # statistics window (newest samples)
 
 
 class SimulatorNode(QgcNode):
@@ -71,7 +75,8 @@ class SimulatorNode(QgcNode):
         self.stats_file = sm['stats_file']
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._published_wall = {}   # k -> wall time odom k was first published
-        self.latencies_s = []
+        # the newest latency samples only: an endless run must not grow without bound
+        self.latencies_s = deque(maxlen=LATENCY_SAMPLES)
         self._last_cmd = None       # free-running: newest rotor speeds
         self._late_warned = False
         self._t_start_wall = None
