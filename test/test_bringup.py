@@ -84,6 +84,7 @@ def test_two_vehicles_in_namespaces_do_not_cross_talk(tmp_path):
             g = Graph(domain, CONFIG / 'paper_helix.yaml', tmp_path, namespace=ns)
             g.start_controllers()
             g.start('simulator', 'simulator_node', duration=1.0, start_gate='odom:4',
+                    start_settle_s=1.0,
                     **{'initial.position_ned': [float(x) for x in start.strip('[]').split(',')]})
             graphs.append(g)
         last = 100 * 10_000_000

@@ -64,6 +64,9 @@ class Probe:
 # The simulator leaves t_0 only once the three stages and the probe subscribe to odom
 # (and position control and the probe to reference): discovery can take seconds here.
 PROBE_GATE = 'odom:4,reference:2'
+# ... and then waits this long: the writer may know the probe's reader before the reader
+# knows the writer, and samples sent in that window never reach it.
+PROBE_SETTLE_S = 1.0
 
 
 @pytest.fixture
@@ -82,7 +85,8 @@ def test_helix_lockstep_equals_offline(tmp_path, domain):
     g = Graph(domain, scen, tmp_path)
     try:
         g.start_controllers()
-        g.start('simulator', 'simulator_node', duration=duration, start_gate=PROBE_GATE)
+        g.start('simulator', 'simulator_node', duration=duration, start_gate=PROBE_GATE,
+                start_settle_s=PROBE_SETTLE_S)
         ok = probe.spin_until(lambda: N * 10_000_000 in probe.odom, 120.0)
         assert ok, f'only {len(probe.odom)} of {N + 1} steps arrived; sim log:\n' + g.log(
             'simulator')
@@ -120,7 +124,8 @@ def test_waypoint_flight_replan_and_rejection(tmp_path, domain):
     g = Graph(domain, scen, tmp_path)
     try:
         g.start_controllers()
-        g.start('simulator', 'simulator_node', duration=30.0, start_gate=PROBE_GATE)
+        g.start('simulator', 'simulator_node', duration=30.0, start_gate=PROBE_GATE,
+                start_settle_s=PROBE_SETTLE_S)
         assert probe.spin_until(lambda: probe.latest_t() >= 0.5, 60.0), g.log('simulator')
         # 1. invalid Paths are rejected, the hover keeps flying
         bad = _path(WAYPOINTS_ENU, frame='odom')
@@ -173,7 +178,8 @@ def test_stale_odometry_is_reported(tmp_path, domain):
     g = Graph(domain, scen, tmp_path)
     try:
         g.start_controllers()
-        sim = g.start('simulator', 'simulator_node', duration=100.0, start_gate=PROBE_GATE)
+        sim = g.start('simulator', 'simulator_node', duration=100.0, start_gate=PROBE_GATE,
+                start_settle_s=PROBE_SETTLE_S)
         assert probe.spin_until(lambda: probe.latest_t() >= 0.2, 60.0), g.log('simulator')
         sim.kill()
         sim.wait()

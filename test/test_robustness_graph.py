@@ -50,7 +50,7 @@ def test_disturbed_helix_graph_equals_offline(tmp_path):
         g.start_controllers()
         # leave t_0 only once every stage and the probe subscribe (discovery under load)
         g.start('simulator', 'simulator_node', duration=duration, start_gate=GATE,
-                start_settle_s=0.5, **DISTURBED)
+                start_settle_s=1.0, **DISTURBED)
         ok = probe.spin_until(lambda: N * 10_000_000 in probe.odom, 120.0)
         assert ok, f'only {len(probe.odom)} of {N + 1} steps; sim log:\n' + g.log('simulator')
     finally:
