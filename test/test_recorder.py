@@ -239,8 +239,13 @@ def test_flight_recorded_to_mcap_and_sqlite3(tmp_path, fast_discovery):
             topic = t if t.startswith('/') else f'{ns}/{t}'
             stamp = clock_ns_from_cdr if t == '/clock' else (
                 lambda r, typ=c.topics[topic].msgtype: header_stamp(typ, r))
-            assert sorted(m.raw for m in c.on(topic) if stamp(m.raw) > 0) == \
-                sorted(r for r in probe.raw[t] if stamp(r) > 0), (n, t)
+            # (compared per stamp, not per byte string: a step that waited longer than
+            # retry_s is re-published, and rclpy leaves CDR padding bytes uninitialised,
+            # so two copies of one message need not be byte-identical)
+            rec = sorted({stamp(m.raw) for m in c.on(topic) if stamp(m.raw) > 0})
+            seen = sorted({stamp(r) for r in probe.raw[t] if stamp(r) > 0})
+            assert rec == seen == list(range(H_NS, (N + 1) * H_NS, H_NS)), (n, t)
+            assert sum(stamp(m.raw) > 0 for m in c.on(topic)) >= N, (n, t)
         # and the simulator's own invariant: each odom goes out with a /clock of its stamp
         odom_k = sorted(odom_stamp(m.raw) for m in c.on(f'{ns}/odom'))
         assert odom_k == sorted(clock_ns_from_cdr(m.raw) for m in c.on('/clock'))
