@@ -221,6 +221,18 @@ def kinematic_rate_command(Q, Omega_d, gains: AttitudeGains) -> np.ndarray:
     return Q.T @ Omega_d - gains.kappa * z_K(s, gains.a, gains.eps)
 
 
+def raise_non_finite_torque(tau, state: RigidBodyState, target: AttitudeTarget,
+                            what: str) -> None:
+    """Raise a ValueError naming the non-finite input that made ``tau`` non-finite, so
+    that a bad state or target is reported by field instead of reaching the rotors."""
+    state.check_finite('state')
+    for name in ('R_d', 'Omega_d', 'dOmega_d'):
+        val = np.asarray(getattr(target, name), dtype=float)
+        if not np.all(np.isfinite(val)):
+            raise ValueError(f'target.{name} must be finite, got {val.tolist()}')
+    raise ValueError(f'{what} is not finite ({tau.tolist()}) for finite inputs (overflow?)')
+
+
 class FiniteTimeAttitudeController:
     """Stateless wrapper with the stage contract ``update(state, target) -> tau``.
 
@@ -237,12 +249,5 @@ class FiniteTimeAttitudeController:
         Q, omega = attitude_errors(state.R, state.Omega, target.R_d, target.Omega_d)
         tau = finite_time_torque(Q, omega, target.Omega_d, target.dOmega_d, self.J, self.gains)
         if not math.isfinite(float(tau.sum())):
-            # name the bad input rather than send NaN to the rotors
-            state.check_finite('state')
-            for name in ('R_d', 'Omega_d', 'dOmega_d'):
-                val = np.asarray(getattr(target, name), dtype=float)
-                if not np.all(np.isfinite(val)):
-                    raise ValueError(f'target.{name} must be finite, got {val.tolist()}')
-            raise ValueError(f'attitude torque is not finite ({tau.tolist()}) for finite '
-                             'inputs (overflow?)')
+            raise_non_finite_torque(tau, state, target, 'attitude torque')
         return tau

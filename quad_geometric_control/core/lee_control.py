@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .attitude_control import raise_non_finite_torque
 from .so3 import cross
 from .types import AttitudeTarget, RigidBodyState
 
@@ -95,12 +96,7 @@ class LeeAttitudeController:
         tau = lee_torque(state.R, state.Omega, target.R_d, target.Omega_d, target.dOmega_d,
                          self.J, self.gains)
         if not math.isfinite(float(tau.sum())):
-            state.check_finite('state')
-            for name in ('R_d', 'Omega_d', 'dOmega_d'):
-                val = np.asarray(getattr(target, name), dtype=float)
-                if not np.all(np.isfinite(val)):
-                    raise ValueError(f'target.{name} must be finite, got {val.tolist()}')
-            raise ValueError(f'Lee torque is not finite ({tau.tolist()}) for finite inputs')
+            raise_non_finite_torque(tau, state, target, 'Lee torque')
         return tau
 
 
