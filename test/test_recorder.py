@@ -177,6 +177,17 @@ def fly(tmp: Path, domain: int, recorders: dict, duration: float, namespace: str
     procs = {n: start_recorder(tmp, domain, n, namespace, **p) for n, p in recorders.items()}
     g.procs.update({f'rec:{n}': p for n, p in procs.items()})  # close() stops them too
     g.start_controllers()
+    # The gate below sees a reader in the graph, which is not the stage's writer having
+    # matched it (CI once recorded no `reference` at all: guidance matched a recorder only
+    # after the flight). Each recorder logs its matched publishers, each probe reader
+    # counts them: wait for the four stage writers there before the simulator starts.
+    def matched() -> bool:
+        logs = {n: log_of(tmp, n) for n in procs}
+        return (all(f'{namespace}/{t}: 1 publisher(s) matched' in log
+                    for log in logs.values() for t in STAGE_TOPICS)
+                and (probe is None or all(probe.subs[t].get_publisher_count() >= 1
+                                          for t in STAGE_TOPICS)))
+    assert wait_for(matched, 60.0, probe), {n: log_of(tmp, n) for n in procs}
     readers = len(procs) + (probe is not None)
     gate = {'odom': 3, 'reference': 1, 'attitude_target': 1, 'wrench_cmd': 1, 'rotor_cmd': 1}
     g.start('simulator', 'simulator_node', duration=duration, stats_file=str(
