@@ -37,6 +37,7 @@ from .attitude_control import AttitudeGains, FiniteTimeAttitudeController
 from .mixer import Mixer, MixResult
 from .position_control import PositionController, _raise_non_finite
 from .so3 import log_so3_elements
+from .trajectory import HelixTrajectory
 from .types import AttitudeTarget, FlatOutput, RigidBodyState
 
 __all__ = ['FastPositionController', 'FastFiniteTimeAttitudeController', 'FastMixer',
@@ -152,26 +153,44 @@ class FastPositionController(PositionController):
     def update(self, state: RigidBodyState, ref: FlatOutput) -> AttitudeTarget:
         """One step of eq. (17)–(21) plus Ω_d, Ω̇_d (as PositionController.update)."""
         try:
-            return self._update(state, ref)
+            return self._update(state, ref, None)[0]
         except (ZeroDivisionError, OverflowError):
             # numpy would give inf/NaN here and the reference's final check would raise;
             # Python floats raise instead — turn it into the reference's error
             _raise_non_finite(state, ref)
 
-    def _update(self, state, ref):
+    def _update(self, state, ref, rf):
+        """(target, floats): the target, and for the fused step
+        (:meth:`FastControlMixin.control`) R row-major, Ω, R_d row-major, Ω_d, Ω̇_d as
+        floats (29). ``rf``: the reference as floats, (b, v, a, j, s, yaw, yaw rate, yaw
+        acceleration), 18 of them, or None to read them from ``ref``."""
         (m, g, f_min, f_max, default_yaw, mu, s_d_switch, s_d_return, code, analytic,
          pxly) = self._consts
         t = float(state.t)
         if t < self._prev_t:  # simulation reset: finite differences would spike
             self.reset()
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = state.R.tolist()
+        R9s = (r00, r01, r02, r10, r11, r12, r20, r21, r22) = state.R.ravel().tolist()
         x0, x1, x2 = state.b.tolist()
         v0, v1, v2 = state.v.tolist()
-        d0, d1, d2 = ref.b.tolist()
-        bt0, bt1, bt2 = x0 - d0, x1 - d1, x2 - d2
-        d0, d1, d2 = ref.v.tolist()
-        vt0, vt1, vt2 = v0 - d0, v1 - d1, v2 - d2
-        ad0, ad1, ad2 = ref.a.tolist()
+        w0, w1, w2 = state.Omega.tolist()
+        if rf is None:
+            d0, d1, d2 = ref.b.tolist()
+            bt0, bt1, bt2 = x0 - d0, x1 - d1, x2 - d2
+            d0, d1, d2 = ref.v.tolist()
+            vt0, vt1, vt2 = v0 - d0, v1 - d1, v2 - d2
+            ad0, ad1, ad2 = ref.a.tolist()
+            if analytic:
+                j0, j1, j2 = ref.j.tolist()
+                s0, s1, s2 = ref.s.tolist()
+            if ref.yaw is None:
+                yaw, yaw_rate, yaw_acc = default_yaw, 0.0, 0.0
+            else:
+                yaw, yaw_rate, yaw_acc = float(ref.yaw), float(ref.yaw_rate), float(ref.yaw_acc)
+        else:
+            (d0, d1, d2, e0, e1, e2, ad0, ad1, ad2, j0, j1, j2, s0, s1, s2,
+             yaw, yaw_rate, yaw_acc) = rf
+            bt0, bt1, bt2 = x0 - d0, x1 - d1, x2 - d2
+            vt0, vt1, vt2 = v0 - e0, v1 - e1, v2 - e2
 
         # eq. (17): φ̄_c = m g e3 + P b̃ + L_v ṽ − m a_d
         pl0, pl1, pl2 = pxly(bt0, bt1, bt2, vt0, vt1, vt2, m * g)
@@ -194,22 +213,15 @@ class FastPositionController(PositionController):
         # eq. (18): f = (R e3)·φ̄_c, clamped
         f = min(max(r02 * p0 + r12 * p1 + r22 * p2, f_min), f_max)
 
-        if ref.yaw is None:
-            yaw, yaw_rate, yaw_acc = default_yaw, 0.0, 0.0
-        else:
-            yaw, yaw_rate, yaw_acc = float(ref.yaw), float(ref.yaw_rate), float(ref.yaw_acc)
-
         if analytic:
             # φ̄̇_c and φ̄̈_c along the model a = g e3 − (f/m) R e3 (our derivation).
             fm = f / m
             a0, a1, a2 = -fm * r02, -fm * r12, g - fm * r22
             e0, e1, e2 = a0 - ad0, a1 - ad1, a2 - ad2   # a − a_d
-            j0, j1, j2 = ref.j.tolist()
             pl0, pl1, pl2 = pxly(vt0, vt1, vt2, e0, e1, e2)
             dp0 = pl0 - m * j0
             dp1 = pl1 - m * j1
             dp2 = pl2 - m * j2
-            w0, w1, w2 = state.Omega.tolist()
             # R (Ω × e3) = R (Ω1, −Ω0, 0)
             c0 = r00 * w1 - r01 * w0
             c1 = r10 * w1 - r11 * w0
@@ -221,7 +233,6 @@ class FastPositionController(PositionController):
             da0 = -(df * r02 + f * c0) / m
             da1 = -(df * r12 + f * c1) / m
             da2 = -(df * r22 + f * c2) / m
-            s0, s1, s2 = ref.s.tolist()
             pl0, pl1, pl2 = pxly(e0, e1, e2, da0 - j0, da1 - j1, da2 - j2)
             (u0, u1, u2, du0, du1, du2, dd0, dd1, dd2) = _unit_derivs(
                 n_u, p0, p1, p2, dp0, dp1, dp2, pl0 - m * s0, pl1 - m * s1, pl2 - m * s2)
@@ -280,7 +291,6 @@ class FastPositionController(PositionController):
                     es0, es1, es2 = dd1 - dd2, -dd0 - dd2, dd0 + dd1
             elif code == _BODY:
                 # ṡ = R(Ω × e), s̈ = R(Ω × (Ω × e)), e = e1 or e2 (body_transverse_vector)
-                w0, w1, w2 = state.Omega.tolist()
                 if branch == 0:
                     m0, m1, m2 = 0.0, w2, -w1         # Ω × e1
                 else:
@@ -330,10 +340,16 @@ class FastPositionController(PositionController):
         if not math.isfinite(f + sum(R9) + W0 + W1 + W2 + X0 + X1 + X2):
             _raise_non_finite(state, ref)
         self._prev_t = t
-        return _frozen(
-            AttitudeTarget, R_d=_array(R9).reshape(3, 3), Omega_d=_array((W0, W1, W2)),
-            dOmega_d=_array((X0, X1, X2)), phi_c=_array((p0, p1, p2)), f=f, t=t,
-            s_d_branch=branch)
+        target = _new(AttitudeTarget)  # _frozen, written out (a third cheaper)
+        d = target.__dict__
+        d['R_d'] = _array(R9).reshape(3, 3)
+        d['Omega_d'] = _array((W0, W1, W2))
+        d['dOmega_d'] = _array((X0, X1, X2))
+        d['phi_c'] = _array((p0, p1, p2))
+        d['f'] = f
+        d['t'] = t
+        d['s_d_branch'] = branch
+        return target, (R9s, w0, w1, w2, R9, W0, W1, W2, X0, X1, X2)
 
     def _finite_difference9(self, R9):
         """Ω_d,k = log(R_d,k−1ᵀ R_d,k)/h (eq. 45), Ω̇_d,k = (Ω_d,k − Ω_d,k−1)/h, warm start."""
@@ -365,11 +381,13 @@ class FastPositionController(PositionController):
 # ============================================================================ attitude
 def _torque(q, o0, o1, o2, c0, c1, c2, X0, X1, X2, consts):
     """τ of eq. (32) on floats: q is Q row-major (9), ω, c = QᵀΩ_d, Ω̇_d (3 each);
-    consts = (J, L_Ω row-major (9 each), K (3), κ, 1 − 1/p, ε, k_p).
+    consts = (J, L_Ω row-major (9 each), K (3), κ, 1 − 1/p, ε, k_p, J and L_Ω diagonal).
 
-    Term by term as :func:`attitude_control.finite_time_torque`; returns a 3-tuple.
+    Term by term as :func:`attitude_control.finite_time_torque`; returns a 3-tuple. With
+    diagonal J and L_Ω (the usual case) their products are three multiplications: the
+    off-diagonal zeros add exactly 0 (as in :func:`_gain_sum`).
     """
-    J, L, (k1, k2, k3), kappa, a, eps, k_p = consts
+    J, L, (k1, k2, k3), kappa, a, eps, k_p, diag = consts
     q00, q01, q02, q10, q11, q12, q20, q21, q22 = q
     # eq. (27): s_K = Σ k_i (Qᵀe_i) × e_i
     s0 = k2 * (-q12) + k3 * q21
@@ -403,9 +421,12 @@ def _torque(q, o0, o1, o2, c0, c1, c2, X0, X1, X2, consts):
     else:
         h0 = h1 = h2 = 0.0
     # damping L_Ω ψ/(ψᵀL_Ωψ + ε²)^{1−1/p}
-    l0 = L[0] * y0 + L[1] * y1 + L[2] * y2
-    l1 = L[3] * y0 + L[4] * y1 + L[5] * y2
-    l2 = L[6] * y0 + L[7] * y1 + L[8] * y2
+    if diag:
+        l0, l1, l2 = L[0] * y0, L[4] * y1, L[8] * y2
+    else:
+        l0 = L[0] * y0 + L[1] * y1 + L[2] * y2
+        l1 = L[3] * y0 + L[4] * y1 + L[5] * y2
+        l2 = L[6] * y0 + L[7] * y1 + L[8] * y2
     base_psi = (y0 * l0 + y1 * l1 + y2 * l2) + eps2
     d_psi = base_psi ** a if base_psi != 0.0 else 0.0
     if d_psi != 0.0:
@@ -415,27 +436,41 @@ def _torque(q, o0, o1, o2, c0, c1, c2, X0, X1, X2, consts):
     j00, j01, j02, j10, j11, j12, j20, j21, j22 = J
     # J(QᵀΩ̇_d − κ H w/(·))
     m0, m1, m2 = e0 - kappa * h0, e1 - kappa * h1, e2 - kappa * h2
-    t0 = j00 * m0 + j01 * m1 + j02 * m2
-    t1 = j10 * m0 + j11 * m1 + j12 * m2
-    t2 = j20 * m0 + j21 * m1 + j22 * m2
+    if diag:
+        t0, t1, t2 = j00 * m0, j11 * m1, j22 * m2
+    else:
+        t0 = j00 * m0 + j01 * m1 + j02 * m2
+        t1 = j10 * m0 + j11 * m1 + j12 * m2
+        t2 = j20 * m0 + j21 * m1 + j22 * m2
     # (QᵀΩ_d)× J(QᵀΩ_d − κ z_K)
     m0, m1, m2 = c0 - kappa * z0, c1 - kappa * z1, c2 - kappa * z2
-    n0 = j00 * m0 + j01 * m1 + j02 * m2
-    n1 = j10 * m0 + j11 * m1 + j12 * m2
-    n2 = j20 * m0 + j21 * m1 + j22 * m2
+    if diag:
+        n0, n1, n2 = j00 * m0, j11 * m1, j22 * m2
+    else:
+        n0 = j00 * m0 + j01 * m1 + j02 * m2
+        n1 = j10 * m0 + j11 * m1 + j12 * m2
+        n2 = j20 * m0 + j21 * m1 + j22 * m2
     t0 += c1 * n2 - c2 * n1
     t1 += c2 * n0 - c0 * n2
     t2 += c0 * n1 - c1 * n0
     # κ J(z_K × QᵀΩ_d)
     m0, m1, m2 = z1 * c2 - z2 * c1, z2 * c0 - z0 * c2, z0 * c1 - z1 * c0
-    t0 += kappa * (j00 * m0 + j01 * m1 + j02 * m2)
-    t1 += kappa * (j10 * m0 + j11 * m1 + j12 * m2)
-    t2 += kappa * (j20 * m0 + j21 * m1 + j22 * m2)
+    if diag:
+        t0 += kappa * (j00 * m0)
+        t1 += kappa * (j11 * m1)
+        t2 += kappa * (j22 * m2)
+    else:
+        t0 += kappa * (j00 * m0 + j01 * m1 + j02 * m2)
+        t1 += kappa * (j10 * m0 + j11 * m1 + j12 * m2)
+        t2 += kappa * (j20 * m0 + j21 * m1 + j22 * m2)
     # κ (J(ω + QᵀΩ_d)) × z_K
     m0, m1, m2 = o0 + c0, o1 + c1, o2 + c2
-    n0 = j00 * m0 + j01 * m1 + j02 * m2
-    n1 = j10 * m0 + j11 * m1 + j12 * m2
-    n2 = j20 * m0 + j21 * m1 + j22 * m2
+    if diag:
+        n0, n1, n2 = j00 * m0, j11 * m1, j22 * m2
+    else:
+        n0 = j00 * m0 + j01 * m1 + j02 * m2
+        n1 = j10 * m0 + j11 * m1 + j12 * m2
+        n2 = j20 * m0 + j21 * m1 + j22 * m2
     t0 += kappa * (n1 * z2 - n2 * z1)
     t1 += kappa * (n2 * z0 - n0 * z2)
     t2 += kappa * (n0 * z1 - n1 * z0)
@@ -452,8 +487,15 @@ def _attitude_errors9(R, Omega, R_d, Omega_d):
     s_K, ψ within round-off of 0 with p near 2, where z_K ~ s/|s|^{2(1−1/p)} takes the
     direction of the rounding error (see test/test_fast_path.py).
     """
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = R_d.tolist()
-    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = R.tolist()
+    W0, W1, W2 = Omega_d.tolist()
+    w0, w1, w2 = Omega.tolist()
+    return _attitude_errors_f(R.ravel().tolist(), w0, w1, w2, R_d.ravel().tolist(), W0, W1, W2)
+
+
+def _attitude_errors_f(b, w0, w1, w2, a, W0, W1, W2):
+    """:func:`_attitude_errors9` of R = b, R_d = a (9 floats each, row-major), Ω, Ω_d."""
+    b00, b01, b02, b10, b11, b12, b20, b21, b22 = b
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = a
     q00 = a00 * b00 + a10 * b10 + a20 * b20
     q01 = a00 * b01 + a10 * b11 + a20 * b21
     q02 = a00 * b02 + a10 * b12 + a20 * b22
@@ -463,8 +505,6 @@ def _attitude_errors9(R, Omega, R_d, Omega_d):
     q20 = a02 * b00 + a12 * b10 + a22 * b20
     q21 = a02 * b01 + a12 * b11 + a22 * b21
     q22 = a02 * b02 + a12 * b12 + a22 * b22
-    W0, W1, W2 = Omega_d.tolist()
-    w0, w1, w2 = Omega.tolist()
     c0 = q00 * W0 + q10 * W1 + q20 * W2
     c1 = q01 * W0 + q11 * W1 + q21 * W2
     c2 = q02 * W0 + q12 * W1 + q22 * W2
@@ -483,8 +523,9 @@ def fast_finite_time_torque(Q, omega, Omega_d, dOmega_d, J, gains: AttitudeGains
 
 
 def _torque_consts(J, gains: AttitudeGains) -> tuple:
-    return (_mat9(J), _mat9(gains.L_Omega), tuple(float(k) for k in gains.K),
-            float(gains.kappa), float(gains.a), float(gains.eps), float(gains.k_p))
+    J9, L9 = _mat9(J), _mat9(gains.L_Omega)
+    return (J9, L9, tuple(float(k) for k in gains.K), float(gains.kappa), float(gains.a),
+            float(gains.eps), float(gains.k_p), _is_diag(J9) and _is_diag(L9))
 
 
 class FastFiniteTimeAttitudeController(FiniteTimeAttitudeController):
@@ -526,6 +567,10 @@ class FastMixer(Mixer):
         f = float(f)
         if not math.isfinite(f + t0 + t1 + t2):
             return super().mix(f, tau)  # raises the reference's ValueError naming f or tau
+        return self._mix(f, t0, t1, t2)
+
+    def _mix(self, f, t0, t1, t2):
+        """:meth:`mix` of finite floats f, τ."""
         (a0, a1, a2, a3), (b0, b1, b2, b3), (c0, c1, c2, c3), (d0, d1, d2, d3) = self._Ki
         lo, hi = self.u_min, self.u_max
         # K⁻¹u, rotor by rotor (rows of K⁻¹)
@@ -581,35 +626,112 @@ class FastMixer(Mixer):
             w3 = hi if w3 > hi else (lo if w3 < lo else w3)
         K = self._K16
         u = _array((u0, u1, u2, u3))
-        return _frozen(
-            MixResult, omega=_array((_sqrt(w0), _sqrt(w1), _sqrt(w2), _sqrt(w3))),
-            omega_sq=u if not sat else _array((w0, w1, w2, w3)),
-            f=K[0] * w0 + K[1] * w1 + K[2] * w2 + K[3] * w3,
-            tau=_array((K[4] * w0 + K[5] * w1 + K[6] * w2 + K[7] * w3,
-                        K[8] * w0 + K[9] * w1 + K[10] * w2 + K[11] * w3,
-                        K[12] * w0 + K[13] * w1 + K[14] * w2 + K[15] * w3)),
-            saturated=sat, omega_sq_unsat=u)
+        res = _new(MixResult)  # _frozen, written out
+        d = res.__dict__
+        d['omega'] = _array((_sqrt(w0), _sqrt(w1), _sqrt(w2), _sqrt(w3)))
+        d['omega_sq'] = u if not sat else _array((w0, w1, w2, w3))
+        d['f'] = K[0] * w0 + K[1] * w1 + K[2] * w2 + K[3] * w3
+        d['tau'] = _array((K[4] * w0 + K[5] * w1 + K[6] * w2 + K[7] * w3,
+                           K[8] * w0 + K[9] * w1 + K[10] * w2 + K[11] * w3,
+                           K[12] * w0 + K[13] * w1 + K[14] * w2 + K[15] * w3))
+        d['saturated'] = sat
+        d['omega_sq_unsat'] = u
+        return res
 
 
 # ============================================================================== stages
+def _helix_sample(traj: HelixTrajectory, t: float, default_yaw: float):
+    """``with_heading(traj.sample(t), default_yaw)`` for t in [t_start, t_end], and the
+    same reference as 18 floats (b, v, a, j, s, yaw, yaw rate, yaw acceleration; the
+    ``rf`` of :meth:`FastPositionController._update`).
+
+    The helix of §6.2 (trajectory.HelixTrajectory._sample_inside), expression by
+    expression, so the arrays are bit-identical; what it saves is the generated
+    ``FlatOutput.__init__``, the second FlatOutput that fills in the heading and reading
+    the arrays back into floats (~2 µs of a ~25 µs step).
+    """
+    tau = t - traj.t_start
+    w = traj.omega
+    sn, cs = math.sin(w * tau), math.cos(w * tau)
+    rx, ry = traj.radius_x, traj.radius_y
+    c0, c1, c2 = traj.center.tolist()
+    w2 = w * w
+    w3 = w2 * w
+    w4 = w2 * w2
+    climb = traj.climb_rate
+    yaw = traj._yaw_const
+    yaw = float(default_yaw) if yaw is None else yaw
+    rf = (c0 + rx * sn, c1 + ry * cs, c2 + climb * tau,
+          rx * w * cs, -ry * w * sn, climb,
+          -rx * w2 * sn, -ry * w2 * cs, 0.0,
+          -rx * w3 * cs, ry * w3 * sn, 0.0,
+          rx * w4 * sn, ry * w4 * cs, 0.0,
+          yaw, 0.0, 0.0)
+    ref = _new(FlatOutput)
+    d = ref.__dict__
+    d['t'] = t
+    d['b'] = _array(rf[0:3])
+    d['v'] = _array(rf[3:6])
+    d['a'] = _array(rf[6:9])
+    d['j'] = _array(rf[9:12])
+    d['s'] = _array(rf[12:15])
+    d['yaw'] = yaw
+    d['yaw_rate'] = 0.0
+    d['yaw_acc'] = 0.0
+    return ref, rf
+
+
 class FastControlMixin:
-    """``Stages.control`` without its two avoidable costs, mixed into ``Stages`` as
+    """``Stages.control`` without its avoidable costs, mixed into ``Stages`` as
     ``closed_loop.FastStages`` (defined there: closed_loop imports this module).
 
     The heading is filled in by building the FlatOutput directly (``dataclasses.replace``
     costs ~8 µs), and f is taken from the target, where the position stage computed it by
     eq. (18) from the same φ̄_c and R (``Stages.control`` evaluates it a second time).
+    When the stages are this module's own (position, eq. 32, mixer), the step is fused:
+    the stages hand each other floats instead of converting their output arrays back
+    (R, Ω, R_d, Ω_d, Ω̇_d, τ), and the paper's helix is sampled on floats
+    (:func:`_helix_sample`); the outputs are the same objects with the same values.
     """
 
     def control(self, state: RigidBodyState):
         """Guidance + position + attitude + mixer at ``state.t``. Returns
         (ref, target, f, tau, mix), as ``Stages.control``."""
-        ref = self.trajectory.sample(state.t)
+        pos, att, mixer, traj = self.position, self.attitude, self.mixer, self.trajectory
+        if (type(pos) is FastPositionController and type(att) is FastFiniteTimeAttitudeController
+                and type(mixer) is FastMixer):
+            return self._fused_control(state, pos, att, mixer, traj)
+        ref = traj.sample(state.t)
         if ref.yaw is None:  # closed_loop.with_heading
             ref = _frozen(FlatOutput, t=ref.t, b=ref.b, v=ref.v, a=ref.a, j=ref.j, s=ref.s,
                           yaw=float(self.default_yaw), yaw_rate=0.0, yaw_acc=0.0)
-        target = self.position.update(state, ref)
+        target = pos.update(state, ref)
         f = target.f
-        tau = self.attitude.update(state, target)
-        return ref, target, f, tau, self.mixer.mix(f, tau)
+        tau = att.update(state, target)
+        return ref, target, f, tau, mixer.mix(f, tau)
 
+    def _fused_control(self, state, pos, att, mixer, traj):
+        """:meth:`control` for this module's three stages (same calls, floats between)."""
+        t = state.t
+        if type(traj) is HelixTrajectory and traj.t_start <= t <= traj.t_end:
+            ref, rf = _helix_sample(traj, float(t), self.default_yaw)
+        else:  # outside [t_start, t_end] (held boundary), non-finite t, other trajectories
+            ref, rf = traj.sample(t), None
+            if ref.yaw is None:  # closed_loop.with_heading
+                ref = _frozen(FlatOutput, t=ref.t, b=ref.b, v=ref.v, a=ref.a, j=ref.j,
+                              s=ref.s, yaw=float(self.default_yaw), yaw_rate=0.0,
+                              yaw_acc=0.0)
+        try:
+            target, (R9, o0, o1, o2, Rd9, W0, W1, W2, X0, X1, X2) = pos._update(state, ref, rf)
+        except (ZeroDivisionError, OverflowError):
+            _raise_non_finite(state, ref)  # as FastPositionController.update
+        f = target.f
+        try:
+            q, o0, o1, o2, c0, c1, c2 = _attitude_errors_f(R9, o0, o1, o2, Rd9, W0, W1, W2)
+            t0, t1, t2 = _torque(q, o0, o1, o2, c0, c1, c2, X0, X1, X2, att._consts)
+        except (ZeroDivisionError, OverflowError):
+            t0 = t1 = t2 = math.nan
+        if not math.isfinite(t0 + t1 + t2):
+            tau = att.update(state, target)  # raises the reference's error, as update()
+            return ref, target, f, tau, mixer.mix(f, tau)
+        return ref, target, f, _array((t0, t1, t2)), mixer._mix(f, t0, t1, t2)
