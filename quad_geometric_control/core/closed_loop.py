@@ -136,37 +136,62 @@ def run_closed_loop(sc: Scenario, stages: Stages | None = None, progress=None,
     if world_cfg.has_model_error:
         m_p, J_p = dist.plant_mass_inertia(sc.vehicle.mass, sc.vehicle.J, world_cfg)
         plant = LGVI(m_p, J_p, h, g=sc.vehicle.g, method=sc.sim.integrator)
+    # the log's rows written straight into its arrays (one row view per field and step
+    # would cost more than the values: no per-step dict, no dataclasses.replace)
+    (L_t, L_b, L_v, L_R, L_Omega, L_bd, L_vd, L_ad, L_yaw, L_Rd, L_Wd, L_dWd, L_phi, L_f,
+     L_tau, L_fa, L_taua, L_rs, L_usq, L_sat, L_Phi, L_werr, L_perr, L_verr,
+     L_branch) = (log[k] for k in (
+        't', 'b', 'v', 'R', 'Omega', 'b_d', 'v_d', 'a_d', 'yaw_d', 'R_d', 'Omega_d',
+        'dOmega_d', 'phi_c', 'f_cmd', 'tau_cmd', 'f_applied', 'tau_applied', 'rotor_speed',
+        'omega_sq_unsat', 'saturated', 'Phi', 'omega_err', 'pos_err', 'vel_err',
+        's_d_branch'))
+    subtract, isfinite = np.subtract, math.isfinite
+    speed_max = world_cfg.rotor_speed_max
     for k in range(N + 1):
-        state = replace(state, t=k * h)  # exact instants, no accumulated round-off
+        t = k * h  # exact instants, no accumulated round-off
+        state = RigidBodyState(R=state.R, b=state.b, v=state.v, Omega=state.Omega, t=t)
         ref, target, f, tau, mix = st.control(world.measure(state))
         Q, omega = attitude_errors(state.R, state.Omega, target.R_d, target.Omega_d)
-        row = {
-            't': state.t, 'b': state.b, 'v': state.v, 'R': state.R, 'Omega': state.Omega,
-            'b_d': ref.b, 'v_d': ref.v, 'a_d': ref.a, 'yaw_d': ref.yaw,
-            'R_d': target.R_d, 'Omega_d': target.Omega_d, 'dOmega_d': target.dOmega_d,
-            'phi_c': target.phi_c, 'f_cmd': f, 'tau_cmd': tau, 'f_applied': mix.f,
-            'tau_applied': mix.tau, 'rotor_speed': mix.omega,
-            'omega_sq_unsat': mix.omega_sq_unsat, 'saturated': float(mix.saturated),
-            'Phi': principal_angle(Q), 'omega_err': omega, 'pos_err': state.b - ref.b,
-            'vel_err': state.v - ref.v, 's_d_branch': target.s_d_branch,
-        }
-        for name, val in row.items():
-            log[name][k] = val
+        L_t[k] = t
+        L_b[k] = state.b
+        L_v[k] = state.v
+        L_R[k] = state.R
+        L_Omega[k] = state.Omega
+        L_bd[k] = ref.b
+        L_vd[k] = ref.v
+        L_ad[k] = ref.a
+        L_yaw[k] = ref.yaw
+        L_Rd[k] = target.R_d
+        L_Wd[k] = target.Omega_d
+        L_dWd[k] = target.dOmega_d
+        L_phi[k] = target.phi_c
+        L_f[k] = f
+        L_tau[k] = tau
+        L_fa[k] = mix.f
+        L_taua[k] = mix.tau
+        L_rs[k] = mix.omega
+        L_usq[k] = mix.omega_sq_unsat
+        L_sat[k] = float(mix.saturated)
+        L_Phi[k] = principal_angle(Q.tolist())  # floats: the same arithmetic, no indexing
+        L_werr[k] = omega
+        subtract(state.b, ref.b, out=L_perr[k])
+        subtract(state.v, ref.v, out=L_verr[k])
+        L_branch[k] = target.s_d_branch
         if progress is not None:
             progress(k, N)
         if k == N:
             break
-        fe, te = world.external_wrench(state.t, state)
+        fe, te = world.external_wrench(t, state)
         if disturbance is not None:
-            fu, tu = disturbance(state.t, state)
+            fu, tu = disturbance(t, state)
             fe = fu if fe is None else fe + np.asarray(fu, float)
             te = tu if te is None else te + np.asarray(tu, float)
         f_p, tau_p = mix.f, mix.tau
-        if world_cfg.rotor_speed_max > 0.0:
+        if speed_max > 0.0:
             f_p, tau_p = st.mixer.wrench_from_omega_sq(
                 np.square(dist.clip_rotor_speeds(mix.omega, world_cfg)))
         state = plant.step(state, f_p, tau_p, force_ext_ned=fe, torque_ext_frd=te)
-        if not (np.all(np.isfinite(state.b)) and np.all(np.isfinite(state.R))):
+        if not all(map(isfinite, state.b.tolist() + state.R.ravel().tolist())):
             raise FloatingPointError(f'closed loop diverged at t = {state.t:.3f} s (non-finite)')
     metrics = metrics_from_log(log, h, N)
     return log, metrics
