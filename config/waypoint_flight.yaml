@@ -42,6 +42,18 @@
     p: 1.1
     eps: 0.0
 
+# --plant mavlink (qgc-bringup): the bridge to PX4 / the test vehicle. In body_rates mode
+# the kinematic stage of the finite-time law uses the attitude_control gains above.
+/**/mavlink_bridge:
+  ros__parameters:
+    mode: attitude
+    thrust_model: hover
+    hover_thrust: 0.5
+    setpoint_rate_hz: 50.0
+    K: [1.2, 1.1, 1.0]
+    kappa: 2.0
+    p: 1.1
+
 /**/simulator:
   ros__parameters:
     integrator: implicit

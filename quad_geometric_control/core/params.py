@@ -327,6 +327,11 @@ def _pd_diag(name: str, diag) -> np.ndarray:
     return np.diag(d)
 
 
+# Nodes that declare and check their own parameters (ROS-side, not part of a closed-loop
+# scenario): their blocks in a scenario file are theirs, not the schema's.
+SELF_VALIDATING_NODES = frozenset({'mavlink_bridge', 'recorder'})
+
+
 def validated_groups(raw: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Defaults from SCHEMA overlaid with ``raw`` ({group: {name: value}}), validated.
 
@@ -335,6 +340,8 @@ def validated_groups(raw: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]
     """
     out = {g: {s.name: s.default for s in specs} for g, specs in SCHEMA.items()}
     for group, values in raw.items():
+        if group in SELF_VALIDATING_NODES:
+            continue
         for name, value in values.items():
             if name == 'use_sim_time':
                 continue

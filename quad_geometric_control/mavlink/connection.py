@@ -331,6 +331,15 @@ class MavlinkLink:
                        ' (signing on)' if key is not None else '')
         return self
 
+    def fileno(self) -> int | None:
+        """The transport's file descriptor, to wait on (None: closed, or a transport
+        without one, e.g. an injected in-memory pair)."""
+        conn = self._conn
+        fd = getattr(conn, 'fd', None)
+        if fd is None and hasattr(conn, 'port') and hasattr(conn.port, 'fileno'):
+            fd = conn.port.fileno()
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
     def close(self) -> None:
         """Close the transport; pending commands resolve as ABORTED."""
         pending = [h for q in self._queues.values() for h in q]

@@ -248,8 +248,12 @@ class OffboardController:
         self._transition(OffboardState.WAITING_FOR_VEHICLE, reason, logging.INFO)
 
     # ------------------------------------------------------------------ main update
-    def update(self, now: float) -> OffboardState:
-        """Advance the state machine and stream a setpoint if one is due. Returns the state."""
+    def update(self, now: float, send_now: bool = False) -> OffboardState:
+        """Advance the state machine and stream a setpoint if one is due. Returns the state.
+
+        ``send_now``: send the current setpoint at once if streaming (a new setpoint has
+        just arrived); the next periodic send is then a full period later, so the stream
+        rate is a minimum rate."""
         now = float(now)
         self._now = now
         st = self.state
@@ -294,7 +298,7 @@ class OffboardController:
         if self.state not in _STREAMING:
             return self.state
 
-        self._stream(now)
+        self._stream(now, send_now)
         hb = link.vehicle
 
         if self.state == OffboardState.PRESTREAM:
@@ -409,12 +413,15 @@ class OffboardController:
         max_age = self.config.setpoint_max_age_s
         return max_age is None or now - c.stamp <= max_age
 
-    def _stream(self, now: float) -> None:
+    def _stream(self, now: float, send_now: bool = False) -> None:
         # Deadline scheduling with a 20 % early window: a timer at the stream rate sends
         # on every tick despite jitter; a faster timer still sends at the stream rate.
-        if now < self._next_send - 0.2 * self._period:
+        if send_now:
+            self._next_send = now + self._period
+        elif now < self._next_send - 0.2 * self._period:
             return
-        self._next_send = max(self._next_send + self._period, now)
+        else:
+            self._next_send = max(self._next_send + self._period, now)
         if not self._fresh(now):
             if not self._stale_warned:
                 self._stale_warned = True

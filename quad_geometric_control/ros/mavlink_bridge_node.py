@@ -7,16 +7,30 @@ A thin node on the ROS-free layer in :mod:`quad_geometric_control.mavlink`:
 * an :class:`OffboardController` that pre-streams, requests OFFBOARD, arms
   (``autostart``) and streams SET_ATTITUDE_TARGET at ``setpoint_rate_hz``;
 * a steady-clock timer (PX4 runs in real time, so never sim time) that polls the link
-  and updates the controller;
+  and updates the controller, plus a reader thread that wakes the executor (a guard
+  condition) as soon as the socket is readable, so telemetry is not held for a tick;
 * telemetry → ``odom`` (nav_msgs/Odometry ENU/FLU, stamped with the node clock's now);
+* with ``send_on_update`` each new ``attitude_target`` goes out at once (the timer keeps
+  ``setpoint_rate_hz`` as the minimum rate), and the bridge measures the latency from a
+  telemetry sample's receipt to the first setpoint computed from it (the target carries
+  the odom stamp through guidance and position control): logged, and written to
+  ``stats_file`` with the setpoint rate;
+* ``duration`` > 0: after that long ACTIVE in OFFBOARD the bridge stops streaming, asks
+  for ``end_action`` (HOLD or LAND, as a pilot would) and exits with status 0 (the end
+  of a ``qgc-bringup --plant mavlink`` run).
 * ``attitude_target`` → f = e3ᵀRᵀφ̄_c (eq. 18, R from the latest telemetry) and either
   the attitude R_d (``mode: attitude``) or the kinematic body-rate command
   Ω = QᵀΩ_d − κ z_K(Q), Q = R_dᵀR (``mode: body_rates``).
 """
 from __future__ import annotations
 
+import json
 import math
+import select
+import threading
 import time
+from collections import OrderedDict, deque
+from pathlib import Path
 
 import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
@@ -27,6 +41,7 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory
 
 from ..core.attitude_control import AttitudeGains, kinematic_rate_command
 from ..core.position_control import thrust_magnitude
+from ..mavlink import px4
 from ..mavlink.connection import MavlinkLink, TelemetrySample
 from ..mavlink.offboard import OffboardConfig, OffboardController, OffboardState
 from ..mavlink.setpoints import ThrustModel
@@ -54,7 +69,18 @@ PARAMETERS = (
     ('K', [1.2, 1.1, 1.0], _DARR, 'body_rates mode: diagonal of K, k1 > k2 > k3 >= 1'),
     ('signing_key_file', '', _STR, 'file with the 32-byte MAVLink 2 signing key (empty: off)'),
     ('autostart', True, _BOOL, 'run the start sequence (pre-stream, OFFBOARD, arm)'),
+    ('send_on_update', True, _BOOL, 'send each new attitude_target at once (the stream '
+     'timer keeps setpoint_rate_hz as the minimum rate)'),
+    ('duration', 0.0, _DBL, 'stop after this many seconds ACTIVE in OFFBOARD and exit '
+     '(0: run until shut down) [s]'),
+    ('end_action', 'hold', _STR, "after duration: 'hold' (AUTO.LOITER), 'land' or 'none' "
+     '(stop streaming only: PX4 fails safe after COM_OF_LOSS_T)'),
+    ('stats_file', '', _STR, 'JSON written at exit: setpoints, rate, telemetry-to-setpoint '
+     'latency (empty: none)'),
 )
+END_ACTIONS = {'hold': px4.HOLD, 'land': px4.LAND, 'none': None}
+LATENCY_SAMPLES = 100_000   # latencies kept for the statistics (~30 min at 50 Hz)
+STAMPS_KEPT = 256           # odom stamps remembered for matching targets to telemetry
 
 
 class MavlinkBridgeNode(Node):
@@ -85,6 +111,15 @@ class MavlinkBridgeNode(Node):
                                    p=float(gp('p')))
         key_file = gp('signing_key_file') or None
         self.autostart = bool(gp('autostart'))
+        self.send_on_update = bool(gp('send_on_update'))
+        self.duration = float(gp('duration'))
+        if not (math.isfinite(self.duration) and self.duration >= 0.0):
+            raise ValueError(f'duration must be >= 0 s, got {self.duration}')
+        if gp('end_action') not in END_ACTIONS:
+            raise ValueError(f"end_action must be one of {sorted(END_ACTIONS)}, "
+                             f"got {gp('end_action')!r}")
+        self.end_mode = END_ACTIONS[gp('end_action')]
+        self.stats_file = gp('stats_file')
 
         self.link = MavlinkLink(gp('url'), signing_key_file=key_file,
                                 clock=time.monotonic)
@@ -101,6 +136,17 @@ class MavlinkBridgeNode(Node):
         self._open_timer = self.create_timer(0.0, self._open, clock=self._steady)
         self._tick_timer = None
         self._period = 1.0 / rate
+        # latency bookkeeping: odom stamp → telemetry receipt time (link clock)
+        self._rx_of_stamp: OrderedDict[int, float] = OrderedDict()
+        self._pending_rx: float | None = None
+        self._sent_seen = 0
+        self.latencies_s: deque[float] = deque(maxlen=LATENCY_SAMPLES)
+        self._t_active: float | None = None
+        self._t_end: float | None = None
+        self._ending = False
+        self._rx_thread: threading.Thread | None = None
+        self._rx_stop = threading.Event()
+        self._rx_idle = threading.Event()
 
     # ------------------------------------------------------------------ life cycle
     def _open(self) -> None:
@@ -116,17 +162,116 @@ class MavlinkBridgeNode(Node):
         if self.autostart:
             self.ctl.start(now)
         self._tick_timer = self.create_timer(self._period, self._tick, clock=self._steady)
+        self._start_reader()
+
+    def _start_reader(self) -> None:
+        """Wake the executor when the socket has data (an injected transport without a
+        file descriptor is polled by the timer only)."""
+        fd = self.link.fileno()
+        if fd is None:
+            return
+        self._rx_gc = self.create_guard_condition(self._on_readable)
+        self._rx_idle.set()
+        self._rx_thread = threading.Thread(target=self._watch, args=(fd,), daemon=True,
+                                           name='mavlink-rx')
+        self._rx_thread.start()
+
+    def _watch(self, fd: int) -> None:
+        # Only waits and signals: the link is touched by the executor thread alone.
+        while not self._rx_stop.is_set():
+            if not self._rx_idle.wait(0.1):
+                continue
+            try:
+                readable, _, _ = select.select([fd], [], [], 0.1)
+            except (OSError, ValueError):   # closed under us: shutting down
+                return
+            if readable and not self._rx_stop.is_set():
+                self._rx_idle.clear()
+                self._rx_gc.trigger()
+
+    def _on_readable(self) -> None:
+        try:
+            self._service()
+        finally:
+            self._rx_idle.set()
 
     def _tick(self) -> None:
+        self._service()
+
+    def _service(self) -> None:
         now = time.monotonic()
+        if not self.link.is_open:
+            return
         self.link.poll(now)
         self.ctl.update(now)
+        self._account_sends()
+        if self.duration > 0.0 and self._t_active is not None and not self._ending \
+                and now - self._t_active >= self.duration:
+            self._end(now)
+
+    def _account_sends(self) -> None:
+        """A setpoint went out: if it carries a target not yet counted, its latency."""
+        if self.ctl.setpoints_sent != self._sent_seen:
+            self._sent_seen = self.ctl.setpoints_sent
+            if self._pending_rx is not None:
+                self.latencies_s.append(time.monotonic() - self._pending_rx)
+                self._pending_rx = None
+
+    def _end(self, now: float) -> None:
+        self._ending = True
+        self._t_end = now
+        self.ctl.stop(now, f'duration {self.duration:g} s reached')
+        if self.end_mode is not None:
+            self.link.set_mode(self.end_mode)
+            self.get_logger().info(f'requested {self.end_mode.name}')
+        self.get_logger().info(self.stats_line())
+        # a moment for the mode command and its ACK, then exit (status 0)
+        self._exit_timer = self.create_timer(1.0, self.context.try_shutdown, clock=self._steady)
+
+    # ------------------------------------------------------------------ statistics
+    def stats(self) -> dict:
+        lat = np.array(self.latencies_s) * 1e3
+        t0, t1 = self._t_active, self._t_end or time.monotonic()
+        active_s = (t1 - t0) if t0 is not None else 0.0
+        out = {'mode': self.mode, 'state': self.ctl.state.value,
+               'setpoints_sent': self.ctl.setpoints_sent,
+               'setpoint_rate_hz_recent': round(self.ctl.measured_rate_hz(), 2),
+               'active_s': round(active_s, 3),
+               'thrust_saturations': self.ctl.thrust_saturations,
+               'targets_rejected': self.targets_rejected,
+               'latency_samples': int(lat.size), 'send_on_update': self.send_on_update}
+        if lat.size:
+            out.update({f'latency_{k}_ms': round(float(v), 3) for k, v in (
+                ('median', np.median(lat)), ('p99', np.percentile(lat, 99)),
+                ('max', lat.max()))})
+        return out
+
+    def stats_line(self) -> str:
+        s = self.stats()
+        lat = (f"telemetry-to-setpoint latency median {s['latency_median_ms']:.2f} ms, "
+               f"p99 {s['latency_p99_ms']:.2f} ms over {s['latency_samples']} targets"
+               if s['latency_samples'] else 'no telemetry-to-setpoint latency sample')
+        return (f"{s['setpoints_sent']} setpoints, recent rate "
+                f"{s['setpoint_rate_hz_recent']:.1f} Hz; {lat}")
+
+    def _write_stats(self) -> None:
+        if not self.stats_file:
+            return
+        try:
+            Path(self.stats_file).write_text(json.dumps(self.stats()) + '\n')
+        except OSError as exc:
+            print(f'[mavlink_bridge] cannot write {self.stats_file}: {exc}')
 
     def on_shutdown(self) -> None:
+        self._rx_stop.set()
+        if self._rx_thread is not None:
+            self._rx_idle.set()
+            self._rx_thread.join(timeout=1.0)
         if self.link.is_open:
             if self.ctl.state not in (OffboardState.IDLE, OffboardState.STOPPED):
                 self.ctl.stop(time.monotonic(), 'node shutdown')
             self.link.close()
+        self._write_stats()
 
     def destroy_node(self):
         self.on_shutdown()
@@ -138,10 +283,15 @@ class MavlinkBridgeNode(Node):
             print(f'[mavlink_bridge] offboard: {old.value} -> {new.value} ({reason})')
             return
         self.get_logger().info(f'offboard: {old.value} -> {new.value} ({reason})')
+        if new == OffboardState.ACTIVE and self._t_active is None:
+            self._t_active = time.monotonic()
 
     def _on_telemetry(self, sample: TelemetrySample) -> None:
-        self.pub_odom.publish(cv.odom_from_state(sample.state,
-                                                 self.get_clock().now().nanoseconds))
+        stamp = self.get_clock().now().nanoseconds
+        self._rx_of_stamp[stamp] = sample.t_received
+        if len(self._rx_of_stamp) > STAMPS_KEPT:
+            self._rx_of_stamp.popitem(last=False)
+        self.pub_odom.publish(cv.odom_from_state(sample.state, stamp))
 
     def _on_target(self, msg) -> None:
         s = self.link.latest
@@ -163,10 +313,18 @@ class MavlinkBridgeNode(Node):
             Q = tgt.R_d.T @ R
             omega = kinematic_rate_command(Q, np.asarray(tgt.Omega_d, dtype=float), self.gains)
             self.ctl.set_body_rates(omega, f, now)
+        t_rx = self._rx_of_stamp.pop(cv.stamp_ns(msg.header.stamp), None)
+        if t_rx is not None:
+            self._pending_rx = t_rx
+        if self.send_on_update and not self._ending:
+            self.ctl.update(now, send_now=True)
+        self._account_sends()
 
 
 def main(args=None):
-    return run_node(MavlinkBridgeNode, args)
+    # SingleThreadedExecutor: rclpy's EventsExecutor does not support guard conditions
+    # ("Guard conditions not supported"), which wake us when the socket is readable.
+    return run_node(MavlinkBridgeNode, args, executor_kind='single')
 
 
 if __name__ == '__main__':

@@ -11,6 +11,15 @@ mixer and the simulator, each its own process over DDS with the scenario as its
   stops (or, with ``--respawn``, the node is started again);
 * Ctrl-C / SIGTERM stops everything.
 
+With ``--plant mavlink`` the plant is a PX4 vehicle over MAVLink instead: guidance and
+position_control feed the ``mavlink_bridge`` (PX4 runs the attitude and rate loops and the
+mixer, so attitude_control and mixer are not started), every node on the wall clock
+(``use_sim_time`` false: PX4 runs in real time), and the project's PX4-like test vehicle
+(``qgc-vehicle``) is started too unless ``--external-vehicle`` (a real PX4 SITL on UDP
+14540). The bridge ending its ``duration`` (the scenario's ``simulator.duration`` unless
+``--duration``) is the end of the run; its setpoint-rate and latency figures go to
+``DIR/bridge_stats.json``.
+
 Logs go to ``DIR/logs/<node>.log``. This is what ``ros2 launch`` does on a machine with a
 full ROS 2 install (``launch/helix.launch.py``).
 """
@@ -35,6 +44,7 @@ NODE_MODULES = {
     'recorder': 'quad_geometric_control.ros.recorder_node',
     'mavlink_bridge': 'quad_geometric_control.ros.mavlink_bridge_node',
 }
+VEHICLE_MODULE = 'quad_geometric_control.mavlink.vehicle_endpoint'
 STOP_GRACE_S = 10.0
 POLL_S = 0.05
 
@@ -192,6 +202,23 @@ def graph_env(domain_id: int | None = None) -> dict:
     return env
 
 
+def mavlink_bridge_params(args, sc, out: Path) -> dict:
+    """The bridge's overrides for a bring-up: link, flight duration, stats file."""
+    params = {'url': f'udpin:127.0.0.1:{args.mavlink_port}',
+              'duration': float(args.duration if args.duration is not None else sc.sim.T),
+              'stats_file': str((out / 'bridge_stats.json').resolve()),
+              'vehicle.mass': float(sc.vehicle.mass), 'vehicle.gravity': float(sc.vehicle.g)}
+    if args.bridge_mode:
+        params['mode'] = args.bridge_mode
+    return params
+
+
+def vehicle_command(port: int, sc) -> list:
+    """The PX4-like test vehicle (mavlink/vehicle_endpoint.py) sending to our port."""
+    return [sys.executable, '-m', VEHICLE_MODULE, '--url', f'udpout:127.0.0.1:{port}',
+            '--mass', repr(float(sc.vehicle.mass))]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='qgc-bringup', description=__doc__.splitlines()[0])
     ap.add_argument('scenario', help='scenario YAML (ROS 2 parameter file)')
@@ -206,6 +233,13 @@ def main(argv=None) -> int:
     ap.add_argument('--respawn', action='store_true', help='restart a node that dies')
     ap.add_argument('--domain-id', type=int, default=None, help='ROS_DOMAIN_ID for the graph')
     ap.add_argument('--timeout', type=float, default=None, help='wall-clock limit [s]')
+    ap.add_argument('--mavlink-port', type=int, default=14540,
+                    help='--plant mavlink: UDP port of the offboard link on loopback '
+                         '(default 14540, PX4 SITL\'s)')
+    ap.add_argument('--external-vehicle', action='store_true',
+                    help='--plant mavlink: do not start the test vehicle (fly a PX4 SITL)')
+    ap.add_argument('--bridge-mode', choices=('attitude', 'body_rates'), default=None,
+                    help='--plant mavlink: setpoint kind (default: the scenario\'s)')
     ap.add_argument('--extra-odom-subscribers', type=int, default=0,
                     help='lockstep: also wait for this many more odom subscribers (e.g. a '
                          'tool of yours) before leaving t_0')
@@ -235,12 +269,11 @@ def main(argv=None) -> int:
     sim_params['start_gate'] = (f'odom:{3 + rec + args.extra_odom_subscribers},reference:{1 + rec},attitude_target:{1 + rec},'
                                 f'wrench_cmd:{1 + rec},rotor_cmd:{1 + rec}')
     sim_params['start_settle_s'] = 1.0 if rec else 0.0
-    names = ['guidance', 'position_control', 'attitude_control', 'mixer']
     if args.plant == 'sim':
-        names.append('simulator')
+        names = ['guidance', 'position_control', 'attitude_control', 'mixer', 'simulator']
         end_node = 'simulator'
     else:
-        names.append('mavlink_bridge')
+        names = ['guidance', 'position_control', 'mavlink_bridge']
         end_node = 'mavlink_bridge'
     if not args.no_record:
         names.insert(0, 'recorder')
@@ -251,19 +284,31 @@ def main(argv=None) -> int:
             params = sim_params
         elif n == 'recorder':
             params = {'output_dir': str(bag_dir.resolve()), 'storage': args.storage}
+        if args.plant == 'mavlink':
+            params['use_sim_time'] = False     # no /clock: PX4 runs in real time
+        if n == 'mavlink_bridge':
+            params.update(mavlink_bridge_params(args, sc, out))
         procs.append(Proc(n, node_command(n, args.scenario, args.namespace, params,
                                           override_dir=out / 'params'),
                           out / 'logs' / f'{n}.log', env))
+    if args.plant == 'mavlink' and not args.external_vehicle:
+        procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc),
+                          out / 'logs' / 'vehicle.log', env))
 
+    if args.plant == 'mavlink':
+        print(f'[qgc-bringup] MAVLink plant on udp 127.0.0.1:{args.mavlink_port}'
+              + (' (external vehicle)' if args.external_vehicle else ' (test vehicle)'),
+              flush=True)
     sup = Supervisor(procs, respawn=args.respawn,
                      log=lambda m: print(f'[qgc-bringup] {m}', flush=True))
     signal.signal(signal.SIGINT, sup.request_stop)
     signal.signal(signal.SIGTERM, sup.request_stop)
     sup.start_all()
     status = sup.run(end_node, timeout_s=args.timeout)
-    stats_path = out / 'sim_stats.json'
-    if stats_path.exists():
-        print(f'[qgc-bringup] simulator: {stats_path.read_text().strip()}')
+    for who, stats_path in (('simulator', out / 'sim_stats.json'),
+                            ('mavlink_bridge', out / 'bridge_stats.json')):
+        if stats_path.exists():
+            print(f'[qgc-bringup] {who}: {stats_path.read_text().strip()}')
     if status != 0:
         print(f'[qgc-bringup] run did not complete (status {status}); logs in {out / "logs"}')
         return status
@@ -272,6 +317,11 @@ def main(argv=None) -> int:
             from .bag_analysis import analyze_bag
         except ImportError as exc:  # analysis not available
             print(f'[qgc-bringup] bag written to {bag_dir}; analysis unavailable: {exc}')
+            return 0
+        if args.plant == 'mavlink':
+            # no wrench_cmd/rotor_cmd (PX4 mixes): the figures and metrics of the
+            # simulator plant do not apply; the bag holds odom, reference, attitude_target
+            print(f'[qgc-bringup] bag: {bag_dir}')
             return 0
         metrics = analyze_bag(bag_dir, out, scenario=args.scenario, namespace=args.namespace)
         print(json.dumps({k: metrics.get(k) for k in ('final_position_error_m', 'max_thrust_N',

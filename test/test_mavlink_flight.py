@@ -1,0 +1,159 @@
+"""A waypoint flight over MAVLink: ``qgc-bringup --plant mavlink`` as separate processes.
+
+guidance → position_control → mavlink_bridge → real UDP on loopback → the PX4-like test
+vehicle (its own process, real time) → telemetry → bridge → ``odom``; the recorder
+records. The test is a ROS node too: once the bridge reports ACTIVE (armed in OFFBOARD)
+and the vehicle has climbed to the hover point, it publishes a square of waypoints on
+``waypoints`` (all-zero stamps: guidance allocates the times) and follows the flight on
+``odom`` and ``reference``. Both setpoint modes (attitude + thrust, body rates + thrust).
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from nav_msgs.msg import Odometry
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+from graph_util import CONFIG, fresh_domain_id, graph_env
+from quad_geometric_control.mavlink.testing import free_udp_port
+from quad_geometric_control.ros import conversions as cv
+from quad_geometric_control.ros import qos
+from quad_geometric_control.tools.bag_analysis import read_bag
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+SCENARIO = CONFIG / 'waypoint_flight.yaml'
+HOVER_NED = np.array([0.0, 0.0, -1.0])            # the scenario's hover plan
+SQUARE_NED = np.array([[1.5, 0.0, -1.0], [1.5, 1.5, -1.0], [0.0, 1.5, -1.0],
+                       [0.0, 0.0, -1.0]])
+FLIGHT_S = 22.0                                     # bridge duration, ACTIVE time
+# Tolerances. Measured here: max tracking error ‖b − b_d‖ over the square 3.4 cm in
+# attitude mode (the test vehicle's attitude loop, like PX4's, lags R_d) and 0.5 cm in
+# body_rates mode; final error at the last waypoint 0.3 / 0.05 mm. The bounds leave
+# room for real-time jitter on a loaded 2-core machine; a wrong frame, sign or thrust
+# map (the vehicle would not follow the square, or not hold altitude) fails by metres.
+TRACK_TOL_M = 0.15
+FINAL_TOL_M = 0.05
+
+
+class Follower:
+    """The test's node: odom and reference by stamp, and the waypoint publisher."""
+
+    def __init__(self, domain: int):
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=domain)
+        self.node = rclpy.create_node('flight_probe', context=self.ctx)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.odom: dict[int, np.ndarray] = {}
+        self.ref: dict[int, np.ndarray] = {}
+        self.node.create_subscription(Odometry, 'odom', self._on_odom, qos.OBSERVER)
+        self.node.create_subscription(MultiDOFJointTrajectory, 'reference', self._on_ref,
+                                      qos.OBSERVER)
+        self.pub_wp = self.node.create_publisher(cv.Path, 'waypoints', qos.LATCHED)
+
+    def _on_odom(self, msg):
+        self.odom[cv.stamp_ns(msg.header.stamp)] = cv.state_from_odom(msg).b
+
+    def _on_ref(self, msg):
+        self.ref[cv.stamp_ns(msg.header.stamp)] = cv.flat_from_reference(msg).b
+
+    def spin_until(self, pred, timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if pred():
+                return True
+            self.ex.spin_once(timeout_sec=0.02)
+        return pred()
+
+    def close(self):
+        self.ex.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.ctx)
+
+
+def read(path) -> str:
+    try:
+        return path.read_text(errors='replace')
+    except OSError:
+        return ''
+
+
+@pytest.mark.parametrize('mode', ['attitude', 'body_rates'])
+def test_waypoint_flight_through_bridge_to_the_test_vehicle(tmp_path, mode):
+    domain, port = fresh_domain_id(), free_udp_port()
+    out = tmp_path / 'run'
+    cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup', str(SCENARIO),
+           '--out', str(out), '--plant', 'mavlink', '--bridge-mode', mode,
+           '--mavlink-port', str(port), '--duration', str(FLIGHT_S),
+           '--domain-id', str(domain), '--timeout', '90']
+    follower = Follower(domain)
+    bringup = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               env=graph_env(domain), start_new_session=True, text=True)
+    bridge_log, guidance_log = out / 'logs' / 'mavlink_bridge.log', out / 'logs' / 'guidance.log'
+    try:
+        assert follower.spin_until(lambda: '-> active' in read(bridge_log), 40.0), \
+            read(bridge_log)
+        # climb to the hover point and settle (the vehicle takes off from the ground)
+        def hovering():
+            if not follower.odom:
+                return False
+            return np.linalg.norm(follower.odom[max(follower.odom)] - HOVER_NED) < 0.05
+        assert follower.spin_until(hovering, 10.0), follower.odom[max(follower.odom)]
+        follower.spin_until(lambda: False, 1.0)
+        # the waypoints, in map/ENU on the wire, times left to guidance
+        follower.pub_wp.publish(cv.path_msg(SQUARE_NED))
+        t_pub = max(follower.odom)
+        assert follower.spin_until(lambda: "4 waypoints" in read(guidance_log), 15.0), \
+            read(guidance_log)
+        m = re.search(r'new plan #[0-9]+: 4 waypoints, t = ([0-9.]+) \.\. ([0-9.]+) s',
+                      read(guidance_log))
+        t_start, t_end = float(m.group(1)), float(m.group(2))
+        assert follower.spin_until(lambda: max(follower.odom) * 1e-9 > t_end + 2.0,
+                                   t_end - t_start + 10.0), 'the plan did not finish'
+        rc = bringup.wait(timeout=60.0)
+        output = bringup.stdout.read()
+        assert rc == 0, output
+    finally:
+        if bringup.poll() is None:
+            bringup.terminate()
+            bringup.wait(timeout=30.0)
+        follower.close()
+
+    # tracking over the square: odom against the reference guidance computed from it
+    common = sorted(k for k in follower.odom.keys() & follower.ref.keys() if k > t_pub)
+    assert len(common) > 0.5 * 50 * (t_end - t_start)      # ≥ half the 50 Hz samples
+    err = np.array([np.linalg.norm(follower.odom[k] - follower.ref[k]) for k in common])
+    flown = np.array([follower.odom[k] for k in common])
+    # the square was flown: every corner visited
+    for corner in SQUARE_NED:
+        assert np.min(np.linalg.norm(flown - corner, axis=1)) < TRACK_TOL_M, corner
+    last = max(follower.odom)
+    final = np.linalg.norm(follower.odom[last] - SQUARE_NED[-1])
+    stats = json.loads((out / 'bridge_stats.json').read_text())
+    print(f'\n[{mode}] square {t_end - t_start:.1f} s: max tracking error {err.max() * 100:.2f} cm, '
+          f'RMS {np.sqrt(np.mean(err ** 2)) * 100:.2f} cm, final {final * 1000:.2f} mm; '
+          f'bridge {stats}')
+    assert err.max() < TRACK_TOL_M
+    assert final < FINAL_TOL_M
+    # the bridge streamed steadily and measured its latency; PX4 needs > 2 Hz, we ask 50
+    assert stats['setpoint_rate_hz_recent'] > 30.0 and stats['latency_samples'] > 100
+    assert stats['thrust_saturations'] == 0 and stats['targets_rejected'] == 0
+    assert 'requested AUTO.LOITER' in read(bridge_log)
+    vlog = read(out / 'logs' / 'vehicle.log')
+    assert 'OFFBOARD -> AUTO.LOITER' in vlog, vlog[-2000:]
+    # the recording: wall-clock stamps, odom and the chain's topics all there
+    bag = read_bag(out / 'bag')
+    counts = bag.counts()
+    assert counts.get('/odom', 0) > 50 * FLIGHT_S * 0.8, counts
+    for t in ('/reference', '/attitude_target', '/waypoints', '/planned_path'):
+        assert counts.get(t, 0) > 0, (t, counts)
