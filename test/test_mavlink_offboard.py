@@ -132,6 +132,31 @@ def test_rate_holds_with_a_jittery_50hz_timer():
     assert np.max(np.diff(times)) < 0.024
 
 
+def test_send_on_update_follows_the_upstream_and_keeps_alive_when_it_stalls():
+    """send_on_update: every new setpoint goes out at once (timer at 200 Hz never adds a
+    duplicate while setpoints arrive at 50 Hz); when they stop, the last one is re-sent
+    every 1.25 periods until it is older than setpoint_max_age_s."""
+    ctl, link = started(config=OffboardConfig(send_on_update=True))
+    run(ctl, link, 0.0, 5.0)                       # start-up (setpoint every 5 ms tick)
+    assert ctl.state == OffboardState.ACTIVE
+    n0 = len(link.setpoints)
+    t, arrivals = 5.0, []
+    for k in range(1, 1001):                       # 5 s of ticks at 200 Hz
+        t = round(5.0 + k * 0.005, 9)
+        link.tick(t)
+        if k % 4 == 0 and t <= 8.0:                # upstream at 50 Hz for 3 s, then stalls
+            ctl.set_attitude(np.eye(3), HOVER_F, t)
+            ctl.update(t, send_now=True)
+            arrivals.append(t)
+            assert link.setpoints[-1][0] == t      # out at once, in the same call
+        ctl.update(t)
+    during = [ts for ts, _ in link.setpoints[n0:] if ts <= 8.0]
+    assert during == arrivals                      # no timer duplicates
+    after = np.array([ts for ts, _ in link.setpoints if ts > 8.0])
+    assert len(after) > 0 and np.all(np.diff(np.r_[8.0, after]) <= 1.25 * 0.02 + 0.005 + 1e-9)
+    assert after[-1] <= 8.0 + 0.5 + 1e-9           # stale after setpoint_max_age_s: stops
+
+
 def test_nothing_sent_before_vehicle_or_setpoint():
     link = FakeLink()
     link.alive = False

@@ -75,6 +75,12 @@ _RETRYABLE = frozenset({CommandResult.TEMPORARILY_REJECTED, CommandResult.TIMEOU
                         CommandResult.FAILED, CommandResult.IN_PROGRESS})
 
 
+# send_on_update: the periodic stream re-sends the last setpoint after this many periods
+# without a send (1.25: a stream at the telemetry rate is never doubled by the timer, and
+# a stalled upstream still gets >= 0.8 x setpoint_rate_hz)
+KEEPALIVE_PERIODS = 1.25
+
+
 @dataclass(frozen=True)
 class OffboardConfig:
     """Parameters of :class:`OffboardController` (validated on construction).
@@ -94,6 +100,10 @@ class OffboardConfig:
     setpoint_max_age_s : a setpoint older than this is not streamed (None: no limit), s.
         If the upstream controller stops, PX4 then fails safe instead of flying a stale
         attitude.
+    send_on_update : each new setpoint is sent at once by ``update(now, send_now=True)``
+        (the stream then follows the upstream controller, i.e. the telemetry rate); the
+        periodic stream only fills gaps: it re-sends the last setpoint when none went out
+        for ``KEEPALIVE_PERIODS`` stream periods (default False: a fixed-rate stream).
     """
 
     setpoint_rate_hz: float = 50.0
@@ -104,6 +114,7 @@ class OffboardConfig:
     retry_interval_s: float = 0.5
     telemetry_timeout_s: float = 0.5
     setpoint_max_age_s: float | None = 0.5
+    send_on_update: bool = False
 
     def __post_init__(self):
         if not (math.isfinite(self.setpoint_rate_hz) and self.setpoint_rate_hz > 2.0):
@@ -416,8 +427,11 @@ class OffboardController:
     def _stream(self, now: float, send_now: bool = False) -> None:
         # Deadline scheduling with a 20 % early window: a timer at the stream rate sends
         # on every tick despite jitter; a faster timer still sends at the stream rate.
-        if send_now:
-            self._next_send = now + self._period
+        if send_now and self.config.send_on_update:
+            pass                                       # a new setpoint: out at once
+        elif self.config.send_on_update and self._last_sent is not None:
+            if now < self._last_sent + KEEPALIVE_PERIODS * self._period:
+                return                                 # the upstream keeps the stream
         elif now < self._next_send - 0.2 * self._period:
             return
         else:

@@ -124,7 +124,8 @@ class MavlinkBridgeNode(Node):
         self.link = MavlinkLink(gp('url'), signing_key_file=key_file,
                                 clock=time.monotonic)
         self.ctl = OffboardController(self.link, self.thrust_model,
-                                      OffboardConfig(setpoint_rate_hz=rate),
+                                      OffboardConfig(setpoint_rate_hz=rate,
+                                                     send_on_update=self.send_on_update),
                                       on_state_change=self._on_state_change)
         self.link.add_state_listener(self._on_telemetry)
 
@@ -132,15 +133,20 @@ class MavlinkBridgeNode(Node):
         self.create_subscription(MultiDOFJointTrajectory, 'attitude_target', self._on_target,
                                  qos.STATE)
         self.targets_rejected = 0
+        self.targets_received = 0
+        self.telemetry_samples = 0
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._open_timer = self.create_timer(0.0, self._open, clock=self._steady)
         self._tick_timer = None
         self._period = 1.0 / rate
         # latency bookkeeping: odom stamp → telemetry receipt time (link clock)
-        self._rx_of_stamp: OrderedDict[int, float] = OrderedDict()
-        self._pending_rx: float | None = None
+        # (receipt, odom published); a target's (receipt, published, target in)
+        self._rx_of_stamp: OrderedDict[int, tuple] = OrderedDict()
+        self._pending_rx: tuple | None = None
         self._sent_seen = 0
-        self.latencies_s: deque[float] = deque(maxlen=LATENCY_SAMPLES)
+        #: per target: (receipt → odom out, odom out → target in, target in → setpoint
+        #: sent), s; their sum is the telemetry-to-setpoint latency
+        self.latencies_s: deque[tuple] = deque(maxlen=LATENCY_SAMPLES)
         self._t_active: float | None = None
         self._t_end: float | None = None
         self._ending = False
@@ -161,7 +167,9 @@ class MavlinkBridgeNode(Node):
         self.get_logger().info(f'MAVLink link open on {self.link.url} (mode {self.mode})')
         if self.autostart:
             self.ctl.start(now)
-        self._tick_timer = self.create_timer(self._period, self._tick, clock=self._steady)
+        # send_on_update: a finer tick, so that the keep-alive re-send is on time
+        tick = self._period / 4.0 if self.send_on_update else self._period
+        self._tick_timer = self.create_timer(tick, self._tick, clock=self._steady)
         self._start_reader()
 
     def _start_reader(self) -> None:
@@ -214,7 +222,8 @@ class MavlinkBridgeNode(Node):
         if self.ctl.setpoints_sent != self._sent_seen:
             self._sent_seen = self.ctl.setpoints_sent
             if self._pending_rx is not None:
-                self.latencies_s.append(time.monotonic() - self._pending_rx)
+                t_rx, t_pub, t_in = self._pending_rx
+                self.latencies_s.append((t_pub - t_rx, t_in - t_pub, time.monotonic() - t_in))
                 self._pending_rx = None
 
     def _end(self, now: float) -> None:
@@ -230,7 +239,8 @@ class MavlinkBridgeNode(Node):
 
     # ------------------------------------------------------------------ statistics
     def stats(self) -> dict:
-        lat = np.array(self.latencies_s) * 1e3
+        parts = np.array(self.latencies_s).reshape(-1, 3) * 1e3
+        lat = parts.sum(axis=1)
         t0, t1 = self._t_active, self._t_end or time.monotonic()
         active_s = (t1 - t0) if t0 is not None else 0.0
         out = {'mode': self.mode, 'state': self.ctl.state.value,
@@ -238,12 +248,20 @@ class MavlinkBridgeNode(Node):
                'setpoint_rate_hz_recent': round(self.ctl.measured_rate_hz(), 2),
                'active_s': round(active_s, 3),
                'thrust_saturations': self.ctl.thrust_saturations,
+               'telemetry_samples': self.telemetry_samples,
+               'targets_received': self.targets_received,
                'targets_rejected': self.targets_rejected,
                'latency_samples': int(lat.size), 'send_on_update': self.send_on_update}
         if lat.size:
             out.update({f'latency_{k}_ms': round(float(v), 3) for k, v in (
                 ('median', np.median(lat)), ('p99', np.percentile(lat, 99)),
                 ('max', lat.max()))})
+            # where it goes (medians): the bridge's receive path, the ROS chain out and
+            # back (guidance, position_control: 3 hops), the bridge's send path
+            out['latency_median_parts_ms'] = {
+                k: round(float(v), 3) for k, v in zip(
+                    ('receipt_to_odom', 'odom_to_target', 'target_to_setpoint'),
+                    np.median(parts, axis=0))}
         return out
 
     def stats_line(self) -> str:
@@ -288,12 +306,16 @@ class MavlinkBridgeNode(Node):
 
     def _on_telemetry(self, sample: TelemetrySample) -> None:
         stamp = self.get_clock().now().nanoseconds
-        self._rx_of_stamp[stamp] = sample.t_received
+        self.telemetry_samples += 1
+        self._rx_of_stamp[stamp] = (sample.t_received, None)
         if len(self._rx_of_stamp) > STAMPS_KEPT:
             self._rx_of_stamp.popitem(last=False)
         self.pub_odom.publish(cv.odom_from_state(sample.state, stamp))
+        self._rx_of_stamp[stamp] = (sample.t_received, time.monotonic())
 
     def _on_target(self, msg) -> None:
+        t_in = time.monotonic()
+        self.targets_received += 1
         s = self.link.latest
         if s is None:
             return
@@ -313,9 +335,9 @@ class MavlinkBridgeNode(Node):
             Q = tgt.R_d.T @ R
             omega = kinematic_rate_command(Q, np.asarray(tgt.Omega_d, dtype=float), self.gains)
             self.ctl.set_body_rates(omega, f, now)
-        t_rx = self._rx_of_stamp.pop(cv.stamp_ns(msg.header.stamp), None)
-        if t_rx is not None:
-            self._pending_rx = t_rx
+        seen = self._rx_of_stamp.pop(cv.stamp_ns(msg.header.stamp), None)
+        if seen is not None and seen[1] is not None:
+            self._pending_rx = (seen[0], seen[1], t_in)
         if self.send_on_update and not self._ending:
             self.ctl.update(now, send_now=True)
         self._account_sends()
