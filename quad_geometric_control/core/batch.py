@@ -156,9 +156,15 @@ def _unit_derivs(u, du, ddu):
     inv = 1.0 / np.sqrt(_dot(u, u))
     r = u * inv
     dn = _dot(r, du)
-    dr = (du - r * dn) * inv
-    ddn = _dot(dr, du) + _dot(r, ddu)
-    ddr = (ddu - (2.0 * dn) * dr - r * ddn) * inv
+    dr = r * dn                     # dr = (du − r dn)/‖u‖, in place
+    np.subtract(du, dr, out=dr)
+    dr *= inv
+    ddn = _dot(dr, du)
+    ddn += _dot(r, ddu)
+    ddr = (2.0 * dn) * dr           # ddr = (ddu − 2 dn dr − r ddn)/‖u‖, in place
+    np.subtract(ddu, ddr, out=ddr)
+    ddr -= r * ddn
+    ddr *= inv
     return r, dr, ddr
 
 
@@ -184,6 +190,21 @@ def rotation_log_soa(R):
     """Rotation vectors (3, N) of a (3,3,N) field, via Shepperd's quaternion (so3.log_so3)."""
     r00, r11, r22 = R[0, 0], R[1, 1], R[2, 2]
     tr = r00 + r11 + r22
+    if np.all((tr >= r00) & (tr >= r11) & (tr >= r22)):
+        # every rotation below ~120° (consecutive R_d in eq. 45 always): case 0 only,
+        # the same operations as the general path's first case
+        d21, d02, d10 = R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]
+        s = 2.0 * np.sqrt(np.maximum(1.0 + tr, 0.0))
+        q = np.empty((4,) + tr.shape)
+        q[0] = 0.25 * s
+        np.divide(d21, s, out=q[1])
+        np.divide(d02, s, out=q[2])
+        np.divide(d10, s, out=q[3])
+        q /= np.sqrt(np.sum(q * q, axis=0))
+        sv = np.sqrt(q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+        small = sv < 1e-12
+        k = np.where(small, 2.0 / q[0], 2.0 * np.arctan2(sv, q[0]) / np.where(small, 1.0, sv))
+        return k * q[1:]
     case = np.where((tr >= r00) & (tr >= r11) & (tr >= r22), 0,
                     np.where((r00 >= r11) & (r00 >= r22), 1, np.where(r11 >= r22, 2, 3)))
     d21, d02, d10 = R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]
@@ -232,6 +253,7 @@ class BatchClosedLoop:
         veh, pg, ag = sc.vehicle, sc.position, sc.attitude
         self.m, self.g, self.h = float(veh.mass), float(veh.g), float(sc.sim.h)
         self.J = np.asarray(veh.J, dtype=float)
+        self._Jd = self._diag_or_none(self.J)
         self.pg = pg
         self.P = np.asarray(pg.P, dtype=float)
         self.Lv = np.asarray(pg.L_v, dtype=float)
@@ -364,11 +386,18 @@ class BatchClosedLoop:
             ww = _dot(W, W)
             d0 = R[:, 1] * W[2] - R[:, 2] * W[1]
             dd0 = W[0] * RW - ww * R[:, 0]
-            if not use1.any():
+            idx = np.flatnonzero(use1)
+            if idx.size == 0:
                 return d0, dd0
-            d1 = R[:, 2] * W[0] - R[:, 0] * W[2]
-            dd1 = W[1] * RW - ww * R[:, 1]
-            return np.where(use1, d1, d0), np.where(use1, dd1, dd0)
+            if 4 * idx.size > use1.size:
+                d1 = R[:, 2] * W[0] - R[:, 0] * W[2]
+                dd1 = W[1] * RW - ww * R[:, 1]
+                return np.where(use1, d1, d0), np.where(use1, dd1, dd0)
+            # few on the fallback (the usual case): overwrite theirs only
+            Ri, Wi = R[:, :, idx], W[:, idx]
+            d0[:, idx] = Ri[:, 2] * Wi[0] - Ri[:, 0] * Wi[2]
+            dd0[:, idx] = Wi[1] * RW[:, idx] - ww[idx] * Ri[:, 1]
+            return d0, dd0
         out = []
         for br in (0, 1):
             psi = ref.yaw + 0.5 * math.pi * br
@@ -455,19 +484,20 @@ class BatchClosedLoop:
         bp = _dot(psi, Lpsi) + eps * eps
         pp = bp > 0.0
         damp = Lpsi * np.where(pp, np.where(pp, bp, 1.0) ** (-a), 0.0)
-        return (J @ (QtdWd - kappa * deriv)
-                + _cross(QtWd, J @ (QtWd - kappa * z))
-                + kappa * (J @ _cross(z, QtWd))
-                + kappa * _cross(J @ (omega + QtWd), z)
+        Jd = self._Jd
+        return (_lin(J, Jd, QtdWd - kappa * deriv)
+                + _cross(QtWd, _lin(J, Jd, QtWd - kappa * z))
+                + kappa * _lin(J, Jd, _cross(z, QtWd))
+                + kappa * _cross(_lin(J, Jd, omega + QtWd), z)
                 - ag.k_p * s - damp)
 
     def _lee(self, Q, W, QtWd, QtdWd):
         """Lee–Leok–McClamroch torque (lee_control.lee_torque) for every vehicle."""
-        J = self.J
+        J, Jd = self.J, self._Jd
         e_R = 0.5 * np.stack((Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]))
         e_W = W - QtWd
-        return (-self.kR * e_R - self.kW * e_W + _cross(W, J @ W)
-                - J @ (_cross(W, QtWd) - QtdWd))
+        return (-self.kR * e_R - self.kW * e_W + _cross(W, _lin(J, Jd, W))
+                - _lin(J, Jd, _cross(W, QtWd) - QtdWd))
 
     def _mix(self, f, tau):
         """Eq. (44) inverse with the priority saturation of Mixer.mix, every vehicle."""
@@ -475,23 +505,45 @@ class BatchClosedLoop:
         u = np.concatenate((f[None], tau))
         w = Ki @ u
         sat = ~(np.all(w >= lo, axis=0) & np.all(w <= hi, axis=0))
-        if sat.any():
-            idx = np.flatnonzero(sat)
-            fs, ts = f[idx], tau[:, idx]
-            c_rp = Ki[:, 1, None] * ts[0] + Ki[:, 2, None] * ts[1]
+        n_sat = int(np.count_nonzero(sat))
+        if n_sat:
+            # Few saturated vehicles: work on those only. Most (the usual case in a sweep
+            # from random attitudes: 80-100 % of the vehicle-steps): work on all and
+            # select at the end, which saves the gathers and the scatter.
+            whole = 4 * n_sat > sat.size
+            if whole:
+                fs, ts = f, tau
+            else:
+                idx = np.flatnonzero(sat)
+                fs, ts = f[idx], tau[:, idx]
+            c_rp = Ki[:, 1, None] * ts[0]
+            c_rp += Ki[:, 2, None] * ts[1]
             c_y = Ki[:, 3, None] * ts[2]
-            span = c_rp.max(axis=0) - c_rp.min(axis=0)
+            rp_max, rp_min = c_rp.max(axis=0), c_rp.min(axis=0)
+            span = rp_max - rp_min
             big = span > hi - lo
-            c_rp = np.where(big, c_rp * ((hi - lo) / np.where(big, span, 1.0)), c_rp)
+            if big.any():
+                c_rp = np.where(big, c_rp * ((hi - lo) / np.where(big, span, 1.0)), c_rp)
+                rp_max, rp_min = c_rp.max(axis=0), c_rp.min(axis=0)
             base = Ki[0, 0] * fs
-            base = np.minimum(np.maximum(base, lo - c_rp.min(axis=0)), hi - c_rp.max(axis=0))
-            w_rp = base + c_rp
+            base = np.minimum(np.maximum(base, lo - rp_min), hi - rp_max)
+            w_rp = c_rp
+            w_rp += base
+            # yaw: the largest α ∈ [0, 1] that keeps every rotor in band; a rotor the yaw
+            # does not move (c_y = 0) sets no limit
             with np.errstate(divide='ignore', invalid='ignore'):
-                lim = np.where(c_y > 0.0, (hi - w_rp) / c_y,
-                               np.where(c_y < 0.0, (lo - w_rp) / c_y, np.inf))
+                lim = np.where(c_y > 0.0, hi, lo) - w_rp
+                lim /= c_y
+            lim[c_y == 0.0] = np.inf
             alpha = np.maximum(np.minimum(1.0, lim.min(axis=0)), 0.0)
-            w = w.copy()
-            w[:, idx] = np.clip(w_rp + alpha * c_y, lo, hi)
+            c_y *= alpha
+            c_y += w_rp
+            w_sat = np.clip(c_y, lo, hi, out=c_y)
+            if whole:
+                w = np.where(sat, w_sat, w)
+            else:
+                w = w.copy()
+                w[:, idx] = w_sat
         ua = self.K @ w
         return w, ua[0], ua[1:], sat
 
@@ -499,7 +551,7 @@ class BatchClosedLoop:
         """Eq. (45) for every vehicle (LGVI.step, component-wise); returns the new state
         and a (N,) mask of vehicles whose implicit solve failed."""
         h, J, pl = self.h, self.J, self.plant
-        p = J @ W
+        p = _lin(J, self._Jd, W)
         failed = np.zeros(self.n, dtype=bool)
         if pl._implicit:
             m00, m01, m02, m11, m12, m22 = pl._2j
@@ -519,7 +571,11 @@ class BatchClosedLoop:
                     g0 = a0 + a1 * f2 - a2 * f1 + f0 * s - (m00 * f0 + m01 * f1 + m02 * f2)
                     g1 = a1 + a2 * f0 - a0 * f2 + f1 * s - (m01 * f0 + m11 * f1 + m12 * f2)
                     g2 = a2 + a0 * f1 - a1 * f0 + f2 * s - (m02 * f0 + m12 * f1 + m22 * f2)
-                active &= ~((np.abs(g0) <= tol) & (np.abs(g1) <= tol) & (np.abs(g2) <= tol))
+                # ‖G‖_∞ ≤ tol (a NaN residual never converges, as in _newton_cayley)
+                gmax = np.abs(g0)
+                np.maximum(gmax, np.abs(g1), out=gmax)
+                np.maximum(gmax, np.abs(g2), out=gmax)
+                active &= ~(gmax <= tol)
                 if not active.any():
                     break
                 if it >= pl.newton_max_iter:
