@@ -44,6 +44,7 @@ from .setpoints import (AttitudeTargetSetpoint, TelemetryError,
                         state_from_local_position_attitude, state_from_odometry)
 from .signing import apply_signing, load_signing_key
 from .timesync import TimesyncEstimator
+from .transport import TransportOwner, mavutil_connection
 
 __all__ = ['DEFAULT_URL', 'CommandResult', 'CommandHandle', 'TelemetrySample', 'LinkStats',
            'NoVehicleError', 'MavlinkLink']
@@ -166,7 +167,7 @@ class _Writer:
         self._link._write(bytes(buf))
 
 
-class MavlinkLink:
+class MavlinkLink(TransportOwner):
     """Companion-side MAVLink link to one PX4 vehicle.
 
     Parameters
@@ -315,7 +316,7 @@ class MavlinkLink:
         if self._injected is not None:
             self._conn = self._injected
         else:
-            factory = self._factory or _default_factory
+            factory = self._factory or mavutil_connection
             self._conn = factory(self.url, self.source_system, self.source_component)
         mav = mavlink2.MAVLink(_Writer(self), srcSystem=self.source_system,
                                srcComponent=self.source_component)
@@ -331,34 +332,13 @@ class MavlinkLink:
                        ' (signing on)' if key is not None else '')
         return self
 
-    def fileno(self) -> int | None:
-        """The transport's file descriptor, to wait on (None: closed, or a transport
-        without one, e.g. an injected in-memory pair)."""
-        conn = self._conn
-        fd = getattr(conn, 'fd', None)
-        if fd is None and hasattr(conn, 'port') and hasattr(conn.port, 'fileno'):
-            fd = conn.port.fileno()
-        return fd if isinstance(fd, int) and fd >= 0 else None
-
     def close(self) -> None:
         """Close the transport; pending commands resolve as ABORTED."""
         pending = [h for q in self._queues.values() for h in q]
         self._queues.clear()
         for h in pending:
             self._resolve(h, CommandResult.ABORTED)
-        if self._conn is not None:
-            try:
-                self._conn.close()
-            except OSError:
-                pass
-        self._conn = None
-        self._mav = None
-
-    def __enter__(self):
-        return self.open()
-
-    def __exit__(self, *exc):
-        self.close()
+        self._close_transport()
 
     # ------------------------------------------------------------------ listeners
     def add_state_listener(self, cb: Callable[[TelemetrySample], None]) -> None:
@@ -719,9 +699,3 @@ def _params(m) -> tuple:
 def _command_name(command: int) -> str:
     entry = mavlink2.enums.get('MAV_CMD', {}).get(int(command))
     return entry.name if entry is not None else f'MAV_CMD {command}'
-
-
-def _default_factory(url, source_system, source_component):
-    from pymavlink import mavutil
-    return mavutil.mavlink_connection(url, source_system=source_system,
-                                      source_component=source_component, autoreconnect=False)

@@ -67,6 +67,7 @@ from . import px4
 from .messages import discard_partial_frame, mavlink2, message_id
 from .setpoints import ThrustModel
 from .signing import apply_signing, load_signing_key
+from .transport import TransportOwner, mavutil_connection
 
 __all__ = ['VehicleConfig', 'InnerLoopGains', 'AttitudeRateController', 'VehicleEndpoint',
            'main']
@@ -268,7 +269,7 @@ class VehicleStats:
     tx_messages: int = 0
 
 
-class VehicleEndpoint:
+class VehicleEndpoint(TransportOwner):
     """PX4-like MAVLink vehicle around the LGVI plant (see the module docstring).
 
     Parameters
@@ -336,10 +337,7 @@ class VehicleEndpoint:
         if self._injected is not None:
             self._conn = self._injected
         else:
-            from pymavlink import mavutil
-            self._conn = mavutil.mavlink_connection(cfg.url, source_system=cfg.system_id,
-                                                    source_component=cfg.component_id,
-                                                    autoreconnect=False)
+            self._conn = mavutil_connection(cfg.url, cfg.system_id, cfg.component_id)
         mav = mavlink2.MAVLink(_Writer(self), srcSystem=cfg.system_id, srcComponent=cfg.component_id)
         mav.robust_parsing = True
         if key is not None:
@@ -354,19 +352,7 @@ class VehicleEndpoint:
 
     def close(self) -> None:
         self.stop()
-        if self._conn is not None:
-            try:
-                self._conn.close()
-            except OSError:
-                pass
-        self._conn = None
-        self._mav = None
-
-    def __enter__(self):
-        return self.open()
-
-    def __exit__(self, *exc):
-        self.close()
+        self._close_transport()
 
     # ------------------------------------------------------------------ clocks
     @property
