@@ -523,7 +523,10 @@ class BatchClosedLoop:
             span = rp_max - rp_min
             big = span > hi - lo
             if big.any():
-                c_rp = np.where(big, c_rp * ((hi - lo) / np.where(big, span, 1.0)), c_rp)
+                # × (hi − lo)/span where the span is too big, × 1 (exact) elsewhere: the
+                # min picks exactly that, without a np.where on a mixed mask (~3× slower)
+                with np.errstate(divide='ignore'):
+                    c_rp *= np.minimum((hi - lo) / span, 1.0)
                 rp_max, rp_min = c_rp.max(axis=0), c_rp.min(axis=0)
             base = Ki[0, 0] * fs
             base = np.minimum(np.maximum(base, lo - rp_min), hi - rp_max)
@@ -532,9 +535,18 @@ class BatchClosedLoop:
             # yaw: the largest α ∈ [0, 1] that keeps every rotor in band; a rotor the yaw
             # does not move (c_y = 0) sets no limit
             with np.errstate(divide='ignore', invalid='ignore'):
-                lim = np.where(c_y > 0.0, hi, lo) - w_rp
+                if lo >= 0.0:
+                    # the bound hi where c_y > 0, else lo, as max(hi·[c_y > 0], lo): exact
+                    # for 0 ≤ lo ≤ hi, and ~3× faster than np.where on a mixed-sign mask
+                    lim = np.multiply(c_y > 0.0, hi)
+                    np.maximum(lim, lo, out=lim)
+                else:
+                    lim = np.where(c_y > 0.0, hi, lo)
+                lim -= w_rp
                 lim /= c_y
-            lim[c_y == 0.0] = np.inf
+            zero = c_y == 0.0
+            if zero.any():
+                lim[zero] = np.inf
             alpha = np.maximum(np.minimum(1.0, lim.min(axis=0)), 0.0)
             c_y *= alpha
             c_y += w_rp
