@@ -1,17 +1,31 @@
-"""``qgc-bench [--json] [--no-ros]``: benchmark figures (a script, not a timed test).
+"""``qgc-bench [--json] [--no-ros] [--recorder]``: benchmark figures (a script, not a timed test).
 
-Prints µs per controller step (guidance sample + position + attitude + mixer), per LGVI
-step (implicit and explicit), per offline closed-loop step, the offline run's speed as a
-multiple of real time, and — unless ``--no-ros`` — the lockstep graph's real-time factor
-at h = 0.01 and h = 0.002 and the free-running odom → rotor_cmd latency at 250 Hz
-(separate processes over DDS, measured by the simulator). ``--json`` prints one JSON
-object on the last line. Absolute times are noisy on a shared 2-core machine: compare
-figures from one run.
+Prints, in sections:
+
+* single vehicle: µs per controller step (guidance sample + position + attitude + mixer)
+  at one state and as the median along a 100 Hz helix run, per LGVI step (implicit and
+  explicit), per closed-loop step (controller + implicit LGVI, median along the run), per
+  ``run_closed_loop`` step (with logging), the offline run's speed as a multiple of real
+  time;
+* rotorpy: the same 100 Hz helix loop with rotorpy's SE3Control and Multirotor, its µs per
+  step and the ratio to ours (tools/rotorpy_compare.py; skipped with one line when rotorpy
+  is not installed: ``pip install -r requirements-bench.txt``);
+* batch: vehicle-steps per second of core/batch.py at N = 10⁴ on the paper and the tuned
+  helix, and the ratio to the single-vehicle ``run_closed_loop``;
+* unless ``--no-ros``: the lockstep graph's real-time factor at h = 0.01 and h = 0.002, the
+  free-running odom → rotor_cmd latency at 250 Hz (separate processes over DDS, measured by
+  the simulator) and each node's CPU;
+* with ``--recorder``: the recorder's lossless throughput (tools/recorder_bench.py, short
+  runs at 1000 and 2000 Hz per topic).
+
+``--json`` prints one JSON object on the last line. Absolute times are noisy on a shared
+2-core machine: compare figures from one run.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import tempfile
 import time
@@ -29,6 +43,13 @@ def _median_us(fn, n: int, repeats: int = 5) -> float:
             fn()
         best.append((time.perf_counter() - t0) / n * 1e6)
     return float(np.median(best))
+
+
+def _section(title: str, fig: dict, keys) -> None:
+    print(f'-- {title}')
+    for k in keys:
+        v = fig.get(k)
+        print(f'   {k:40s} {v if v is None or isinstance(v, str) else round(v, 3)}')
 
 
 def core_figures(scenario: str) -> dict:
@@ -52,6 +73,68 @@ def core_figures(scenario: str) -> dict:
     wall = time.perf_counter() - t0
     out['closed_loop_step_us'] = wall / (sc.sim.steps + 1) * 1e6
     out['offline_realtime_factor'] = sc.sim.T / wall
+    from .rotorpy_compare import ours_step_cost
+    run = min((ours_step_cost(500, scenario) for _ in range(3)), key=lambda r: r["step_us"])
+    out['controller_step_median_us'] = run['controller_us']
+    out['closed_loop_step_median_us'] = run['step_us']
+    return out
+
+
+def rotorpy_figures(scenario: str, steps: int = 500) -> dict:
+    """rotorpy's SE3Control + Multirotor vs our loop on the 100 Hz helix; {} without rotorpy."""
+    from .rotorpy_compare import compare
+    res = compare(steps, scenario)
+    return {} if res is None else {k: v for k, v in res.items() if k not in ('steps', 'h_s')}
+
+
+def batch_figures(n: int = 10000, steps: int = 50, repeats: int = 2) -> dict:
+    """Vehicle-steps per second of BatchClosedLoop at N = ``n`` (best of ``repeats`` runs of
+    ``steps`` steps; random initial attitudes within ~0.3 rad, seed 0) on the paper helix
+    and the tuned helix (implicit LGVI, analytic Ω_d, body s_d)."""
+    from ..core.batch import BatchClosedLoop, BatchState
+    from ..core.params import load_scenario
+    from ..core.so3 import exp_so3
+    cfg = Path(__file__).resolve().parents[2] / 'config'
+    out = {}
+    for name, f in (('paper', 'paper_helix.yaml'), ('tuned', 'helix_tuned.yaml')):
+        sc = load_scenario(str(cfg / f))
+        rng = np.random.default_rng(0)
+        st = BatchState.from_scenario(sc, n)
+        st = BatchState(R=np.array([exp_so3(0.3 * rng.normal(size=3)) for _ in range(n)]),
+                        b=st.b, v=st.v, Omega=st.Omega)
+        loop = BatchClosedLoop(sc, n)
+        best = math.inf
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            loop.run(st, steps)
+            best = min(best, time.perf_counter() - t0)
+        out[f'batch_vehicle_steps_per_s_{name}'] = n * (steps + 1) / best
+    return out
+
+
+def recorder_figures(rates=(1000.0, 2000.0), seconds: float = 3.0,
+                     domain_id: int | None = None) -> dict:
+    """The recorder's throughput (tools/recorder_bench.py): per rate, 6 topics published
+    at that rate; the largest total message rate recorded without loss, and the recorder's
+    CPU at it."""
+    import os
+
+    from .recorder_bench import run_rate
+    domain = domain_id if domain_id is not None else 100 + os.getpid() % 100
+    runs = []
+    with tempfile.TemporaryDirectory(prefix='qgc_bench_rec_') as tmp:
+        for r in rates:
+            try:
+                runs.append(run_rate(float(r), seconds, 'mcap', domain, Path(tmp)))
+            except Exception as exc:  # a failed bring-up is a figure, not a crash
+                return {'recorder_error': f'{type(exc).__name__}: {exc}'}
+    ok = [r for r in runs if r['lossless']]
+    best = max(ok, key=lambda r: r['messages_per_s_total']) if ok else None
+    out = {'recorder_max_lossless_messages_per_s': best['messages_per_s_total'] if best else None,
+           'recorder_cpu_percent_at_max': (best['recorder_cpu_percent_of_one_core']
+                                           if best else None)}
+    for r in runs:
+        out[f'recorder_lost_at_{int(r["rate_hz_per_topic"])}hz'] = sum(r['lost'].values())
     return out
 
 
@@ -154,14 +237,46 @@ def main(argv=None) -> int:
                     help='ROS_DOMAIN_ID of the benchmark graphs (default: the environment\'s)')
     ap.add_argument('--compare-executors', action='store_true',
                     help='also run the graph figures with QGC_EXECUTOR=events and =single')
+    ap.add_argument('--recorder', action='store_true',
+                    help='also measure the recorder\'s throughput (tools/recorder_bench.py, '
+                         'two 3 s runs; needs ROS)')
+    ap.add_argument('--batch-n', type=int, default=10000,
+                    help='vehicles of the batch figure (default 10000)')
     args = ap.parse_args(argv)
     fig = core_figures(args.scenario)
-    fig['batch_vehicle_steps_per_s'] = None  # batch closed loop: not built yet (issue 6)
+    single = ['controller_step_us', 'controller_step_median_us', 'lgvi_step_us',
+              'lgvi_explicit_step_us', 'closed_loop_step_median_us', 'closed_loop_step_us',
+              'offline_realtime_factor']
+    _section('single vehicle (µs)', fig, single)
+    rp = rotorpy_figures(args.scenario)
+    fig.update(rp)
+    if rp:
+        _section('rotorpy SE3Control + Multirotor vs ours, 100 Hz helix (µs per step)', fig,
+                 ['rotorpy_step_us', 'rotorpy_controller_us', 'rotorpy_plant_us',
+                  'ours_step_us', 'ours_controller_us', 'ours_plant_us',
+                  'rotorpy_over_ours_step', 'rotorpy_rms_pos_err_m', 'ours_rms_pos_err_m'])
+    else:
+        print('-- rotorpy comparison skipped: pip install -r requirements-bench.txt')
+    fig['batch_vehicle_steps_per_s'] = None  # filled below (the paper helix's figure)
+    fig.update(batch_figures(args.batch_n))
+    fig['batch_vehicle_steps_per_s'] = fig['batch_vehicle_steps_per_s_paper']
+    fig['single_vehicle_steps_per_s'] = 1e6 / fig['closed_loop_step_us']
+    fig['batch_over_single_paper'] = (fig['batch_vehicle_steps_per_s_paper']
+                                      / fig['single_vehicle_steps_per_s'])
+    _section(f'batch, N = {args.batch_n} (vehicle-steps/s)', fig,
+             ['batch_vehicle_steps_per_s_paper', 'batch_vehicle_steps_per_s_tuned',
+              'single_vehicle_steps_per_s', 'batch_over_single_paper'])
     if not args.no_ros:
-        fig.update(graph_suite(args.scenario, args.repeats, args.domain_id,
-                               ('events', 'single') if args.compare_executors else (None,)))
-    for k, v in fig.items():
-        print(f'{k:36s} {v if v is None else round(v, 3)}')
+        graph = graph_suite(args.scenario, args.repeats, args.domain_id,
+                            ('events', 'single') if args.compare_executors else (None,))
+        fig.update(graph)
+        _section('ROS graph (lockstep real-time factor, chain latency ms, CPU s)', fig, graph)
+        if args.recorder:
+            rec = recorder_figures(domain_id=args.domain_id)
+            fig.update(rec)
+            _section('recorder (messages/s, % of one core)', fig, rec)
+    elif args.recorder:
+        print('-- recorder skipped: --no-ros')
     if args.json:
         print(json.dumps(fig))
     return 0
