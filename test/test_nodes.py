@@ -186,6 +186,31 @@ def test_guidance_node_equals_core_and_rejects_bad_path(ctx):
         h.close()
 
 
+def test_guidance_holds_waypoints_until_the_first_odometry_gives_the_time(ctx):
+    """Guidance has no clock of its own (it does not read /clock): a Path before any
+    odometry is planned from the first odometry's stamp, so the plan starts there (in sim
+    time as on the wall clock), not at 0 or at the node's system time."""
+    from quad_geometric_control.ros.guidance_node import GuidanceNode
+    sc = load_scenario(CONFIG / 'waypoint_flight.yaml')
+    node = GuidanceNode(context=ctx, parameter_overrides=_overrides(sc, 'guidance'))
+    h = Harness(ctx, node, 'reference', MultiDOFJointTrajectory)
+    try:
+        hover = node.guidance.trajectory
+        node._on_waypoints(cv.path_msg(np.array([[0.0, 0, -1.0], [1.0, 0, -1.0]])))
+        assert node.guidance.trajectory is hover          # held: no time to plan from
+        p = h.pub('odom', Odometry)
+        h.wait_matched([p])
+        start = RigidBodyState(R=np.eye(3), b=np.array([0.0, 0.0, -1.0]), v=np.zeros(3),
+                               Omega=np.zeros(3), t=42.0)
+        p.publish(cv.odom_from_state(start, 42_000_000_000))
+        h.spin_for_output()
+        traj = node.guidance.trajectory
+        assert traj is not hover and traj.t_start == pytest.approx(42.0)
+        np.testing.assert_allclose(traj.sample(traj.t_end).b, [1.0, 0.0, -1.0], atol=1e-9)
+    finally:
+        h.close()
+
+
 def test_parameter_validation_rejects_bad_values(ctx):
     from quad_geometric_control.ros.attitude_control_node import AttitudeControlNode
     sc = load_scenario(SCEN)

@@ -89,6 +89,15 @@ def test_every_shipped_scenario_loads_and_writes_floats_as_floats(path):
     assert sc.sim.steps > 0
     specs = {s.name: s for group in SCHEMA.values() for s in group}
     for group, values in read_param_file(path).items():
+        if group == 'mavlink_bridge':   # its own table; a double given as 1 fails to declare
+            from quad_geometric_control.ros.mavlink_bridge_node import PARAMETERS
+            table = {n: d for n, d, _, _ in PARAMETERS}
+            for name, value in values.items():
+                assert name in table, f'{path.name}: mavlink_bridge has no parameter {name!r}'
+                assert type(value) is type(table[name]) or (
+                    isinstance(table[name], list) and all(isinstance(x, float) for x in value)), \
+                    f'{path.name}: mavlink_bridge {name} = {value!r}'
+            continue
         for name, value in values.items():
             if name == 'use_sim_time':
                 continue

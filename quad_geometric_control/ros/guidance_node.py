@@ -5,6 +5,11 @@ Publishes ``reference`` (MultiDOFJointTrajectory; see ros/conversions.py), ``pla
 (nav_msgs/Path, the plan sampled for RViz/Foxglove) and ``waypoint_markers``
 (visualization_msgs/MarkerArray). The reference for stamp t_k is published when odom t_k
 arrives, so in lockstep every stage works on the same instant.
+
+Guidance's only time is the odometry stamp (it never reads ``/clock``: one callback per
+step less, docs/performance.md): a Path that arrives before the first odometry is held
+and planned from the first odometry's time; ``planned_path`` carries the newest
+odometry stamp.
 """
 from __future__ import annotations
 
@@ -24,11 +29,12 @@ ANALYTIC_PREVIEW_S = 10.0  # how much of an endless analytic plan planned_path s
 
 class GuidanceNode(QgcNode):
     def __init__(self, **kwargs):
-        super().__init__('guidance', 'guidance', **kwargs)
+        super().__init__('guidance', 'guidance', reads_clock=False, **kwargs)
         self.guidance = self._make_guidance()
         self._cache = StampCache()
         self._last_odom_ns: int | None = None
         self._last_odom_wall: float | None = None
+        self._pending_path: Path | None = None   # waypoints that came before any odom
         self.pub_ref = self.create_publisher(cv.MultiDOFJointTrajectory, 'reference', qos.STATE)
         self.pub_path = self.create_publisher(Path, 'planned_path', qos.LATCHED)
         self.pub_markers = self.create_publisher(MarkerArray, 'waypoint_markers', qos.LATCHED)
@@ -61,10 +67,17 @@ class GuidanceNode(QgcNode):
             cached = cv.reference_msg(ref, t_ns)
             self._cache.store(t_ns, cached)
         self.pub_ref.publish(cached)
+        if self._pending_path is not None:
+            msg, self._pending_path = self._pending_path, None
+            self._on_waypoints(msg)
 
     def _on_waypoints(self, msg: Path) -> None:
-        t_now = (cv.ns_to_s(self._last_odom_ns) if self._last_odom_ns is not None
-                 else self.get_clock().now().nanoseconds * 1e-9)
+        if self._last_odom_ns is None:
+            self._pending_path = msg
+            self.get_logger().info(f'waypoints ({len(msg.poses)} poses) held until the '
+                                   'first odometry gives the time to plan from')
+            return
+        t_now = cv.ns_to_s(self._last_odom_ns)
         try:
             pts, times, yaws = cv.waypoints_from_path(msg)
             traj = self.guidance.replan(pts, times, yaws, t_now)
@@ -84,7 +97,7 @@ class GuidanceNode(QgcNode):
         t_end = traj.t_end if np.isfinite(traj.t_end) else t0 + ANALYTIC_PREVIEW_S
         ts = np.linspace(max(t0, traj.t_start), t_end, PLANNED_PATH_SAMPLES)
         s = traj.sample_many(ts)
-        stamp = self.get_clock().now().nanoseconds
+        stamp = self._last_odom_ns or 0
         self.pub_path.publish(cv.path_msg(s['b'], stamp_ns_=stamp))
         markers = MarkerArray()
         for i, p in enumerate([] if waypoints is None else waypoints):
