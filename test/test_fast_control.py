@@ -201,13 +201,25 @@ def test_run_closed_loop_log_is_unchanged(cfg):
 
 
 def test_run_closed_loop_still_stops_on_divergence():
+    """A plant step that returns a non-finite position or attitude ends the run with
+    FloatingPointError (the check on floats that replaced np.all(np.isfinite))."""
     sc = load_scenario(CONFIG / 'paper_helix.yaml')
     sc = replace(sc, sim=replace(sc.sim, T=0.5))
+    for field in ('b', 'R'):
+        st = build_stages(sc)
+        lgvi = st.plant
 
-    def blow_up(t, state):
-        return np.array([0.0, 0.0, math.nan if t > 0.1 else 0.0]), np.zeros(3)
-    with pytest.raises(FloatingPointError, match="diverged"):
-        run_closed_loop(sc, disturbance=blow_up)
+        class Broken:
+            def step(self, state, f, tau, **kw):
+                nxt = lgvi.step(state, f, tau, **kw)
+                if nxt.t < 0.105:
+                    return nxt
+                bad = getattr(nxt, field).copy()
+                bad.flat[-1] = math.nan
+                return replace(nxt, **{field: bad})
+        st = replace(st, plant=Broken())
+        with pytest.raises(FloatingPointError, match='diverged at t = 0.110'):
+            run_closed_loop(sc, stages=st)
 
 
 def test_rotorpy_helix_derivatives_are_consistent():
