@@ -178,3 +178,78 @@ def test_bad_inputs_are_named():
         BatchClosedLoop(sc, 3).run(st, 2, log_fields=('nope',))
     with pytest.raises(ValueError, match='attitude'):
         BatchClosedLoop(sc, 3, attitude='pid')
+
+
+# ------------------------------------------------------- the kernels' alternative paths
+# Each kernel below has two ways to the same numbers, chosen by the data (how many vehicles
+# saturate, use the fallback s_d, or have a small relative rotation). Both ways must give
+# identical values, and both must agree with the scalar reference.
+
+def test_mixer_whole_block_and_gathered_paths_are_identical():
+    """Most vehicles saturating (whole-block path, no gathers) and few saturating (gathered
+    path) give the same rotor speeds for the same wrench, and both equal Mixer.mix."""
+    from quad_geometric_control.core.mixer import Mixer
+    sc = _scenario('helix_tuned.yaml')
+    rng = np.random.default_rng(21)
+    m = 60
+    f_sat = rng.uniform(0.0, 80.0, m)
+    tau_sat = rng.normal(size=(3, m)) * np.array([[6.0], [6.0], [0.5]])
+    few = 400  # padding of gentle hover wrenches
+    f_pad = np.full(few, 42.0)
+    tau_pad = rng.normal(size=(3, few)) * 1e-3
+    w_whole, fa_w, ta_w, sat_w = BatchClosedLoop(sc, m)._mix(f_sat, tau_sat.copy())
+    assert sat_w.mean() > 0.25, 'the whole-block path must be taken'
+    loop_few = BatchClosedLoop(sc, m + few)
+    w_g, fa_g, ta_g, sat_g = loop_few._mix(np.concatenate([f_sat, f_pad]),
+                                           np.concatenate([tau_sat, tau_pad], axis=1))
+    assert 0 < sat_g.mean() < 0.25, 'the gathered path must be taken'
+    assert np.array_equal(sat_w, sat_g[:m])
+    assert np.array_equal(w_whole, w_g[:, :m])
+    assert np.array_equal(fa_w, fa_g[:m]) and np.array_equal(ta_w, ta_g[:, :m])
+    ref = Mixer(sc.vehicle.rotor)
+    for i in range(m + few):
+        f_i = f_sat[i] if i < m else f_pad[i - m]
+        t_i = tau_sat[:, i] if i < m else tau_pad[:, i - m]
+        mx = ref.mix(f_i, t_i)
+        assert mx.saturated == bool(sat_g[i])
+        assert np.max(np.abs(mx.omega_sq - w_g[:, i])) <= 1e-9 * max(1.0, np.max(mx.omega_sq))
+
+
+def test_rotation_log_small_angle_path_equals_general_path():
+    """rotation_log_soa takes a shortcut when every rotation is in Shepperd's first case
+    (tr R the largest diagonal sum); adding one rotation near π forces the general path,
+    and the other vehicles' logs must not change."""
+    rng = np.random.default_rng(8)
+    small = [exp_so3(rng.normal(size=3) * s) for s in np.geomspace(1e-9, 1.5, 40)]
+    M = np.transpose(np.array(small), (1, 2, 0))
+    big = np.transpose(np.array(small + [exp_so3(np.array([3.1, 0.0, 0.0]))]), (1, 2, 0))
+    fast, general = rotation_log_soa(M), rotation_log_soa(big)
+    assert np.array_equal(fast, general[:, :40])
+    for i, R in enumerate(small):
+        assert np.max(np.abs(fast[:, i] - log_so3(R))) < 1e-12
+
+
+def test_body_fallback_derivatives_sparse_and_dense_paths_agree():
+    """ṡ_d, s̈_d of the 'body' s_d: when few vehicles are on the fallback branch only theirs
+    are overwritten, when many are np.where selects; the values are the same."""
+    sc = _scenario('helix_tuned.yaml')
+    rng = np.random.default_rng(4)
+    n = 40
+    R = np.transpose(np.array([exp_so3(rng.normal(size=3)) for _ in range(n)]), (1, 2, 0))
+    W = rng.normal(size=(3, n)) * 2.0
+    loop = BatchClosedLoop(sc, n)
+    loop._RW = (R, W)
+    zero = np.zeros((3, n))
+    sparse = np.zeros(n, dtype=bool)
+    sparse[[3, 17]] = True
+    dense = sparse | (np.arange(n) % 2 == 0)
+    ds_s, dds_s = loop._derivs(sparse, zero, zero, None)
+    ds_d, dds_d = loop._derivs(dense, zero, zero, None)
+    for i in range(n):
+        if sparse[i] == dense[i]:
+            assert np.array_equal(ds_s[:, i], ds_d[:, i]) and np.array_equal(dds_s[:, i], dds_d[:, i])
+        e = np.eye(3)[1 if dense[i] else 0]
+        # ṡ = R(Ω × e), s̈ = R(Ω × (Ω × e))
+        Om = W[:, i]
+        assert np.allclose(ds_d[:, i], R[:, :, i] @ np.cross(Om, e), atol=1e-14)
+        assert np.allclose(dds_d[:, i], R[:, :, i] @ np.cross(Om, np.cross(Om, e)), atol=1e-13)
