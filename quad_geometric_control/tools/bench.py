@@ -16,7 +16,7 @@ Prints, in sections:
   free-running odom → rotor_cmd latency at 250 Hz (separate processes over DDS, measured by
   the simulator) and each node's CPU;
 * with ``--recorder``: the recorder's lossless throughput (tools/recorder_bench.py, short
-  runs at 1000 and 2000 Hz per topic).
+  runs at 1000, 2000 and 3000 Hz per topic).
 
 ``--json`` prints one JSON object on the last line. Absolute times are noisy on a shared
 2-core machine: compare figures from one run.
@@ -112,7 +112,7 @@ def batch_figures(n: int = 10000, steps: int = 50, repeats: int = 2) -> dict:
     return out
 
 
-def recorder_figures(rates=(1000.0, 2000.0), seconds: float = 3.0,
+def recorder_figures(rates=(1000.0, 2000.0, 3000.0), seconds: float = 3.0,
                      domain_id: int | None = None) -> dict:
     """The recorder's throughput (tools/recorder_bench.py): per rate, 6 topics published
     at that rate; the largest total message rate recorded without loss, and the recorder's
@@ -239,7 +239,7 @@ def main(argv=None) -> int:
                     help='also run the graph figures with QGC_EXECUTOR=events and =single')
     ap.add_argument('--recorder', action='store_true',
                     help='also measure the recorder\'s throughput (tools/recorder_bench.py, '
-                         'two 3 s runs; needs ROS)')
+                         'three 3 s runs; needs ROS)')
     ap.add_argument('--batch-n', type=int, default=10000,
                     help='vehicles of the batch figure (default 10000)')
     args = ap.parse_args(argv)
