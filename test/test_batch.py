@@ -247,7 +247,8 @@ def test_body_fallback_derivatives_sparse_and_dense_paths_agree():
     ds_d, dds_d = loop._derivs(dense, zero, zero, None)
     for i in range(n):
         if sparse[i] == dense[i]:
-            assert np.array_equal(ds_s[:, i], ds_d[:, i]) and np.array_equal(dds_s[:, i], dds_d[:, i])
+            assert np.array_equal(ds_s[:, i], ds_d[:, i])
+            assert np.array_equal(dds_s[:, i], dds_d[:, i])
         e = np.eye(3)[1 if dense[i] else 0]
         # ṡ = R(Ω × e), s̈ = R(Ω × (Ω × e))
         Om = W[:, i]
