@@ -3,9 +3,10 @@
 The reference stages (:mod:`.position_control`, :mod:`.attitude_control`, :mod:`.mixer`)
 are written with 3-vectors and 3×3 matrices as numpy arrays, which reads like the paper
 but costs ~0.5–2 µs per tiny array operation (STYLE habit 7): one control step made
-~150 small arrays and took ~150–190 µs here (docs/performance.md: ~29 µs this way). Here every stage is written out on scalars
-(floats, tuples, ``math.sqrt``), and numpy arrays are made only for the outputs that the
-stage contract hands on (``AttitudeTarget``, τ, ``MixResult``).
+~150 small arrays and took ~150–190 µs here (docs/performance.md: ~21–23 µs this way).
+Here every stage is written out on scalars (floats, tuples, ``math.sqrt``), and numpy
+arrays are made only for the outputs that the stage contract hands on (``AttitudeTarget``,
+τ, ``MixResult``).
 
 Contract: each class subclasses its reference class, takes the same constructor
 arguments, keeps the same state (s_d branch and switch count, finite-difference history)
@@ -25,7 +26,9 @@ The equations are the reference's, in the same order of operations where it matt
   s_K, (31) w, (30) z_K, (33) ψ, (34) H, (32) τ, with the ε regularisation;
 * :class:`FastMixer` — eq. (44) inverse with the same saturation priority;
 * :class:`FastControlMixin` — ``Stages.control`` (guidance sample + the three stages),
-  mixed into ``closed_loop.FastStages``.
+  mixed into ``closed_loop.FastStages``; with this module's three stages the step is fused
+  (floats handed from stage to stage, the paper's helix sampled on floats), with outputs
+  equal bit for bit to the separate calls (test/test_fast_control.py).
 """
 from __future__ import annotations
 
