@@ -11,6 +11,7 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory
 
 from ..core.fast_control import FastFiniteTimeAttitudeController as FiniteTimeAttitudeController
 from ..core.position_control import thrust_magnitude
+from . import cdr
 from . import conversions as cv
 from .node_base import StampedStage, run_node
 
@@ -35,7 +36,7 @@ class AttitudeControlNode(StampedStage):
         """f of eq. (18) from φ̄_c and this R, τ of eq. (32)."""
         f = thrust_magnitude(target.phi_c, state.R, self.f_min, self.f_max)
         tau = self.stage.update(state, target)
-        return cv.wrench_msg(f, tau, t_ns)
+        return cdr.wrench(f, tau, t_ns)
 
 
 def main(args=None):

@@ -23,6 +23,7 @@ Topic contents (the README's topic table is the reference):
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 from builtin_interfaces.msg import Duration, Time
@@ -44,6 +45,14 @@ ROTOR_NAMES = ('rotor_1', 'rotor_2', 'rotor_3', 'rotor_4')
 
 class MessageError(ValueError):
     """A message that cannot be used: wrong frame, NaN, wrong layout. Names the field."""
+
+
+# The message classes the builders below instantiate. ``cdr.VIEWS`` has the same names
+# with light stand-ins, so that a builder fills a view that ``cdr`` packs into bytes.
+ROS_TYPES = SimpleNamespace(Odometry=Odometry, MultiDOFJointTrajectory=MultiDOFJointTrajectory,
+                            MultiDOFJointTrajectoryPoint=MultiDOFJointTrajectoryPoint,
+                            Transform=Transform, Twist=Twist, WrenchStamped=WrenchStamped,
+                            JointState=JointState)
 
 
 # -- time -------------------------------------------------------------------------------
@@ -132,9 +141,9 @@ def yaw_from_quat_enu(q) -> float:
 
 # -- odometry ---------------------------------------------------------------------------
 def odom_from_state(state: RigidBodyState, t_ns: int, frame_id: str = WORLD_FRAME,
-                    child_frame_id: str = BODY_FRAME) -> Odometry:
+                    child_frame_id: str = BODY_FRAME, types=ROS_TYPES) -> Odometry:
     """nav_msgs/Odometry (ENU/FLU) of a core state (NED/FRD)."""
-    msg = Odometry()
+    msg = types.Odometry()
     _set_stamp(msg.header, t_ns)
     msg.header.frame_id = frame_id
     msg.child_frame_id = child_frame_id
@@ -176,22 +185,22 @@ def state_from_odom(msg: Odometry, frame_id: str = WORLD_FRAME,
 
 
 # -- reference --------------------------------------------------------------------------
-def reference_msg(ref: FlatOutput, t_ns: int, frame_id: str = WORLD_FRAME):
+def reference_msg(ref: FlatOutput, t_ns: int, frame_id: str = WORLD_FRAME, types=ROS_TYPES):
     """trajectory_msgs/MultiDOFJointTrajectory of a reference sample (heading required)."""
     if ref.yaw is None:
         raise MessageError('reference.yaw must be set (use closed_loop.with_heading)')
-    msg = MultiDOFJointTrajectory()
+    msg = types.MultiDOFJointTrajectory()
     _set_stamp(msg.header, t_ns)
     msg.header.frame_id = frame_id
     msg.joint_names = [BODY_FRAME, JERK_SNAP_JOINT]
     yaw_enu = frames.yaw_enu_from_yaw_ned(ref.yaw)
-    pt = MultiDOFJointTrajectoryPoint()
-    tf = Transform()
+    pt = types.MultiDOFJointTrajectoryPoint()
+    tf = types.Transform()
     b0, b1, b2 = _floats3(ref.b)
     _set_vec(tf.translation, b1, b0, -b2)
     tf.rotation.z, tf.rotation.w = math.sin(0.5 * yaw_enu), math.cos(0.5 * yaw_enu)
-    pt.transforms = [tf, Transform()]
-    vel, jerk, acc, snap = Twist(), Twist(), Twist(), Twist()
+    pt.transforms = [tf, types.Transform()]
+    vel, jerk, acc, snap = types.Twist(), types.Twist(), types.Twist(), types.Twist()
     for tw, v in ((vel, ref.v), (jerk, ref.j), (acc, ref.a), (snap, ref.s)):
         x, y, z = _floats3(v)
         _set_vec(tw.linear, y, x, -z)                          # enu_from_ned
@@ -234,18 +243,18 @@ def flat_from_reference(msg, frame_id: str = WORLD_FRAME) -> FlatOutput:
 
 # -- attitude target --------------------------------------------------------------------
 def attitude_target_msg(target: AttitudeTarget, b_d_ned, mass: float, t_ns: int,
-                        frame_id: str = WORLD_FRAME):
-    msg = MultiDOFJointTrajectory()
+                        frame_id: str = WORLD_FRAME, types=ROS_TYPES):
+    msg = types.MultiDOFJointTrajectory()
     _set_stamp(msg.header, t_ns)
     msg.header.frame_id = frame_id
     msg.joint_names = [BODY_FRAME]
-    pt = MultiDOFJointTrajectoryPoint()
-    tf = Transform()
+    pt = types.MultiDOFJointTrajectoryPoint()
+    tf = types.Transform()
     b0, b1, b2 = _floats3(b_d_ned)
     _set_vec(tf.translation, b1, b0, -b2)
     _set_quat_from_R_ned_frd(tf.rotation, np.asarray(target.R_d, dtype=float))
     pt.transforms = [tf]
-    vel, acc = Twist(), Twist()
+    vel, acc = types.Twist(), types.Twist()
     w0, w1, w2 = _floats3(target.Omega_d)
     _set_vec(vel.angular, w0, -w1, -w2)                        # flu_from_frd
     a0, a1, a2 = _floats3(target.phi_c / mass)
@@ -277,8 +286,9 @@ def target_from_attitude_msg(msg, mass: float, frame_id: str = WORLD_FRAME) -> A
 
 
 # -- wrench and rotors --------------------------------------------------------------------
-def wrench_msg(f: float, tau_frd, t_ns: int, frame_id: str = BODY_FRAME) -> WrenchStamped:
-    msg = WrenchStamped()
+def wrench_msg(f: float, tau_frd, t_ns: int, frame_id: str = BODY_FRAME,
+               types=ROS_TYPES) -> WrenchStamped:
+    msg = types.WrenchStamped()
     _set_stamp(msg.header, t_ns)
     msg.header.frame_id = frame_id
     msg.wrench.force.z = float(f)
@@ -295,8 +305,8 @@ def wrench_from_msg(msg: WrenchStamped, frame_id: str = BODY_FRAME):
     return fz, np.array([tx, -ty, -tz])
 
 
-def rotor_msg(omega, t_ns: int, thrust=None) -> JointState:
-    msg = JointState()
+def rotor_msg(omega, t_ns: int, thrust=None, types=ROS_TYPES) -> JointState:
+    msg = types.JointState()
     _set_stamp(msg.header, t_ns)
     msg.name = list(ROTOR_NAMES)
     msg.velocity = omega.tolist() if isinstance(omega, np.ndarray) else [float(w) for w in omega]

@@ -19,6 +19,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core.guidance import Guidance, PlanRejected, hover_plan, vehicle_accel_limit
 from ..core.trajectory import trajectory_from_config
+from . import cdr
 from . import conversions as cv
 from . import qos
 from .node_base import QgcNode, StampCache, run_node
@@ -38,7 +39,8 @@ class GuidanceNode(QgcNode):
         self.pub_ref = self.create_publisher(cv.MultiDOFJointTrajectory, 'reference', qos.STATE)
         self.pub_path = self.create_publisher(Path, 'planned_path', qos.LATCHED)
         self.pub_markers = self.create_publisher(MarkerArray, 'waypoint_markers', qos.LATCHED)
-        self.create_subscription(Odometry, 'odom', self._on_odom, qos.STATE)
+        self.create_subscription(Odometry, 'odom', self._on_odom, qos.STATE,
+                                 raw=True)   # CDR in and out: ros/cdr.py
         self.create_subscription(Path, 'waypoints', self._on_waypoints, qos.LATCHED)
         self.start_watchdog(2.0, lambda: self._last_odom_wall, 'odom')
         self._publish_plan(t0=0.0)
@@ -57,14 +59,18 @@ class GuidanceNode(QgcNode):
         self.guidance.v_max, self.guidance.a_max = gd['v_max'], gd['a_max']
 
     # -- callbacks ----------------------------------------------------------------------
-    def _on_odom(self, msg: Odometry) -> None:
-        t_ns = cv.stamp_ns(msg.header.stamp)
+    def _on_odom(self, raw: bytes) -> None:
+        try:
+            t_ns = cdr.stamp_ns(cdr.odometry(raw))   # only the stamp: the plan is open loop
+        except cv.MessageError as exc:
+            self.get_logger().error(f'odom ignored: {exc}', throttle_duration_sec=1.0)
+            return
         self._last_odom_wall = self.wall_now()
         cached = self._cache.hit(t_ns)
         if cached is None:
             self._last_odom_ns = t_ns
             ref = self.guidance.sample(cv.ns_to_s(t_ns))
-            cached = cv.reference_msg(ref, t_ns)
+            cached = cdr.reference(ref, t_ns)
             self._cache.store(t_ns, cached)
         self.pub_ref.publish(cached)
         if self._pending_path is not None:

@@ -10,6 +10,7 @@ from geometry_msgs.msg import WrenchStamped
 from sensor_msgs.msg import JointState
 
 from ..core.fast_control import FastMixer as Mixer
+from . import cdr
 from . import conversions as cv
 from . import qos
 from .node_base import LogThrottle, QgcNode, run_node
@@ -22,10 +23,12 @@ class MixerNode(QgcNode):
         self.saturated_count = 0
         self._saturation_log = LogThrottle(2.0)
         self.pub = self.create_publisher(JointState, 'rotor_cmd', qos.STATE)
-        self.create_subscription(WrenchStamped, 'wrench_cmd', self._on_wrench, qos.STATE)
+        self.create_subscription(WrenchStamped, 'wrench_cmd', self._on_wrench, qos.STATE,
+                                 raw=True)   # CDR in and out: ros/cdr.py
 
-    def _on_wrench(self, msg: WrenchStamped) -> None:
+    def _on_wrench(self, raw: bytes) -> None:
         try:
+            msg = cdr.wrench_stamped(raw)
             f, tau = cv.wrench_from_msg(msg)
         except cv.MessageError as exc:
             self.get_logger().error(f'wrench_cmd ignored: {exc}', throttle_duration_sec=1.0)
@@ -39,7 +42,7 @@ class MixerNode(QgcNode):
                     f'gave f={res.f:.2f} N tau={res.tau.round(3).tolist()} N m '
                     f'({self.saturated_count} saturated commands so far)')
         thrust = self.mixer.rotor.k_f * res.omega_sq
-        self.pub.publish(cv.rotor_msg(res.omega, cv.stamp_ns(msg.header.stamp), thrust))
+        self.pub.publish(cdr.rotors(res.omega, cdr.stamp_ns(msg), thrust))
 
 
 def main(args=None):

@@ -22,6 +22,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from . import cdr
 from . import conversions as cv
 from . import qos
 from ..core.params import (SCHEMA, ParameterError, Scenario, scenario_from_flat,
@@ -192,36 +193,42 @@ class StampedStage(QgcNode):
 
     def setup_inputs(self, other_type, other_topic: str, other_convert, out_type,
                      out_topic: str) -> None:
+        """Both inputs arrive as CDR bytes and are decoded by :mod:`.cdr` into views that
+        ``cv.state_from_odom`` and ``other_convert`` read like messages; ``compute``
+        returns the output as bytes (see cdr.py for why)."""
         self._cache = StampCache()
         self._latest = {'odom': (None, None), 'other': (None, None)}
         self._last_wall: float | None = None
         self._other_topic = other_topic
         self._other_convert = other_convert
+        self._other_decode = cdr.DECODERS[other_type]
         self.pub = self.create_publisher(out_type, out_topic, qos.STATE)
-        self.create_subscription(Odometry, 'odom', self._on_odom, qos.STATE)
-        self.create_subscription(other_type, other_topic, self._on_other, qos.STATE)
+        self.create_subscription(Odometry, 'odom', self._on_odom, qos.STATE, raw=True)
+        self.create_subscription(other_type, other_topic, self._on_other, qos.STATE, raw=True)
         self.start_watchdog(1.0, lambda: self._last_wall, 'odom')
 
-    def compute(self, state, other, t_ns: int):
+    def compute(self, state, other, t_ns: int) -> bytes:
         raise NotImplementedError
 
-    def _on_odom(self, msg) -> None:
+    def _on_odom(self, raw: bytes) -> None:
         try:
+            msg = cdr.odometry(raw)
             state = cv.state_from_odom(msg)
         except cv.MessageError as exc:
             self.get_logger().error(f'odom ignored: {exc}', throttle_duration_sec=1.0)
             return
         self._last_wall = self.wall_now()
-        self._put('odom', cv.stamp_ns(msg.header.stamp), state)
+        self._put('odom', cdr.stamp_ns(msg), state)
 
-    def _on_other(self, msg) -> None:
+    def _on_other(self, raw: bytes) -> None:
         try:
+            msg = self._other_decode(raw)
             value = self._other_convert(msg)
         except cv.MessageError as exc:
             self.get_logger().error(f'{self._other_topic} ignored: {exc}',
                                     throttle_duration_sec=1.0)
             return
-        self._put('other', cv.stamp_ns(msg.header.stamp), value)
+        self._put('other', cdr.stamp_ns(msg), value)
 
     def _put(self, which: str, t_ns: int, value) -> None:
         self._latest[which] = (t_ns, value)

@@ -10,6 +10,7 @@ from __future__ import annotations
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
 from ..core.fast_control import FastPositionController as PositionController
+from . import cdr
 from . import conversions as cv
 from .node_base import StampedStage, run_node
 
@@ -31,7 +32,7 @@ class PositionControlNode(StampedStage):
     def compute(self, state, ref, t_ns: int):
         """R_d, Ω_d, Ω̇_d, φ̄_c of eq. (17)–(21) for this stamp."""
         target = self.stage.update(state, ref)
-        return cv.attitude_target_msg(target, ref.b, self.scenario.vehicle.mass, t_ns)
+        return cdr.attitude_target(target, ref.b, self.scenario.vehicle.mass, t_ns)
 
 
 def main(args=None):

@@ -36,6 +36,7 @@ from ..core import disturbances as dist
 from ..core.closed_loop import initial_state
 from ..core.lgvi import LGVI
 from ..core.mixer import Mixer
+from . import cdr
 from . import conversions as cv
 from . import qos
 from .node_base import QgcNode, run_node
@@ -84,7 +85,8 @@ class SimulatorNode(QgcNode):
 
         self.pub_clock = self.create_publisher(ClockMsg, '/clock', qos.CLOCK)
         self.pub_odom = self.create_publisher(Odometry, 'odom', qos.STATE)
-        self.create_subscription(JointState, 'rotor_cmd', self._on_rotor_cmd, qos.STATE)
+        self.create_subscription(JointState, 'rotor_cmd', self._on_rotor_cmd, qos.STATE,
+                                 raw=True)   # CDR in and out: ros/cdr.py
         if self.mode == 'lockstep':
             self.create_timer(self.retry_s, self._retry, clock=self._steady)
             self._publish_state()
@@ -106,7 +108,7 @@ class SimulatorNode(QgcNode):
         clock = ClockMsg()
         clock.clock = cv.time_msg(t_ns)
         self.pub_clock.publish(clock)
-        self.pub_odom.publish(cv.odom_from_state(self._odom_state, t_ns))
+        self.pub_odom.publish(cdr.odom(self._odom_state, t_ns))
         now = self._wall()
         self._published_wall.setdefault(self.k, now)
         if self._t_start_wall is None:
@@ -174,15 +176,16 @@ class SimulatorNode(QgcNode):
         return now - self._gate_open_wall >= self._settle_s
 
     # -- lockstep -----------------------------------------------------------------------
-    def _on_rotor_cmd(self, msg: JointState) -> None:
+    def _on_rotor_cmd(self, raw: bytes) -> None:
         if self.done:
             return
         try:
+            msg = cdr.joint_state(raw)
             omega = cv.rotor_speeds_from_msg(msg)
         except cv.MessageError as exc:
             self.get_logger().error(f'rotor_cmd ignored: {exc}', throttle_duration_sec=1.0)
             return
-        t_ns = cv.stamp_ns(msg.header.stamp)
+        t_ns = cdr.stamp_ns(msg)
         k_msg, rem = divmod(t_ns, self.h_ns)
         if rem == 0 and k_msg in self._published_wall:
             if self.mode == 'lockstep' and k_msg != self.k:
@@ -212,7 +215,7 @@ class SimulatorNode(QgcNode):
             return
         waited = self._wall() - self._published_wall.get(self.k, self._wall())
         if waited >= self.retry_s:
-            self.pub_odom.publish(cv.odom_from_state(self._odom_state, self.t_ns(self.k)))
+            self.pub_odom.publish(cdr.odom(self._odom_state, self.t_ns(self.k)))
             clock = ClockMsg()
             clock.clock = cv.time_msg(self.t_ns(self.k))
             self.pub_clock.publish(clock)
