@@ -133,3 +133,64 @@ def test_bridge_arms_offboard_publishes_enu_odom_and_holds_altitude(ctx, mode):
         ex.shutdown()
     assert not bridge.link.is_open
     assert time.monotonic() - t_start < 20.0
+
+
+def test_operator_services_start_resume_stop(ctx):
+    """``~/start``, ``~/resume``, ``~/stop`` (std_srvs/Trigger): start with autostart off;
+    after the pilot takes the vehicle out of OFFBOARD the bridge yields and stays out
+    until ``~/resume``; a request the state does not allow answers success=False with the
+    reason; ``~/stop`` stops the stream."""
+    from std_srvs.srv import Trigger
+    port = free_udp_port()
+    veh = VehicleEndpoint(VehicleConfig(url=f'udpout:127.0.0.1:{port}', hover_thrust=0.5))
+    ex = SingleThreadedExecutor(context=ctx)
+    bridge = MavlinkBridgeNode(context=ctx, parameter_overrides=[
+        Parameter('url', value=f'udpin:127.0.0.1:{port}'), Parameter('autostart', value=False),
+        Parameter('hover_thrust', value=0.5)])
+    probe = Probe(ctx)
+    clients = {n: probe.node.create_client(Trigger, f'/mavlink_bridge/{n}')
+               for n in ('start', 'resume', 'stop')}
+    ex.add_node(bridge)
+    ex.add_node(probe.node)
+    veh.start()
+
+    def spin_until(pred, timeout):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and not pred():
+            ex.spin_once(timeout_sec=0.005)
+        return pred()
+
+    def call(name):
+        assert spin_until(lambda: clients[name].service_is_ready(), 5.0), name
+        fut = clients[name].call_async(Trigger.Request())
+        assert spin_until(fut.done, 5.0), name
+        return fut.result()
+
+    try:
+        spin_until(lambda: False, 1.0)
+        assert bridge.ctl.state == OffboardState.IDLE and not veh.armed   # no autostart
+        r = call('resume')
+        assert not r.success and 'resume() in state idle' in r.message
+        assert call('start').success
+        assert spin_until(lambda: bridge.ctl.state == OffboardState.ACTIVE, 8.0), \
+            bridge.ctl.reason
+        veh.force_mode(px4.HOLD)                                    # the pilot takes over
+        assert spin_until(lambda: bridge.ctl.state == OffboardState.YIELDED, 4.0)
+        spin_until(lambda: False, 1.5)
+        assert veh.mode == px4.HOLD and bridge.ctl.state == OffboardState.YIELDED  # no fight
+        r = call('resume')
+        assert r.success, r.message
+        assert spin_until(lambda: bridge.ctl.state == OffboardState.ACTIVE, 8.0), \
+            bridge.ctl.reason
+        assert veh.mode == px4.OFFBOARD
+        sent = bridge.ctl.setpoints_sent
+        assert call('stop').success and bridge.ctl.state == OffboardState.STOPPED
+        spin_until(lambda: False, 0.5)
+        assert bridge.ctl.setpoints_sent == sent                    # nothing streamed after
+    finally:
+        veh.close()
+        ex.remove_node(bridge)
+        ex.remove_node(probe.node)
+        bridge.destroy_node()
+        probe.node.destroy_node()
+        ex.shutdown()

@@ -15,6 +15,11 @@ A thin node on the ROS-free layer in :mod:`quad_geometric_control.mavlink`:
   telemetry sample's receipt to the first setpoint computed from it (the target carries
   the odom stamp through guidance and position control): logged, and written to
   ``stats_file`` with the setpoint rate;
+* services (std_srvs/Trigger) for the operator: ``~/start`` runs the start sequence (when
+  ``autostart`` is false, or after a stop), ``~/resume`` re-enters OFFBOARD and re-arms
+  after the vehicle left it, the link was lost or a step failed (never done on its own:
+  the bridge does not fight the pilot or a failsafe), ``~/stop`` stops streaming (PX4
+  then leaves OFFBOARD after COM_OF_LOSS_T);
 * ``duration`` > 0: after that long ACTIVE in OFFBOARD the bridge stops streaming, asks
   for ``end_action`` (HOLD or LAND, as a pilot would) and exits with status 0 (the end
   of a ``qgc-bringup --plant mavlink`` run).
@@ -37,6 +42,7 @@ from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from nav_msgs.msg import Odometry
+from std_srvs.srv import Trigger
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
 from ..core.attitude_control import AttitudeGains, kinematic_rate_command
@@ -135,6 +141,9 @@ class MavlinkBridgeNode(Node):
         self.targets_rejected = 0
         self.targets_received = 0
         self.telemetry_samples = 0
+        for name, handler in (('~/start', self._srv_start), ('~/resume', self._srv_resume),
+                              ('~/stop', self._srv_stop)):
+            self.create_service(Trigger, name, handler)
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._open_timer = self.create_timer(0.0, self._open, clock=self._steady)
         self._tick_timer = None
@@ -236,6 +245,31 @@ class MavlinkBridgeNode(Node):
         self.get_logger().info(self.stats_line())
         # a moment for the mode command and its ACK, then exit (status 0)
         self._exit_timer = self.create_timer(1.0, self.context.try_shutdown, clock=self._steady)
+
+    # ------------------------------------------------------------------ services
+    def _request(self, response, action, what: str):
+        if not self.link.is_open:
+            response.success, response.message = False, 'MAVLink link not open'
+            return response
+        try:
+            action(time.monotonic())
+        except RuntimeError as exc:       # not allowed in this state: say which
+            response.success, response.message = False, str(exc)
+            return response
+        self.get_logger().info(f'{what} requested over ~/{what}')
+        response.success = True
+        response.message = f'{what}: now {self.ctl.state.value}'
+        return response
+
+    def _srv_start(self, _request, response):
+        return self._request(response, self.ctl.start, 'start')
+
+    def _srv_resume(self, _request, response):
+        return self._request(response, self.ctl.resume, 'resume')
+
+    def _srv_stop(self, _request, response):
+        return self._request(response, lambda now: self.ctl.stop(now, 'stop requested over '
+                                                                 '~/stop'), 'stop')
 
     # ------------------------------------------------------------------ statistics
     def stats(self) -> dict:
