@@ -229,6 +229,38 @@ class _Scratch:
         return b if b is not None else self._new(name, (3, 3))
 
 
+def _cross_into(a, b, out, t):
+    """a × b into out (3, N), t an (N,) scratch row; as _cross, bit for bit."""
+    np.multiply(a[1], b[2], out=out[0])
+    out[0] -= np.multiply(a[2], b[1], out=t)
+    np.multiply(a[2], b[0], out=out[1])
+    out[1] -= np.multiply(a[0], b[2], out=t)
+    np.multiply(a[0], b[1], out=out[2])
+    out[2] -= np.multiply(a[1], b[0], out=t)
+    return out
+
+
+def _unit_derivs_into(u, du, ddu, ws, tag, r_out):
+    """_unit_derivs in aligned scratch (names prefixed ``tag``), r written to r_out."""
+    mul = np.multiply
+    inv = np.einsum('in,in->n', u, u, out=ws.s(tag + 'inv'))
+    np.sqrt(inv, out=inv)
+    np.divide(1.0, inv, out=inv)
+    r = mul(u, inv, out=r_out)
+    dn = np.einsum('in,in->n', r, du, out=ws.s(tag + 'dn'))
+    dr = mul(r, dn, out=ws.v(tag + 'dr'))          # dr = (du − r dn)/‖u‖
+    np.subtract(du, dr, out=dr)
+    dr *= inv
+    t = ws.s(tag + 't')
+    ddn = np.einsum('in,in->n', dr, du, out=ws.s(tag + 'ddn'))
+    ddn += np.einsum('in,in->n', r, ddu, out=t)
+    ddr = mul(mul(2.0, dn, out=t), dr, out=ws.v(tag + 'ddr'))  # (ddu − 2 dn dr − r ddn)/‖u‖
+    np.subtract(ddu, ddr, out=ddr)
+    ddr -= mul(r, ddn, out=ws.v(tag + 'T'))
+    ddr *= inv
+    return r, dr, ddr
+
+
 def _lin(M, diag, x):
     """M x for a constant 3×3 gain (diagonal fast path: the zeros add exactly nothing)."""
     return diag[:, None] * x if diag is not None else M @ x
@@ -353,7 +385,105 @@ class BatchClosedLoop:
 
     # -- stages ----------------------------------------------------------------------
     def _position(self, R, b, v, W, ref):
-        """Eq. (17)–(21) + Ω_d, Ω̇_d for every vehicle; as PositionController.update."""
+        """Eq. (17)–(21) + Ω_d, Ω̇_d for every vehicle; as PositionController.update.
+
+        With diagonal P, L_v (every shipped configuration) the fields are formed in the
+        kernel's aligned scratch with ``out=`` — the same operations in the same order as
+        the written-out formulas in the comments, bit for bit."""
+        pg, m, g, ws = self.pg, self.m, self.g, self._ws
+        mul, add, sub = np.multiply, np.add, np.subtract
+        Pd, Lvd = self._Pd, self._Lvd
+        if Pd is None or Lvd is None:
+            return self._position_general(R, b, v, W, ref)
+        Pd, Lvd = Pd[:, None], Lvd[:, None]
+        T3 = ws.v('T3')
+        bt = sub(b, ref.b[:, None], out=ws.v('bt'))
+        vt = sub(v, ref.v[:, None], out=ws.v('vt'))
+        phi = mul(Pd, bt, out=ws.v('phi'))               # φ = P b̃ + L_v ṽ + m g e3 − m a_d
+        phi += mul(Lvd, vt, out=T3)
+        phi[2] += m * g
+        phi -= (m * ref.a)[:, None]
+        n_phi = np.einsum('in,in->n', phi, phi, out=ws.s('n_phi'))
+        np.sqrt(n_phi, out=n_phi)
+        over = n_phi > pg.f_max
+        if over.any():
+            phi = np.where(over, phi * (pg.f_max / np.where(over, n_phi, 1.0)), phi)
+        tiny = n_phi <= 1e-9  # φ̄_c = 0 leaves r3d undefined: keep the hover direction
+        if tiny.any():
+            phi[:, tiny] = np.array([0.0, 0.0, 1e-9])[:, None]
+        r3b = R[:, 2]
+        f = np.einsum('in,in->n', r3b, phi, out=ws.s('f_cmd'))
+        np.clip(f, pg.f_min, pg.f_max, out=f)
+        if pg.omega_d_method != 'analytic':
+            r3 = phi / np.sqrt(_dot(phi, phi))
+            dr3 = ddr3 = np.zeros_like(r3)
+            self._RW = (R, W)
+            s, ds, dds, c = self._select_branch(r3, dr3, ddr3, ref)
+            r2 = c / np.sqrt(_dot(c, c))
+            r1 = _cross(r2, r3)
+            R_d = np.stack((r1, r2, r3), axis=1)
+            Omega_d, dOmega_d = self._finite_difference(R_d)
+            return phi, f, R_d, Omega_d, dOmega_d
+        t = ws.s('t')
+        a = np.divide(f, m, out=t)                       # a = −(f/m) r3b + g e3
+        np.negative(a, out=a)
+        a = mul(a, r3b, out=ws.v('a3'))
+        a[2] += g
+        am = sub(a, ref.a[:, None], out=a)               # a − a_d
+        dphi = mul(Pd, vt, out=ws.v('dphi'))             # φ̇ = P ṽ + L_v (a − a_d) − m j_d
+        dphi += mul(Lvd, am, out=T3)
+        dphi -= (m * ref.j)[:, None]
+        ROxe3 = mul(R[:, 0], W[1], out=ws.v('ROxe3'))    # R (Ω × e3)
+        ROxe3 -= mul(R[:, 1], W[0], out=T3)
+        inside = (pg.f_min < f) & (f < pg.f_max)
+        df = np.einsum('in,in->n', r3b, dphi, out=ws.s('df'))
+        df += np.einsum('in,in->n', phi, ROxe3, out=t)
+        df = np.where(inside, df, 0.0)
+        da = mul(df, r3b, out=ws.v('da'))                # ȧ = −(ḟ r3b + f R(Ω × e3))/m
+        da += mul(f, ROxe3, out=T3)
+        np.negative(da, out=da)
+        da /= m
+        ddphi = sub(da, ref.j[:, None], out=da)          # φ̈ = P (a − a_d) + L_v (ȧ − j_d) − m s_d
+        ddphi *= Lvd
+        ddphi += mul(Pd, am, out=T3)
+        ddphi -= (m * ref.s)[:, None]
+        R_d = ws.m('R_d')
+        r3, dr3, ddr3 = _unit_derivs_into(phi, dphi, ddphi, ws, 'u3', R_d[:, 2])
+
+        self._RW = (R, W)  # the 'body' s_d reads the vehicle's own attitude
+        s, ds, dds, c = self._select_branch(r3, dr3, ddr3, ref)
+        s = np.broadcast_to(s, r3.shape)
+        T3b = ws.v('T3b')
+        dc = _cross_into(dr3, s, ws.v('dc'), t)          # ċ = ṙ3 × s + r3 × ṡ
+        dc += _cross_into(r3, ds, T3b, t)
+        ddc = _cross_into(ddr3, s, ws.v('ddc'), t)       # c̈ = r̈3 × s + 2 ṙ3 × ṡ + r3 × s̈
+        T3b = _cross_into(dr3, ds, T3b, t)
+        T3b *= 2.0
+        ddc += T3b
+        ddc += _cross_into(r3, dds, T3b, t)
+        r2, dr2, ddr2 = _unit_derivs_into(c, dc, ddc, ws, 'u2', R_d[:, 1])
+        r1 = _cross_into(r2, r3, R_d[:, 0], t)
+        # Ω_d^ = R_dᵀṘ_d: Ω_d = (r3·ṙ2, r1·ṙ3, r2·ṙ1), and with rᵢ·rⱼ = δᵢⱼ
+        # (so rᵢ·ṙⱼ = −ṙᵢ·rⱼ) r2·ṙ1 = −r1·ṙ2, which needs no ṙ1. Ω̇_d is the time
+        # derivative of those components — equal to the skew part of R_dᵀR̈_d − Ω_d^Ω_d^
+        # that position_control takes; R̈_d's first column is not needed.
+        dr1 = _cross_into(dr2, r3, ws.v('dr1'), t)        # ṙ1 = ṙ2 × r3 + r2 × ṙ3
+        dr1 += _cross_into(r2, dr3, T3b, t)
+        es = np.einsum
+        Omega_d, dOmega_d = ws.v('Omega_d'), ws.v('dOmega_d')
+        es('in,in->n', r3, dr2, out=Omega_d[0])
+        es('in,in->n', r1, dr3, out=Omega_d[1])
+        np.negative(es('in,in->n', r1, dr2, out=Omega_d[2]), out=Omega_d[2])
+        # Ω̇_d = (ṙ3·ṙ2 + r3·r̈2, ṙ1·ṙ3 + r1·r̈3, −(ṙ1·ṙ2 + r1·r̈2))
+        for i, (x1, y1, x2, y2) in enumerate(((dr3, dr2, r3, ddr2), (dr1, dr3, r1, ddr3),
+                                              (dr1, dr2, r1, ddr2))):
+            es('in,in->n', x1, y1, out=dOmega_d[i])
+            dOmega_d[i] += es('in,in->n', x2, y2, out=t)
+        np.negative(dOmega_d[2], out=dOmega_d[2])
+        return phi, f, R_d, Omega_d, dOmega_d
+
+    def _position_general(self, R, b, v, W, ref):
+        """_position for a non-diagonal P or L_v (numpy temporaries)."""
         pg, m, g = self.pg, self.m, self.g
         bt = b - ref.b[:, None]
         vt = v - ref.v[:, None]
@@ -445,10 +575,14 @@ class BatchClosedLoop:
         if pg.s_d_method == 'body':
             # ṡ = R(Ω × e), s̈ = R(Ω × (Ω × e)) = Ω_e RΩ − |Ω|² R e (Ω̇ taken as 0)
             R, W = self._RW
-            RW = _matvec(R, W)
-            ww = _dot(W, W)
-            d0 = R[:, 1] * W[2] - R[:, 2] * W[1]
-            dd0 = W[0] * RW - ww * R[:, 0]
+            ws = self._ws
+            t3 = ws.v('sb_T')
+            RW = np.einsum('ijn,jn->in', R, W, out=ws.v('sb_RW'))
+            ww = np.einsum('in,in->n', W, W, out=ws.s('sb_ww'))
+            d0 = np.multiply(R[:, 1], W[2], out=ws.v('sb_d0'))     # R[:, 1] W2 − R[:, 2] W1
+            d0 -= np.multiply(R[:, 2], W[1], out=t3)
+            dd0 = np.multiply(W[0], RW, out=ws.v('sb_dd0'))        # W0 RW − |W|² R[:, 0]
+            dd0 -= np.multiply(ww, R[:, 0], out=t3)
             idx = np.flatnonzero(use1)
             if idx.size == 0:
                 return d0, dd0
@@ -480,16 +614,23 @@ class BatchClosedLoop:
         ‖r3d × s‖² is taken as |r3d|²|s|² − (r3d·s)² (Lagrange's identity): two dots
         instead of a cross product per candidate.
         """
-        pg = self.pg
+        pg, ws = self.pg, self._ws
         s0, s1 = self._candidates(r3, ref)
-        rr = _dot(r3, r3)
+        rr = np.einsum('in,in->n', r3, r3, out=ws.s('sb_rr'))
 
-        def norm(s):
-            ss = _dot(s, s) if s.shape[1] > 1 else float(np.sum(s * s))
-            rs = _dot(r3, np.broadcast_to(s, r3.shape))
-            return np.sqrt(np.maximum(rr * ss - rs * rs, 0.0))
+        def norm(s, tag):
+            if s.shape[1] == 1:
+                ss = float(np.sum(s * s))
+                rs = _dot(r3, np.broadcast_to(s, r3.shape))
+                return np.sqrt(np.maximum(rr * ss - rs * rs, 0.0))
+            # √max(rr·ss − rs², 0) in scratch, the same operations
+            ss = np.einsum('in,in->n', s, s, out=ws.s(tag + 'ss'))
+            rs = np.einsum('in,in->n', r3, s, out=ws.s(tag + 'rs'))
+            np.multiply(rr, ss, out=ss)
+            ss -= np.multiply(rs, rs, out=rs)
+            return np.sqrt(np.maximum(ss, 0.0, out=ss), out=ss)
 
-        n0, n1 = norm(s0), norm(s1)
+        n0, n1 = norm(s0, 'sb_0'), norm(s1, 'sb_1')
         br = self.branch
         to1 = (br == 0) & (n0 < pg.s_d_switch) & (n1 > n0)
         to0 = (br == 1) & ((n0 > pg.s_d_return) | ((n1 < pg.s_d_switch) & (n0 > n1)))
@@ -499,7 +640,7 @@ class BatchClosedLoop:
             self.branch = br
         use1 = br == 1
         s = np.where(use1, s1, s0) if use1.any() else s0
-        c = _cross(r3, np.broadcast_to(s, r3.shape))
+        c = _cross_into(r3, np.broadcast_to(s, r3.shape), ws.v('sb_c'), ws.s('sb_t'))
         if pg.omega_d_method != 'analytic':
             return s, None, None, c
         ds, dds = self._derivs(use1, dr3, ddr3, ref)
@@ -519,7 +660,95 @@ class BatchClosedLoop:
         return Omega_d, dOmega_d
 
     def _finite_time(self, Q, omega, QtWd, QtdWd):
-        """Eq. (32) for every vehicle (attitude_control.finite_time_torque)."""
+        """Eq. (32) for every vehicle (attitude_control.finite_time_torque).
+
+        With diagonal J and L_Ω: in aligned scratch with ``out=``, the operations and
+        their order those of the written-out formula (_finite_time_general), bit for bit."""
+        if self._Jd is None or self._Ld is None:
+            return self._finite_time_general(Q, omega, QtWd, QtdWd)
+        ag, ws = self.ag, self._ws
+        mul, add, sub = np.multiply, np.add, np.subtract
+        k1, k2, k3 = ag.K
+        kappa, a, eps = ag.kappa, ag.a, ag.eps
+        Jd, Ld = self._Jd[:, None], self._Ld[:, None]
+        t = ws.s('ft_t')
+        s = ws.v('ft_s')      # s = (−k2 Q12 + k3 Q21, k1 Q02 − k3 Q20, −k1 Q01 + k2 Q10)
+        mul(-k2, Q[1, 2], out=s[0])
+        s[0] += mul(k3, Q[2, 1], out=t)
+        mul(k1, Q[0, 2], out=s[1])
+        s[1] -= mul(k3, Q[2, 0], out=t)
+        mul(-k1, Q[0, 1], out=s[2])
+        s[2] += mul(k2, Q[1, 0], out=t)
+        o0, o1, o2 = omega
+        # x_i = ω × (row i of Q); w = Σ k_i e_i × x_i needs six components of the x_i
+        x = {}
+        for key, (oa, qa, ob, qb) in (('01', (o2, Q[0, 0], o0, Q[0, 2])),
+                                      ('02', (o0, Q[0, 1], o1, Q[0, 0])),
+                                      ('10', (o1, Q[1, 2], o2, Q[1, 1])),
+                                      ('12', (o0, Q[1, 1], o1, Q[1, 0])),
+                                      ('20', (o1, Q[2, 2], o2, Q[2, 1])),
+                                      ('21', (o2, Q[2, 0], o0, Q[2, 2]))):
+            xi = mul(oa, qa, out=ws.s('ft_x' + key))
+            xi -= mul(ob, qb, out=t)
+            x[key] = xi
+        w = ws.v('ft_w')      # w = (k2 x12 − k3 x21, −k1 x02 + k3 x20, k1 x01 − k2 x10)
+        mul(k2, x['12'], out=w[0])
+        w[0] -= mul(k3, x['21'], out=t)
+        mul(-k1, x['02'], out=w[1])
+        w[1] += mul(k3, x['20'], out=t)
+        mul(k1, x['01'], out=w[2])
+        w[2] -= mul(k2, x['10'], out=t)
+        base = np.einsum('in,in->n', s, s, out=ws.s('ft_base'))
+        base += eps * eps
+        pos = base > 0.0
+        inv_d = ws.s('ft_inv_d')
+        if pos.all():
+            safe = base
+            np.power(safe, -a, out=inv_d)  # 1/(sᵀs + ε²)^a
+        else:
+            safe = np.where(pos, base, 1.0)
+            inv_d[:] = np.where(pos, safe ** (-a), 0.0)  # 0 where s = ε = 0
+        z = mul(s, inv_d, out=ws.v('ft_z'))
+        T, T2 = ws.v('ft_T'), ws.v('ft_T2')
+        sw = np.einsum('in,in->n', s, w, out=t)  # Hw = w − (2a (s·w)/safe) s
+        mul(2.0 * a, sw, out=sw)
+        sw /= safe
+        deriv = sub(w, mul(sw, s, out=T), out=w)
+        deriv *= inv_d
+        psi = mul(kappa, z, out=ws.v('ft_psi'))
+        add(omega, psi, out=psi)
+        Lpsi = mul(Ld, psi, out=ws.v('ft_Lpsi'))
+        bp = np.einsum('in,in->n', psi, Lpsi, out=ws.s('ft_bp'))
+        bp += eps * eps
+        pp = bp > 0.0
+        if pp.all():
+            damp = mul(Lpsi, np.power(bp, -a, out=bp), out=Lpsi)
+        else:
+            damp = Lpsi * np.where(pp, np.where(pp, bp, 1.0) ** (-a), 0.0)
+        # τ = J(QᵀΩ̇_d − κ ż) + QᵀΩ_d × J(QᵀΩ_d − κ z) + κ J(z × QᵀΩ_d)
+        #     + κ (J(ω + QᵀΩ_d)) × z − k_p s − damp
+        tau = mul(kappa, deriv, out=ws.v('ft_tau'))
+        sub(QtdWd, tau, out=tau)
+        tau *= Jd
+        mul(kappa, z, out=T)
+        sub(QtWd, T, out=T)
+        T *= Jd
+        tau += _cross_into(QtWd, T, T2, t)
+        _cross_into(z, QtWd, T2, t)
+        T2 *= Jd
+        T2 *= kappa
+        tau += T2
+        add(omega, QtWd, out=T)
+        T *= Jd
+        T2 = _cross_into(T, z, T2, t)
+        T2 *= kappa
+        tau += T2
+        tau -= mul(ag.k_p, s, out=T)
+        tau -= damp
+        return tau
+
+    def _finite_time_general(self, Q, omega, QtWd, QtdWd):
+        """_finite_time for a non-diagonal J or L_Ω (numpy temporaries)."""
         ag, J = self.ag, self.J
         k1, k2, k3 = ag.K
         kappa, a, eps = ag.kappa, ag.a, ag.eps
@@ -950,11 +1179,12 @@ class BatchClosedLoop:
         """Control (and, unless k == steps, integrate) one block at t_k; update ``res``."""
         lo, hi, ker, R, b, v, W = blk
         phi, f, R_d, Omega_d, dOmega_d = ker._position(R, b, v, W, ref)
-        Q = _matTmat(R_d, R)
-        QtWd = _matTvec(Q, Omega_d)
-        QtdWd = _matTvec(Q, dOmega_d)
+        ws = ker._ws
+        Q = np.einsum('kin,kjn->ijn', R_d, R, out=ws.m('Q'))             # R_dᵀ R
+        QtWd = np.einsum('kjn,kn->jn', Q, Omega_d, out=ws.v('QtWd'))     # Qᵀ Ω_d
+        QtdWd = np.einsum('kjn,kn->jn', Q, dOmega_d, out=ws.v('QtdWd'))  # Qᵀ Ω̇_d
         if ker.attitude == 'finite_time':
-            tau = ker._finite_time(Q, W - QtWd, QtWd, QtdWd)
+            tau = ker._finite_time(Q, np.subtract(W, QtWd, out=ws.v('omega')), QtWd, QtdWd)
         else:
             tau = ker._lee(Q, W, QtWd, QtdWd)
         div = res.diverged[lo:hi]
