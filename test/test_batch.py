@@ -243,7 +243,8 @@ def test_body_fallback_derivatives_sparse_and_dense_paths_agree():
     sparse = np.zeros(n, dtype=bool)
     sparse[[3, 17]] = True
     dense = sparse | (np.arange(n) % 2 == 0)
-    ds_s, dds_s = loop._derivs(sparse, zero, zero, None)
+    # copies: the kernel's results live in its scratch until its next call
+    ds_s, dds_s = (x.copy() for x in loop._derivs(sparse, zero, zero, None))
     ds_d, dds_d = loop._derivs(dense, zero, zero, None)
     for i in range(n):
         if sparse[i] == dense[i]:
