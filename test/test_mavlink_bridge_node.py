@@ -70,6 +70,23 @@ class Probe:
         self.sent += 1
 
 
+def spin_for(ex, pred, timeout_s: float) -> bool:
+    """Spin ``ex`` until ``pred()`` or the time-out; returns ``pred()``."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not pred():
+        ex.spin_once(timeout_sec=0.005)
+    return pred()
+
+
+def tear_down(ex, veh, bridge, probe) -> None:
+    veh.close()
+    ex.remove_node(bridge)
+    ex.remove_node(probe.node)
+    bridge.destroy_node()
+    probe.node.destroy_node()
+    ex.shutdown()
+
+
 @pytest.mark.parametrize('mode', ['attitude', 'body_rates'])
 def test_bridge_arms_offboard_publishes_enu_odom_and_holds_altitude(ctx, mode):
     t_start = time.monotonic()
@@ -90,10 +107,7 @@ def test_bridge_arms_offboard_publishes_enu_odom_and_holds_altitude(ctx, mode):
     veh.start()
     try:
         def spin_until(pred, timeout):
-            end = time.monotonic() + timeout
-            while time.monotonic() < end and not pred():
-                ex.spin_once(timeout_sec=0.005)
-            return pred()
+            return spin_for(ex, pred, timeout)
 
         assert spin_until(lambda: bridge.ctl.state == OffboardState.ACTIVE, 8.0), \
             (bridge.ctl.state, bridge.ctl.reason)
@@ -125,12 +139,7 @@ def test_bridge_arms_offboard_publishes_enu_odom_and_holds_altitude(ctx, mode):
         # one-process rig make the 50 Hz timer skip ticks); PX4 itself only needs > 2 Hz
         assert bridge.ctl.measured_rate_hz() > 30.0
     finally:
-        veh.close()
-        ex.remove_node(bridge)
-        ex.remove_node(probe.node)
-        bridge.destroy_node()
-        probe.node.destroy_node()
-        ex.shutdown()
+        tear_down(ex, veh, bridge, probe)
     assert not bridge.link.is_open
     assert time.monotonic() - t_start < 20.0
 
@@ -155,10 +164,7 @@ def test_operator_services_start_resume_stop(ctx):
     veh.start()
 
     def spin_until(pred, timeout):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end and not pred():
-            ex.spin_once(timeout_sec=0.005)
-        return pred()
+        return spin_for(ex, pred, timeout)
 
     def call(name):
         assert spin_until(lambda: clients[name].service_is_ready(), 5.0), name
@@ -188,9 +194,4 @@ def test_operator_services_start_resume_stop(ctx):
         spin_until(lambda: False, 0.5)
         assert bridge.ctl.setpoints_sent == sent                    # nothing streamed after
     finally:
-        veh.close()
-        ex.remove_node(bridge)
-        ex.remove_node(probe.node)
-        bridge.destroy_node()
-        probe.node.destroy_node()
-        ex.shutdown()
+        tear_down(ex, veh, bridge, probe)

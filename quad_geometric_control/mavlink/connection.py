@@ -410,16 +410,16 @@ class MavlinkLink(TransportOwner):
             self.stats.rx_bad += 1
         n = 0
         for msg in msgs:
-            mtype = msg.get_type()
-            if mtype == 'BAD_DATA':
-                if 'signature' in str(getattr(msg, 'reason', '')).lower():
+            why = messages.rejection(msg)
+            if why is not None:
+                if why == 'signature':
                     self.stats.rx_signature_rejected += 1
+                elif why == 'unknown':
+                    self.stats.rx_unknown += 1
                 else:
                     self.stats.rx_bad += 1
                 continue
-            if mtype == 'UNKNOWN' or mtype.startswith('UNKNOWN_'):
-                self.stats.rx_unknown += 1
-                continue
+            mtype = msg.get_type()
             self.stats.rx_messages += 1
             if self._dispatch(msg, mtype):
                 n += 1

@@ -126,3 +126,15 @@ def discard_partial_frame(mav) -> int:
     mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
     mav.have_prefix_error = False
     return left
+
+
+def rejection(msg) -> str | None:
+    """Why a parsed message is not to be used: ``'signature'`` (MAVLink 2 signing rejected
+    it), ``'bad'`` (BAD_DATA: CRC, framing), ``'unknown'`` (an id outside the dialect), or
+    None for a good message."""
+    mtype = msg.get_type()
+    if mtype == 'BAD_DATA':
+        return 'signature' if 'signature' in str(getattr(msg, 'reason', '')).lower() else 'bad'
+    if mtype.startswith('UNKNOWN'):
+        return 'unknown'
+    return None

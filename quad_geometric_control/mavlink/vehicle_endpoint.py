@@ -64,7 +64,7 @@ import numpy as np
 from ..core.so3 import matrix_from_quat_wxyz, quat_wxyz_from_matrix
 from ..core.types import RigidBodyState
 from . import px4
-from .messages import discard_partial_frame, mavlink2, message_id
+from .messages import discard_partial_frame, mavlink2, message_id, rejection
 from .setpoints import ThrustModel
 from .signing import apply_signing, load_signing_key
 from .transport import TransportOwner, mavutil_connection
@@ -457,16 +457,14 @@ class VehicleEndpoint(TransportOwner):
         if discard_partial_frame(self._mav):       # UDP: a datagram holds whole packets
             self.stats.rx_bad += 1
         for msg in msgs:
-            mtype = msg.get_type()
-            if mtype == 'BAD_DATA':
-                if 'signature' in str(getattr(msg, 'reason', '')).lower():
+            why = rejection(msg)
+            if why is not None:
+                if why == 'signature':
                     self.stats.rx_signature_rejected += 1
                 else:
                     self.stats.rx_bad += 1
                 continue
-            if mtype.startswith('UNKNOWN'):
-                self.stats.rx_bad += 1
-                continue
+            mtype = msg.get_type()
             allowed = self.config.accept_from_systems
             if allowed is not None and msg.get_srcSystem() not in allowed:
                 self.stats.rx_foreign += 1

@@ -81,6 +81,9 @@ class _Reader:
         sec, nanosec = self.unpack(_stamp, 4)
         return _NS(stamp=_NS(sec=sec, nanosec=nanosec), frame_id=self.string())
 
+    def strings(self) -> list:
+        return [self.string() for _ in range(self.count(5))]
+
     def count(self, item_size: int) -> int:
         n = self.u32()
         if n * item_size > len(self.b) - self.o:
@@ -134,7 +137,7 @@ def multi_dof_joint_trajectory(r: _Reader):
     """trajectory_msgs/MultiDOFJointTrajectory view: header, joint_names, points with
     transforms, velocities, accelerations, time_from_start."""
     header = r.header()
-    names = [r.string() for _ in range(r.count(5))]
+    names = r.strings()
     points = []
     for _ in range(r.count(12)):
         tfs = []
@@ -173,7 +176,7 @@ def _doubles(r: _Reader) -> list:
 def joint_state(r: _Reader):
     """sensor_msgs/JointState view: header, name, position, velocity, effort."""
     header = r.header()
-    names = [r.string() for _ in range(r.count(5))]
+    names = r.strings()
     return _NS(header=header, name=names, position=_doubles(r), velocity=_doubles(r),
                effort=_doubles(r))
 
@@ -220,6 +223,11 @@ class _Writer:
         self.put(_stamp.pack(h.stamp.sec, h.stamp.nanosec), 4)
         self.string(h.frame_id)
 
+    def strings(self, items) -> None:
+        self.u32(len(items))
+        for s in items:
+            self.string(s)
+
     def u32(self, n: int) -> None:
         self.put(_u32.pack(n), 4)
 
@@ -258,9 +266,7 @@ def _pack_twist(w: _Writer, tw) -> None:
 def pack_multi_dof_joint_trajectory(m) -> bytes:
     w = _Writer()
     w.header(m.header)
-    w.u32(len(m.joint_names))
-    for n in m.joint_names:
-        w.string(n)
+    w.strings(m.joint_names)
     w.u32(len(m.points))
     for pt in m.points:
         w.u32(len(pt.transforms))
@@ -287,9 +293,7 @@ def pack_wrench_stamped(m) -> bytes:
 def pack_joint_state(m) -> bytes:
     w = _Writer()
     w.header(m.header)
-    w.u32(len(m.name))
-    for n in m.name:
-        w.string(n)
+    w.strings(m.name)
     w.doubles(list(m.position))
     w.doubles(list(m.velocity))
     w.doubles(list(m.effort))
