@@ -43,7 +43,8 @@
     eps: 0.0
 
 # --plant mavlink (qgc-bringup): the bridge to PX4 / the test vehicle. In body_rates mode
-# the kinematic stage of the finite-time law uses the attitude_control gains above.
+# its kinematic stage of the finite-time law has its own K, kappa, p (here the same values
+# as attitude_control's above; keep them in step by hand).
 /**/mavlink_bridge:
   ros__parameters:
     mode: attitude

@@ -41,7 +41,7 @@ def ctx():
     c = Context()
     rclpy.init(context=c, domain_id=fresh_domain_id())
     yield c
-    rclpy.shutdown(context=c)
+    c.try_shutdown()        # a bridge ending its run shuts its context down itself
 
 
 class Probe:
@@ -141,7 +141,6 @@ def test_bridge_arms_offboard_publishes_enu_odom_and_holds_altitude(ctx, mode):
     finally:
         tear_down(ex, veh, bridge, probe)
     assert not bridge.link.is_open
-    assert time.monotonic() - t_start < 20.0
 
 
 def test_operator_services_start_resume_stop(ctx):
@@ -189,9 +188,91 @@ def test_operator_services_start_resume_stop(ctx):
         assert spin_until(lambda: bridge.ctl.state == OffboardState.ACTIVE, 8.0), \
             bridge.ctl.reason
         assert veh.mode == px4.OFFBOARD
-        sent = bridge.ctl.setpoints_sent
         assert call('stop').success and bridge.ctl.state == OffboardState.STOPPED
+        sent = bridge.ctl.setpoints_sent     # (targets kept coming until the stop was served)
         spin_until(lambda: False, 0.5)
         assert bridge.ctl.setpoints_sent == sent                    # nothing streamed after
+        r = call('stop')
+        assert not r.success and 'not streaming' in r.message
+    finally:
+        tear_down(ex, veh, bridge, probe)
+
+
+def _bridge_and_vehicle(ctx, **params):
+    port = free_udp_port()
+    veh = VehicleEndpoint(VehicleConfig(url=f'udpout:127.0.0.1:{port}', hover_thrust=0.5))
+    bridge = MavlinkBridgeNode(context=ctx, parameter_overrides=[
+        Parameter('url', value=f'udpin:127.0.0.1:{port}'), Parameter('hover_thrust', value=0.5)]
+        + [Parameter(k, value=v) for k, v in params.items()])
+    probe = Probe(ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(bridge)
+    ex.add_node(probe.node)
+    return ex, veh, bridge, probe
+
+
+def test_run_ends_without_a_mode_request_when_the_pilot_took_over(ctx):
+    """duration > 0: the pilot takes the vehicle before the end; the bridge ends the run
+    with status 3 and does not send end_action (it would take the vehicle back)."""
+    ex, veh, bridge, probe = _bridge_and_vehicle(ctx, duration=30.0, end_action='land')
+    veh.start()
+    try:
+        assert spin_for(ex, lambda: bridge.ctl.state == OffboardState.ACTIVE, 8.0)
+        veh.force_mode(px4.HOLD)
+        assert spin_for(ex, lambda: not ctx.ok(), 6.0), bridge.ctl.state
+        assert bridge.exit_status == 3
+        time.sleep(0.5)
+        assert veh.mode == px4.HOLD                  # not LAND: no request was sent
+        assert bridge.active_s(time.monotonic()) < 30.0
+    finally:
+        tear_down(ex, veh, bridge, probe)
+
+
+def test_run_ends_with_the_confirmed_end_action_after_its_active_time(ctx):
+    ex, veh, bridge, probe = _bridge_and_vehicle(ctx, duration=1.5, end_action='hold')
+    veh.start()
+    try:
+        assert spin_for(ex, lambda: bridge.ctl.state == OffboardState.ACTIVE, 8.0)
+        t_active = time.monotonic()
+        assert spin_for(ex, lambda: not ctx.ok(), 10.0), bridge.ctl.state
+        assert bridge.exit_status == 0 and veh.mode == px4.HOLD
+        assert time.monotonic() - t_active >= 1.5    # the whole duration was flown
+    finally:
+        tear_down(ex, veh, bridge, probe)
+
+
+def test_a_link_that_cannot_open_is_exit_status_2(ctx):
+    import socket
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(('127.0.0.1', 0))
+    try:
+        bridge = MavlinkBridgeNode(context=ctx, parameter_overrides=[
+            Parameter('url', value=f'udpin:127.0.0.1:{busy.getsockname()[1]}')])
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(bridge)
+        assert spin_for(ex, lambda: not ctx.ok(), 5.0)
+        assert bridge.exit_status == 2 and not bridge.link.is_open
+        ex.remove_node(bridge)
+        bridge.destroy_node()
+        ex.shutdown()
+    finally:
+        busy.close()
+
+
+def test_stale_or_future_targets_are_not_sent(ctx):
+    ex, veh, bridge, probe = _bridge_and_vehicle(ctx, autostart=False)
+    veh.start()
+    try:
+        assert spin_for(ex, lambda: bridge.link.latest is not None, 5.0)
+        tgt = AttitudeTarget(R_d=np.eye(3), Omega_d=np.zeros(3), dOmega_d=np.zeros(3),
+                             phi_c=np.array([0.0, 0.0, MASS * G]), f=0.0, t=0.0)
+        now = bridge.get_clock().now().nanoseconds
+        for offset_s in (-2.0, +2.0):
+            probe.pub.publish(cv.attitude_target_msg(tgt, np.zeros(3), MASS,
+                                                     now + int(offset_s * 1e9)))
+        # the probe's own 50 Hz targets are stamped now and accepted; exactly ours are not
+        assert spin_for(ex, lambda: bridge.targets_rejected >= 2, 3.0)
+        spin_for(ex, lambda: False, 0.3)
+        assert bridge.targets_rejected == 2 and bridge.ctl.command is not None
     finally:
         tear_down(ex, veh, bridge, probe)

@@ -35,7 +35,7 @@ SCENARIO = CONFIG / 'waypoint_flight.yaml'
 HOVER_NED = np.array([0.0, 0.0, -1.0])            # the scenario's hover plan
 SQUARE_NED = np.array([[1.5, 0.0, -1.0], [1.5, 1.5, -1.0], [0.0, 1.5, -1.0],
                        [0.0, 0.0, -1.0]])
-FLIGHT_S = 22.0                                     # bridge duration, ACTIVE time
+FLIGHT_S = 30.0                                     # bridge duration, ACTIVE time
 # Tolerances. Measured here: max tracking error ‖b − b_d‖ over the square 3.4 cm in
 # attitude mode (the test vehicle's attitude loop, like PX4's, lags R_d) and 0.5 cm in
 # body_rates mode; final error at the last waypoint 0.3 / 0.05 mm. The bounds leave
@@ -117,6 +117,7 @@ def test_waypoint_flight_through_bridge_to_the_test_vehicle(tmp_path, mode):
             read(guidance_log)
         m = re.search(r'new plan #[0-9]+: 4 waypoints, t = ([0-9.]+) \.\. ([0-9.]+) s',
                       read(guidance_log))
+        assert m is not None, read(guidance_log)
         t_start, t_end = float(m.group(1)), float(m.group(2))
         assert follower.spin_until(lambda: max(follower.odom) * 1e-9 > t_end + 2.0,
                                    t_end - t_start + 10.0), 'the plan did not finish'
@@ -149,6 +150,7 @@ def test_waypoint_flight_through_bridge_to_the_test_vehicle(tmp_path, mode):
     assert stats['setpoint_rate_hz_recent'] > 30.0 and stats['latency_samples'] > 100
     assert stats['thrust_saturations'] == 0 and stats['targets_rejected'] == 0
     assert 'requested AUTO.LOITER' in read(bridge_log)
+    assert 'vehicle confirmed AUTO.LOITER' in read(bridge_log)
     vlog = read(out / 'logs' / 'vehicle.log')
     assert 'OFFBOARD -> AUTO.LOITER' in vlog, vlog[-2000:]
     # the recording: wall-clock stamps, odom and the chain's topics all there

@@ -211,6 +211,28 @@ def test_guidance_holds_waypoints_until_the_first_odometry_gives_the_time(ctx):
         h.close()
 
 
+def test_analytic_plan_starts_at_the_first_odometry(ctx):
+    """trajectory.start: first_odometry — on a wall clock (a PX4 vehicle: epoch seconds)
+    the helix starts at the first odometry's time, as it starts at t = 0 in simulation."""
+    from quad_geometric_control.ros.guidance_node import GuidanceNode
+    sc = load_scenario(SCEN)
+    node = GuidanceNode(context=ctx, parameter_overrides=_overrides(sc, 'guidance') + [
+        Parameter('trajectory.start', value='first_odometry')])
+    h = Harness(ctx, node, 'reference', MultiDOFJointTrajectory)
+    try:
+        p = h.pub('odom', Odometry)
+        h.wait_matched([p])
+        t0 = 1_797_000_000_000_000_000                      # 2026, in ns
+        helix = build_stages(sc).trajectory
+        for k, dt in enumerate((0.0, 0.25)):
+            p.publish(cv.odom_from_state(_state(), t0 + int(dt * 1e9)))
+            out = cv.flat_from_reference(h.spin_for_output(k + 1))
+            np.testing.assert_allclose(out.b, helix.sample(dt).b, atol=1e-6)
+            np.testing.assert_allclose(out.v, helix.sample(dt).v, atol=1e-6)
+    finally:
+        h.close()
+
+
 def test_parameter_validation_rejects_bad_values(ctx):
     from quad_geometric_control.ros.attitude_control_node import AttitudeControlNode
     sc = load_scenario(SCEN)

@@ -88,6 +88,9 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('trajectory.times', [0.0] * 0, 'waypoint times (empty: allocate from limits)', 's'),
         _S('trajectory.yaws', [0.0] * 0, 'waypoint headings NED (empty: none)', 'rad'),
         _S('trajectory.order', 'snap', 'minimum snap or jerk', choices=('snap', 'jerk')),
+        _S('trajectory.start', 'zero', "analytic plans: time origin at t = 0 of the graph's "
+           "clock ('zero': simulation) or at the first odometry ('first_odometry': a vehicle "
+           'on the wall clock, e.g. PX4)', choices=('zero', 'first_odometry')),
         _S('v_max', 2.0, 'speed limit for time allocation and Path validation', 'm/s', min=1e-6),
         _S('a_max', 3.0, 'acceleration limit for time allocation and validation', 'm/s^2',
            min=1e-6),

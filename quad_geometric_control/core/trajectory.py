@@ -873,6 +873,9 @@ class HoverTrajectory(_AnalyticTrajectory):
 # ================================================================================ factory
 _WAYPOINT_KEYS = ('points', 'times', 'v_max', 'a_max', 'yaws', 'order', 't0',
                   'start_derivs', 'start_yaw_derivs')
+#: closed-form trajectories (their time origin is ``t_start``)
+ANALYTIC_TYPES = frozenset({'helix', 'circle', 'lemniscate', 'hover'})
+
 _FACTORIES = {
     'helix': (HelixTrajectory, ('radius_x', 'radius_y', 'omega', 'climb_rate', 'yaw',
                                 'center', 't_start', 't_end')),

@@ -9,7 +9,12 @@ arrives, so in lockstep every stage works on the same instant.
 Guidance's only time is the odometry stamp (it never reads ``/clock``: one callback per
 step less, docs/performance.md): a Path that arrives before the first odometry is held
 and planned from the first odometry's time; ``planned_path`` carries the newest
-odometry stamp.
+odometry stamp. With ``trajectory.start: first_odometry`` (``qgc-bringup --plant
+mavlink`` sets it) an analytic plan (helix, circle, lemniscate, hover) starts at the first
+odometry's time — t_start (and a finite t_end) shifted by it — so that on the wall clock
+of a real vehicle (epoch seconds) the helix starts where it does at t = 0 in simulation,
+not ~1.7e9 s into it. The default ``zero`` keeps t = 0 of the graph's clock as the origin
+(a guidance node restarted mid-flight continues the same plan).
 """
 from __future__ import annotations
 
@@ -18,7 +23,7 @@ from nav_msgs.msg import Odometry, Path
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core.guidance import Guidance, PlanRejected, hover_plan, vehicle_accel_limit
-from ..core.trajectory import trajectory_from_config
+from ..core.trajectory import ANALYTIC_TYPES, trajectory_from_config
 from . import cdr
 from . import conversions as cv
 from . import qos
@@ -46,9 +51,14 @@ class GuidanceNode(QgcNode):
         self._publish_plan(t0=0.0)
         self.get_logger().info(f'guidance ready: plan {self.scenario.trajectory["type"]}')
 
-    def _make_guidance(self) -> Guidance:
+    def _make_guidance(self, t0: float = 0.0) -> Guidance:
         gd = self.scenario.guidance
-        traj = trajectory_from_config(self.scenario.trajectory)
+        cfg = dict(self.scenario.trajectory)
+        if t0 != 0.0 and cfg['type'] in ANALYTIC_TYPES:
+            cfg['t_start'] = float(cfg.get('t_start', 0.0)) + t0
+            if 't_end' in cfg:
+                cfg['t_end'] = float(cfg['t_end']) + t0
+        traj = trajectory_from_config(cfg)
         sc = self.scenario
         a_vehicle = vehicle_accel_limit(sc.position.f_max, sc.vehicle.mass, sc.vehicle.g)
         return Guidance(traj, gd['v_max'], gd['a_max'], gd['default_yaw'],
@@ -67,6 +77,14 @@ class GuidanceNode(QgcNode):
             return
         self._last_odom_wall = self.wall_now()
         cached = self._cache.hit(t_ns)
+        if self._last_odom_ns is None and self.guidance.plans == 1 \
+                and self.scenario.guidance['trajectory.start'] == 'first_odometry' \
+                and self.scenario.trajectory['type'] in ANALYTIC_TYPES:
+            t0 = cv.ns_to_s(t_ns)
+            self.guidance = self._make_guidance(t0)
+            self.get_logger().info(f'{self.scenario.trajectory["type"]} plan starts at the '
+                                   f'first odometry, t = {t0:.3f} s')
+            self._publish_plan(t0=t0)
         if cached is None:
             self._last_odom_ns = t_ns
             ref = self.guidance.sample(cv.ns_to_s(t_ns))

@@ -20,9 +20,17 @@ A thin node on the ROS-free layer in :mod:`quad_geometric_control.mavlink`:
   after the vehicle left it, the link was lost or a step failed (never done on its own:
   the bridge does not fight the pilot or a failsafe), ``~/stop`` stops streaming (PX4
   then leaves OFFBOARD after COM_OF_LOSS_T);
-* ``duration`` > 0: after that long ACTIVE in OFFBOARD the bridge stops streaming, asks
-  for ``end_action`` (HOLD or LAND, as a pilot would) and exits with status 0 (the end
-  of a ``qgc-bringup --plant mavlink`` run).
+* ``duration`` > 0 (a run, as ``qgc-bringup --plant mavlink`` makes it): after that long
+  ACTIVE in OFFBOARD (time in other states does not count) the bridge stops streaming,
+  asks for ``end_action`` (HOLD or LAND, as a pilot would), waits up to 3 s for the
+  vehicle's HEARTBEAT to confirm it and exits with status 0 (4 if unconfirmed). The run
+  ends early, with status 3 and no mode request, when the vehicle leaves OFFBOARD or
+  disarms (the pilot or a failsafe has it: the bridge does not take it back), the link is
+  lost, a start-up step fails, or nothing is ACTIVE within ``start_timeout_s``;
+* a link that cannot be opened (port in use, bad URL) is exit status 2;
+* the bridge runs on the wall clock whatever ``use_sim_time`` says (PX4 runs in real
+  time); an ``attitude_target`` older than 0.5 s by its stamp (or from the future) is not
+  sent.
 * ``attitude_target`` → f = e3ᵀRᵀφ̄_c (eq. 18, R from the latest telemetry) and either
   the attitude R_d (``mode: attitude``) or the kinematic body-rate command
   Ω = QᵀΩ_d − κ z_K(Q), Q = R_dᵀR (``mode: body_rates``).
@@ -32,6 +40,7 @@ from __future__ import annotations
 import json
 import math
 import select
+import sys
 import threading
 import time
 from collections import OrderedDict, deque
@@ -41,6 +50,7 @@ import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from nav_msgs.msg import Odometry
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import MultiDOFJointTrajectory
@@ -76,14 +86,21 @@ PARAMETERS = (
     ('signing_key_file', '', _STR, 'file with the 32-byte MAVLink 2 signing key (empty: off)'),
     ('autostart', True, _BOOL, 'run the start sequence (pre-stream, OFFBOARD, arm)'),
     ('send_on_update', True, _BOOL, 'send each new attitude_target at once (the stream '
-     'timer keeps setpoint_rate_hz as the minimum rate)'),
+     'timer re-sends the last one after 1.25 periods without a send: at least 0.8 x '
+     'setpoint_rate_hz)'),
     ('duration', 0.0, _DBL, 'stop after this many seconds ACTIVE in OFFBOARD and exit '
      '(0: run until shut down) [s]'),
     ('end_action', 'hold', _STR, "after duration: 'hold' (AUTO.LOITER), 'land' or 'none' "
      '(stop streaming only: PX4 fails safe after COM_OF_LOSS_T)'),
     ('stats_file', '', _STR, 'JSON written at exit: setpoints, rate, telemetry-to-setpoint '
      'latency (empty: none)'),
+    ('start_timeout_s', 60.0, _DBL, 'with duration > 0: end the run (status 3) if not ACTIVE '
+     'in OFFBOARD this long after the link opened (0: wait forever) [s]'),
 )
+END_CONFIRM_S = 3.0         # wait for the HEARTBEAT confirming end_action
+EXIT_LINK = 2               # the link could not be opened
+EXIT_NOT_COMPLETED = 3      # the flight did not run its duration (see the log)
+EXIT_END_UNCONFIRMED = 4    # flown, but end_action not confirmed by the vehicle
 END_ACTIONS = {'hold': px4.HOLD, 'land': px4.LAND, 'none': None}
 LATENCY_SAMPLES = 100_000   # latencies kept for the statistics (~30 min at 50 Hz)
 STAMPS_KEPT = 256           # odom stamps remembered for matching targets to telemetry
@@ -91,6 +108,11 @@ STAMPS_KEPT = 256           # odom stamps remembered for matching targets to tel
 
 class MavlinkBridgeNode(Node):
     def __init__(self, **kwargs):
+        # PX4 runs in real time and nothing publishes /clock for it: always the wall
+        # clock (a scenario file's use_sim_time: true would stamp every odom 0)
+        overrides = [p for p in kwargs.get('parameter_overrides') or []
+                     if p.name != 'use_sim_time']
+        kwargs['parameter_overrides'] = overrides + [Parameter('use_sim_time', value=False)]
         super().__init__('mavlink_bridge', **kwargs)
         for name, default, typ, desc in PARAMETERS:
             self.declare_parameter(name, default,
@@ -126,6 +148,12 @@ class MavlinkBridgeNode(Node):
                              f"got {gp('end_action')!r}")
         self.end_mode = END_ACTIONS[gp('end_action')]
         self.stats_file = gp('stats_file')
+        self.start_timeout_s = float(gp('start_timeout_s'))
+        if not (math.isfinite(self.start_timeout_s) and self.start_timeout_s >= 0.0):
+            raise ValueError(f'start_timeout_s must be >= 0 s, got {self.start_timeout_s}')
+        self.max_target_age_s = 0.5
+        #: the process's exit status (see the module docstring)
+        self.exit_status = 0
 
         self.link = MavlinkLink(gp('url'), signing_key_file=key_file,
                                 clock=time.monotonic)
@@ -156,9 +184,13 @@ class MavlinkBridgeNode(Node):
         #: per target: (receipt → odom out, odom out → target in, target in → setpoint
         #: sent), s; their sum is the telemetry-to-setpoint latency
         self.latencies_s: deque[tuple] = deque(maxlen=LATENCY_SAMPLES)
-        self._t_active: float | None = None
-        self._t_end: float | None = None
-        self._ending = False
+        self._opened_at: float | None = None
+        self._active_since: float | None = None
+        self._active_s = 0.0            # time ACTIVE so far (closed intervals)
+        self._ending = False            # the flight is over: no more setpoints or services
+        self._end_deadline: float | None = None
+        self._shut = False
+        self._rx_wake: float | None = None
         self._rx_thread: threading.Thread | None = None
         self._rx_stop = threading.Event()
         self._rx_idle = threading.Event()
@@ -172,7 +204,9 @@ class MavlinkBridgeNode(Node):
             self.link.open(now)
         except OSError as exc:
             self.get_logger().error(f'cannot open {self.link.url}: {exc}')
+            self._finish(EXIT_LINK, f'cannot open {self.link.url}')
             return
+        self._opened_at = now
         self.get_logger().info(f'MAVLink link open on {self.link.url} (mode {self.mode})')
         if self.autostart:
             self.ctl.start(now)
@@ -204,27 +238,59 @@ class MavlinkBridgeNode(Node):
                 return
             if readable and not self._rx_stop.is_set():
                 self._rx_idle.clear()
+                self._rx_wake = time.monotonic()   # the data's arrival, for the latency
                 self._rx_gc.trigger()
 
     def _on_readable(self) -> None:
         try:
-            self._service()
+            self._service(self._rx_wake)
         finally:
             self._rx_idle.set()
 
     def _tick(self) -> None:
         self._service()
 
-    def _service(self) -> None:
-        now = time.monotonic()
-        if not self.link.is_open:
+    def _service(self, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
+        if not self.link.is_open or self._shut:
             return
         self.link.poll(now)
         self.ctl.update(now)
         self._account_sends()
-        if self.duration > 0.0 and self._t_active is not None and not self._ending \
-                and now - self._t_active >= self.duration:
-            self._end(now)
+        if self.duration > 0.0:
+            self._check_run(time.monotonic())
+
+    def active_s(self, now: float) -> float:
+        """Time spent ACTIVE in OFFBOARD so far, s."""
+        return self._active_s + (now - self._active_since if self._active_since else 0.0)
+
+    def _check_run(self, now: float) -> None:
+        """``duration`` > 0: end the flight on time, early on trouble, and confirm."""
+        if self._end_deadline is not None:             # waiting for end_action's HEARTBEAT
+            hb = self.link.vehicle
+            if hb is not None and hb.mode == self.end_mode:
+                self.get_logger().info(f'vehicle confirmed {self.end_mode.name}')
+                self._finish(0, f'duration {self.duration:g} s flown')
+            elif now >= self._end_deadline:
+                self.get_logger().warning(f'vehicle did not confirm {self.end_mode.name} '
+                                          f'within {END_CONFIRM_S:g} s (now '
+                                          f'{hb.mode.name if hb else "no heartbeat"})')
+                self._finish(EXIT_END_UNCONFIRMED, 'end_action unconfirmed')
+            return
+        if self._ending:
+            return
+        st = self.ctl.state
+        if st == OffboardState.ACTIVE and self.active_s(now) >= self.duration:
+            self._end_flight(now)
+        elif st in (OffboardState.YIELDED, OffboardState.FAILED, OffboardState.LINK_LOST):
+            # the pilot or a failsafe has the vehicle, or we never got it: no mode request
+            self._finish(EXIT_NOT_COMPLETED, f'run did not complete: {st.value} '
+                                             f'({self.ctl.reason})')
+        elif self._active_since is None and self._active_s == 0.0 and self.start_timeout_s \
+                and self._opened_at is not None and now - self._opened_at > self.start_timeout_s:
+            self._finish(EXIT_NOT_COMPLETED, f'not ACTIVE within start_timeout_s = '
+                                             f'{self.start_timeout_s:g} s ({st.value}: '
+                                             f'{self.ctl.reason})')
 
     def _account_sends(self) -> None:
         """A setpoint went out: if it carries a target not yet counted, its latency."""
@@ -235,21 +301,37 @@ class MavlinkBridgeNode(Node):
                 self.latencies_s.append((t_pub - t_rx, t_in - t_pub, time.monotonic() - t_in))
                 self._pending_rx = None
 
-    def _end(self, now: float) -> None:
+    def _end_flight(self, now: float) -> None:
+        """The duration is flown (the vehicle is ours, ACTIVE): stop, ask end_action."""
         self._ending = True
-        self._t_end = now
         self.ctl.stop(now, f'duration {self.duration:g} s reached')
-        if self.end_mode is not None:
-            self.link.set_mode(self.end_mode)
-            self.get_logger().info(f'requested {self.end_mode.name}')
-        self.get_logger().info(self.stats_line())
-        # a moment for the mode command and its ACK, then exit (status 0)
-        self._exit_timer = self.create_timer(1.0, self.context.try_shutdown, clock=self._steady)
+        if self.end_mode is None:
+            self._finish(0, f'duration {self.duration:g} s flown')
+            return
+        self.link.set_mode(self.end_mode)
+        self.get_logger().info(f'requested {self.end_mode.name}')
+        self._end_deadline = now + END_CONFIRM_S
+
+    def _finish(self, status: int, reason: str) -> None:
+        """End the process (after a moment for what is in flight) with ``status``."""
+        if self._shut:
+            return
+        self._ending = True
+        self._end_deadline = None
+        self.exit_status = status
+        if self.ctl.streaming:
+            self.ctl.stop(time.monotonic(), reason)
+        log = self.get_logger().info if status == 0 else self.get_logger().error
+        log(f'{reason}; exiting with status {status}. {self.stats_line()}')
+        self._exit_timer = self.create_timer(0.5, self.context.try_shutdown, clock=self._steady)
 
     # ------------------------------------------------------------------ services
     def _request(self, response, action, what: str):
         if not self.link.is_open:
             response.success, response.message = False, 'MAVLink link not open'
+            return response
+        if self._ending:
+            response.success, response.message = False, 'the run is ending'
             return response
         try:
             action(time.monotonic())
@@ -268,15 +350,17 @@ class MavlinkBridgeNode(Node):
         return self._request(response, self.ctl.resume, 'resume')
 
     def _srv_stop(self, _request, response):
-        return self._request(response, lambda now: self.ctl.stop(now, 'stop requested over '
-                                                                 '~/stop'), 'stop')
+        def stop(now):
+            if not self.ctl.streaming:
+                raise RuntimeError(f'stop() in state {self.ctl.state.value}: not streaming')
+            self.ctl.stop(now, 'stop requested over ~/stop')
+        return self._request(response, stop, 'stop')
 
     # ------------------------------------------------------------------ statistics
     def stats(self) -> dict:
         parts = np.array(self.latencies_s).reshape(-1, 3) * 1e3
         lat = parts.sum(axis=1)
-        t0, t1 = self._t_active, self._t_end or time.monotonic()
-        active_s = (t1 - t0) if t0 is not None else 0.0
+        active_s = self.active_s(time.monotonic())
         out = {'mode': self.mode, 'state': self.ctl.state.value,
                'setpoints_sent': self.ctl.setpoints_sent,
                'setpoint_rate_hz_recent': round(self.ctl.measured_rate_hz(), 2),
@@ -315,6 +399,9 @@ class MavlinkBridgeNode(Node):
             print(f'[mavlink_bridge] cannot write {self.stats_file}: {exc}')
 
     def on_shutdown(self) -> None:
+        if self._shut:          # run_node calls it, then destroy_node() again
+            return
+        self._shut = True
         self._rx_stop.set()
         if self._rx_thread is not None:
             self._rx_idle.set()
@@ -333,19 +420,27 @@ class MavlinkBridgeNode(Node):
     def _on_state_change(self, old, new, reason) -> None:
         if not self.context.ok():       # shutting down after the context: rosout is gone
             print(f'[mavlink_bridge] offboard: {old.value} -> {new.value} ({reason})')
+            self._count_active(old, new)
             return
         self.get_logger().info(f'offboard: {old.value} -> {new.value} ({reason})')
-        if new == OffboardState.ACTIVE and self._t_active is None:
-            self._t_active = time.monotonic()
+        self._count_active(old, new)
+
+    def _count_active(self, old, new) -> None:
+        now = time.monotonic()
+        if new == OffboardState.ACTIVE and self._active_since is None:
+            self._active_since = now
+        elif old == OffboardState.ACTIVE and new != OffboardState.ACTIVE \
+                and self._active_since is not None:
+            self._active_s += now - self._active_since
+            self._active_since = None
 
     def _on_telemetry(self, sample: TelemetrySample) -> None:
         stamp = self.get_clock().now().nanoseconds
         self.telemetry_samples += 1
-        self._rx_of_stamp[stamp] = (sample.t_received, None)
-        if len(self._rx_of_stamp) > STAMPS_KEPT:
-            self._rx_of_stamp.popitem(last=False)
         self.pub_odom.publish(cv.odom_from_state(sample.state, stamp))
         self._rx_of_stamp[stamp] = (sample.t_received, time.monotonic())
+        if len(self._rx_of_stamp) > STAMPS_KEPT:
+            self._rx_of_stamp.popitem(last=False)
 
     def _on_target(self, msg) -> None:
         t_in = time.monotonic()
@@ -360,17 +455,27 @@ class MavlinkBridgeNode(Node):
             self.get_logger().warning(f'attitude_target rejected: {exc}',
                                       throttle_duration_sec=2.0)
             return
+        stamp = cv.stamp_ns(msg.header.stamp)
+        age = (self.get_clock().now().nanoseconds - stamp) * 1e-9
+        if not -self.max_target_age_s <= age <= self.max_target_age_s:
+            self.targets_rejected += 1
+            self.get_logger().warning(
+                f'attitude_target rejected: its stamp is {age:+.3f} s from now (beyond '
+                f'±{self.max_target_age_s} s: stale, replayed or on another clock)',
+                throttle_duration_sec=2.0)
+            return
         R = s.state.R
         f = thrust_magnitude(tgt.phi_c, R, 0.0, math.inf)
         now = time.monotonic()
+        born = now - max(age, 0.0)      # the setpoint's age counts from its stamp
         if self.mode == 'attitude':
-            self.ctl.set_attitude(tgt.R_d, f, now)
+            self.ctl.set_attitude(tgt.R_d, f, born)
         else:
             Q = tgt.R_d.T @ R
             omega = kinematic_rate_command(Q, np.asarray(tgt.Omega_d, dtype=float), self.gains)
-            self.ctl.set_body_rates(omega, f, now)
-        seen = self._rx_of_stamp.pop(cv.stamp_ns(msg.header.stamp), None)
-        if seen is not None and seen[1] is not None:
+            self.ctl.set_body_rates(omega, f, born)
+        seen = self._rx_of_stamp.pop(stamp, None)
+        if seen is not None:
             self._pending_rx = (seen[0], seen[1], t_in)
         if self.send_on_update and not self._ending:
             self.ctl.update(now, send_now=True)
@@ -384,4 +489,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -323,6 +323,7 @@ def run_node(factory: Callable[..., Node], args=None, executor_kind: str | None 
               file=sys.stderr)
         return 2
     finally:
+        status = getattr(node, 'exit_status', 0)
         if node is not None:
             try:
                 node.on_shutdown()
@@ -333,7 +334,7 @@ def run_node(factory: Callable[..., Node], args=None, executor_kind: str | None 
             rclpy.logging.get_logger(f'{node.get_logger().name}.exit').info(cpu_report(kind))
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return status
 
 
 def cpu_report(executor_kind: str) -> str:

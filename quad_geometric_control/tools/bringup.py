@@ -213,10 +213,19 @@ def mavlink_bridge_params(args, sc, out: Path) -> dict:
     return params
 
 
-def vehicle_command(port: int, sc) -> list:
-    """The PX4-like test vehicle (mavlink/vehicle_endpoint.py) sending to our port."""
+def vehicle_command(port: int, sc, scenario_path) -> list:
+    """The PX4-like test vehicle (mavlink/vehicle_endpoint.py) sending to our port, with
+    the mass and the thrust model the scenario gives the bridge (so that the bridge's
+    normalised thrust means the same force to the vehicle)."""
+    from ..core.params import read_param_file
+    from ..ros.mavlink_bridge_node import PARAMETERS
+    bridge = {n: d for n, d, _, _ in PARAMETERS}
+    bridge.update(read_param_file(scenario_path).get('mavlink_bridge', {}))
+    m, g = float(sc.vehicle.mass), float(sc.vehicle.g)
+    hover = (float(bridge['hover_thrust']) if bridge['thrust_model'] == 'hover'
+             else m * g / float(bridge['thrust_max_N']))
     return [sys.executable, '-m', VEHICLE_MODULE, '--url', f'udpout:127.0.0.1:{port}',
-            '--mass', repr(float(sc.vehicle.mass))]
+            '--mass', repr(m), '--hover-thrust', repr(hover)]
 
 
 def main(argv=None) -> int:
@@ -250,6 +259,10 @@ def main(argv=None) -> int:
         sc = load_scenario(args.scenario)
     except ParameterError as exc:
         print(f'qgc-bringup: {exc}', file=sys.stderr)
+        return 2
+    if args.plant == 'mavlink' and args.mode is not None:
+        print('qgc-bringup: --mode is the simulator\'s; with --plant mavlink the vehicle runs '
+              'in real time', file=sys.stderr)
         return 2
     out = Path(args.out)
     (out / 'logs').mkdir(parents=True, exist_ok=True)
@@ -286,13 +299,15 @@ def main(argv=None) -> int:
             params = {'output_dir': str(bag_dir.resolve()), 'storage': args.storage}
         if args.plant == 'mavlink':
             params['use_sim_time'] = False     # no /clock: PX4 runs in real time
+            if n == 'guidance':                # an analytic plan starts at the first odom
+                params['trajectory.start'] = 'first_odometry'
         if n == 'mavlink_bridge':
             params.update(mavlink_bridge_params(args, sc, out))
         procs.append(Proc(n, node_command(n, args.scenario, args.namespace, params,
                                           override_dir=out / 'params'),
                           out / 'logs' / f'{n}.log', env))
     if args.plant == 'mavlink' and not args.external_vehicle:
-        procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc),
+        procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc, args.scenario),
                           out / 'logs' / 'vehicle.log', env))
 
     if args.plant == 'mavlink':
