@@ -171,6 +171,72 @@ def test_bad_bytes_are_a_clear_error():
         cdr.joint_state(bytes(bad))
 
 
+def _valid_encodings():
+    rng = np.random.default_rng(3)
+    s = _state(rng)
+    ref = FlatOutput(t=0.0, b=np.ones(3), v=np.ones(3), a=np.ones(3), yaw=0.3)
+    tgt = AttitudeTarget(R_d=np.eye(3), Omega_d=np.ones(3), dOmega_d=np.ones(3),
+                         phi_c=np.ones(3), f=1.0, t=0.0)
+    return [(cdr.odometry, cdr.odom(s, 10**9)),
+            (cdr.multi_dof_joint_trajectory, cdr.reference(ref, 10**9)),
+            (cdr.multi_dof_joint_trajectory, cdr.attitude_target(tgt, np.ones(3), 4.3, 10**9)),
+            (cdr.wrench_stamped, cdr.wrench(1.0, np.ones(3), 10**9)),
+            (cdr.joint_state, cdr.rotors(np.ones(4), 10**9, np.ones(4)))]
+
+
+def test_every_truncation_and_every_corrupted_count_is_a_message_error_or_a_view():
+    """Past the header too: cut each valid message at every length, and overwrite each
+    aligned 32-bit word (lengths and counts among them) with 0 and 2^32 - 1."""
+    for decode, good in _valid_encodings():
+        for n in range(len(good)):
+            with pytest.raises(cv.MessageError):
+                decode(good[:n])
+        for o in range(4, len(good) - 3, 4):
+            for word in (b'\x00\x00\x00\x00', b'\xff\xff\xff\xff'):
+                try:
+                    decode(good[:o] + word + good[o + 4:])
+                except cv.MessageError:
+                    pass
+
+
+@SETTINGS
+@given(STAMP, NAME, NAME, st.lists(F, min_size=13, max_size=13), st.lists(NAME, max_size=3),
+       st.lists(F, max_size=4), st.lists(F, max_size=4), st.lists(F, max_size=4))
+def test_packers_write_what_rclpy_reads(stamp, frame, child, f13, names, pos, vel, eff):
+    """pack_* on arbitrary rclpy messages (not only the builders' ones)."""
+    o = Odometry()
+    _header(o, stamp, frame)
+    o.child_frame_id = child
+    p, q, t = o.pose.pose.position, o.pose.pose.orientation, o.twist.twist
+    (p.x, p.y, p.z, q.x, q.y, q.z, q.w, t.linear.x, t.linear.y, t.linear.z, t.angular.x,
+     t.angular.y, t.angular.z) = f13
+    assert deserialize_message(cdr.pack_odometry(o), Odometry) == o    # covariances are 0
+    j = JointState()
+    _header(j, stamp, frame)
+    j.name, j.position, j.velocity, j.effort = names, pos, vel, eff
+    assert deserialize_message(cdr.pack_joint_state(j), JointState) == j
+    w = WrenchStamped()
+    _header(w, stamp, child)
+    (w.wrench.force.x, w.wrench.force.y, w.wrench.force.z, w.wrench.torque.x,
+     w.wrench.torque.y, w.wrench.torque.z) = f13[:6]
+    assert deserialize_message(cdr.pack_wrench_stamped(w), WrenchStamped) == w
+    m = MultiDOFJointTrajectory()
+    _header(m, stamp, frame)
+    m.joint_names = names
+    pt = MultiDOFJointTrajectoryPoint()
+    for _ in range(len(names)):
+        tf = Transform()
+        tf.translation.x, tf.rotation.w = f13[0], f13[1]
+        pt.transforms.append(tf)
+        tw = Twist()
+        tw.angular.z = f13[2]
+        pt.velocities.append(tw)
+    pt.time_from_start.sec, pt.time_from_start.nanosec = stamp
+    m.points = [pt, MultiDOFJointTrajectoryPoint()]
+    assert deserialize_message(cdr.pack_multi_dof_joint_trajectory(m),
+                               MultiDOFJointTrajectory) == m
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.binary(max_size=800))
 def test_random_bytes_never_raise_anything_but_message_error(raw):
