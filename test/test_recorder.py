@@ -258,8 +258,12 @@ def test_flight_recorded_to_mcap_and_sqlite3(tmp_path, fast_discovery):
             assert rec == seen == list(range(H_NS, (N + 1) * H_NS, H_NS)), (n, t)
             assert sum(stamp(m.raw) > 0 for m in c.on(topic)) >= N, (n, t)
         # and the simulator's own invariant: each odom goes out with a /clock of its stamp
-        odom_k = sorted(odom_stamp(m.raw) for m in c.on(f'{ns}/odom'))
-        assert odom_k == sorted(clock_ns_from_cdr(m.raw) for m in c.on('/clock'))
+        # (from t_1 on: the copies of t_0 a reader gets depend on when it matched each
+        # writer, and the /clock reader can match a moment before the odom reader - CI
+        # once recorded 16 /clock t_0 and 15 odom t_0)
+        odom_k = sorted(k for k in (odom_stamp(m.raw) for m in c.on(f'{ns}/odom')) if k)
+        assert odom_k == sorted(k for k in (clock_ns_from_cdr(m.raw) for m in c.on('/clock'))
+                                if k)
         assert counts[f'{ns}/planned_path'] == 1 and counts[f'{ns}/waypoint_markers'] == 1
         assert counts[f'{ns}/waypoints'] == 0          # registered, nobody published
         assert [deserialize_message(m.raw, String).data for m in c.on(f'{ns}/chatter')] == \
