@@ -303,6 +303,21 @@ def spin(executor, context=None) -> None:
     raise ExternalShutdownException()
 
 
+EXIT_WATCHDOG_S = 5.0
+
+
+def exit_watchdog(status: int, seconds: float = EXIT_WATCHDOG_S) -> None:
+    """Make sure a process that is failing at start exits with ``status``: if tearing down
+    rclpy and DDS takes longer than ``seconds`` (seen once on a loaded 2-core machine: a
+    recorder refusing an unwritable path printed its error and then sat in the teardown
+    of its half-built participant for 30 s), leave with ``os._exit(status)``."""
+    import os
+    import threading
+    t = threading.Timer(seconds, lambda: (sys.stderr.flush(), os._exit(status)))
+    t.daemon = True
+    t.start()
+
+
 def run_node(factory: Callable[..., Node], args=None, executor_kind: str | None = None) -> int:
     """Portable main(): init, spin, clean shutdown on SIGINT/SIGTERM/external shutdown."""
     import os
@@ -321,6 +336,7 @@ def run_node(factory: Callable[..., Node], args=None, executor_kind: str | None 
     except ParameterError as exc:
         print(f'[{getattr(node, "get_name", lambda: "node")()}] parameter error: {exc}',
               file=sys.stderr)
+        exit_watchdog(2)
         return 2
     finally:
         status = getattr(node, 'exit_status', 0)

@@ -59,7 +59,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from . import qos as graph_qos
-from .node_base import run_node
+from .node_base import exit_watchdog, run_node
 
 # Topic (relative unless absolute) → (ROS type name, QoS the graph's publisher offers).
 GRAPH_TOPICS: dict[str, tuple[str, QoSProfile]] = {
@@ -514,6 +514,7 @@ def main(args=None) -> int:
             node = RecorderNode()
         except (RecorderError, ParameterException) as exc:
             print(f'[recorder] cannot record: {exc}', file=sys.stderr)
+            exit_watchdog(2)
             raise SystemExit(2) from None
         state['node'] = node
         return node
