@@ -117,7 +117,7 @@ def test_wrench_and_joint_state_decode_like_rclpy(stamp, frame, force, torque, n
     (w.wrench.force.x, w.wrench.force.y, w.wrench.force.z) = force
     (w.wrench.torque.x, w.wrench.torque.y, w.wrench.torque.z) = torque
     v = cdr.wrench_stamped(serialize_message(w))
-    assert cdr.stamp_ns(v) == cv.stamp_ns(w.header.stamp) and v.header.frame_id == frame
+    assert cv.stamp_ns(v.header.stamp) == cv.stamp_ns(w.header.stamp) and v.header.frame_id == frame
     assert _vec_eq(v.wrench.force, w.wrench.force) and _vec_eq(v.wrench.torque, w.wrench.torque)
     j = JointState()
     _header(j, stamp, frame)

@@ -353,9 +353,3 @@ def wrench(f: float, tau_frd, t_ns: int) -> bytes:
 def rotors(omega, t_ns: int, thrust=None) -> bytes:
     """``rotor_cmd``: :func:`conversions.rotor_msg` as CDR."""
     return pack_joint_state(_cv.rotor_msg(omega, t_ns, thrust, types=VIEWS))
-
-
-def stamp_ns(view) -> int:
-    """The header stamp of a decoded view, integer ns."""
-    s = view.header.stamp
-    return s.sec * 1_000_000_000 + s.nanosec

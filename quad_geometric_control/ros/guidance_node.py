@@ -70,11 +70,10 @@ class GuidanceNode(QgcNode):
 
     # -- callbacks ----------------------------------------------------------------------
     def _on_odom(self, raw: bytes) -> None:
-        try:
-            t_ns = cdr.stamp_ns(cdr.odometry(raw))   # only the stamp: the plan is open loop
-        except cv.MessageError as exc:
-            self.get_logger().error(f'odom ignored: {exc}', throttle_duration_sec=1.0)
+        got = self.take(raw, cdr.odometry, lambda m: None, 'odom')  # the plan is open loop:
+        if got is None:                                             # only the stamp counts
             return
+        t_ns = got[0]
         self._last_odom_wall = self.wall_now()
         cached = self._cache.hit(t_ns)
         if self._last_odom_ns is None and self.guidance.plans == 1 \

@@ -27,12 +27,10 @@ class MixerNode(QgcNode):
                                  raw=True)   # CDR in and out: ros/cdr.py
 
     def _on_wrench(self, raw: bytes) -> None:
-        try:
-            msg = cdr.wrench_stamped(raw)
-            f, tau = cv.wrench_from_msg(msg)
-        except cv.MessageError as exc:
-            self.get_logger().error(f'wrench_cmd ignored: {exc}', throttle_duration_sec=1.0)
+        got = self.take(raw, cdr.wrench_stamped, cv.wrench_from_msg, 'wrench_cmd')
+        if got is None:
             return
+        t_ns, (f, tau) = got
         res = self.mixer.mix(f, tau)
         if res.saturated:
             self.saturated_count += 1
@@ -42,7 +40,7 @@ class MixerNode(QgcNode):
                     f'gave f={res.f:.2f} N tau={res.tau.round(3).tolist()} N m '
                     f'({self.saturated_count} saturated commands so far)')
         thrust = self.mixer.rotor.k_f * res.omega_sq
-        self.pub.publish(cdr.rotors(res.omega, cdr.stamp_ns(msg), thrust))
+        self.pub.publish(cdr.rotors(res.omega, t_ns, thrust))
 
 
 def main(args=None):

@@ -153,6 +153,17 @@ class QgcNode(Node):
 
         self.create_timer(WATCHDOG_PERIOD_S, check, clock=self._steady)
 
+    def take(self, raw: bytes, decode, convert, topic: str):
+        """A raw CDR input decoded (ros/cdr.py) and converted: (stamp ns, value), or None
+        after a throttled error log naming ``topic`` when the message cannot be used
+        (nothing is computed from it)."""
+        try:
+            msg = decode(raw)
+            return cv.stamp_ns(msg.header.stamp), convert(msg)
+        except cv.MessageError as exc:
+            self.get_logger().error(f'{topic} ignored: {exc}', throttle_duration_sec=1.0)
+            return None
+
     @staticmethod
     def wall_now() -> float:
         """Steady (monotonic) wall time, s: the clock of the watchdog timer, read without
@@ -211,24 +222,15 @@ class StampedStage(QgcNode):
         raise NotImplementedError
 
     def _on_odom(self, raw: bytes) -> None:
-        try:
-            msg = cdr.odometry(raw)
-            state = cv.state_from_odom(msg)
-        except cv.MessageError as exc:
-            self.get_logger().error(f'odom ignored: {exc}', throttle_duration_sec=1.0)
-            return
-        self._last_wall = self.wall_now()
-        self._put('odom', cdr.stamp_ns(msg), state)
+        got = self.take(raw, cdr.odometry, cv.state_from_odom, 'odom')
+        if got is not None:
+            self._last_wall = self.wall_now()
+            self._put('odom', *got)
 
     def _on_other(self, raw: bytes) -> None:
-        try:
-            msg = self._other_decode(raw)
-            value = self._other_convert(msg)
-        except cv.MessageError as exc:
-            self.get_logger().error(f'{self._other_topic} ignored: {exc}',
-                                    throttle_duration_sec=1.0)
-            return
-        self._put('other', cdr.stamp_ns(msg), value)
+        got = self.take(raw, self._other_decode, self._other_convert, self._other_topic)
+        if got is not None:
+            self._put('other', *got)
 
     def _put(self, which: str, t_ns: int, value) -> None:
         self._latest[which] = (t_ns, value)

@@ -179,13 +179,10 @@ class SimulatorNode(QgcNode):
     def _on_rotor_cmd(self, raw: bytes) -> None:
         if self.done:
             return
-        try:
-            msg = cdr.joint_state(raw)
-            omega = cv.rotor_speeds_from_msg(msg)
-        except cv.MessageError as exc:
-            self.get_logger().error(f'rotor_cmd ignored: {exc}', throttle_duration_sec=1.0)
+        got = self.take(raw, cdr.joint_state, cv.rotor_speeds_from_msg, 'rotor_cmd')
+        if got is None:
             return
-        t_ns = cdr.stamp_ns(msg)
+        t_ns, omega = got
         k_msg, rem = divmod(t_ns, self.h_ns)
         if rem == 0 and k_msg in self._published_wall:
             if self.mode == 'lockstep' and k_msg != self.k:
