@@ -151,7 +151,6 @@ class MavlinkBridgeNode(Node):
         self.start_timeout_s = float(gp('start_timeout_s'))
         if not (math.isfinite(self.start_timeout_s) and self.start_timeout_s >= 0.0):
             raise ValueError(f'start_timeout_s must be >= 0 s, got {self.start_timeout_s}')
-        self.max_target_age_s = 0.5
         #: the process's exit status (see the module docstring)
         self.exit_status = 0
 
@@ -161,6 +160,8 @@ class MavlinkBridgeNode(Node):
                                       OffboardConfig(setpoint_rate_hz=rate,
                                                      send_on_update=self.send_on_update),
                                       on_state_change=self._on_state_change)
+        # a target older than the controller streams a setpoint is not taken at all
+        self.max_target_age_s = self.ctl.config.setpoint_max_age_s or math.inf
         self.link.add_state_listener(self._on_telemetry)
 
         self.pub_odom = self.create_publisher(Odometry, 'odom', qos.STATE)
