@@ -87,23 +87,25 @@ def tear_down(ex, veh, bridge, probe) -> None:
     ex.shutdown()
 
 
+def _bridge_and_vehicle(ctx, **params):
+    port = free_udp_port()
+    veh = VehicleEndpoint(VehicleConfig(url=f'udpout:127.0.0.1:{port}', hover_thrust=0.5))
+    bridge = MavlinkBridgeNode(context=ctx, parameter_overrides=[
+        Parameter('url', value=f'udpin:127.0.0.1:{port}'), Parameter('hover_thrust', value=0.5)]
+        + [Parameter(k, value=v) for k, v in params.items()])
+    probe = Probe(ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(bridge)
+    ex.add_node(probe.node)
+    return ex, veh, bridge, probe
+
+
 @pytest.mark.parametrize('mode', ['attitude', 'body_rates'])
 def test_bridge_arms_offboard_publishes_enu_odom_and_holds_altitude(ctx, mode):
     t_start = time.monotonic()
-    port = free_udp_port()
-    veh = VehicleEndpoint(VehicleConfig(url=f'udpout:127.0.0.1:{port}', hover_thrust=0.5))
-    ex = SingleThreadedExecutor(context=ctx)
-    bridge = MavlinkBridgeNode(context=ctx, parameter_overrides=[
-        Parameter('url', value=f'udpin:127.0.0.1:{port}'),
-        Parameter('mode', value=mode),
-        Parameter('thrust_model', value='hover'),
-        Parameter('hover_thrust', value=0.5),
-        Parameter('kappa', value=2.0),
-    ])
+    ex, veh, bridge, probe = _bridge_and_vehicle(ctx, mode=mode, thrust_model='hover',
+                                                 kappa=2.0)
     assert not bridge.link.is_open                         # no network I/O in the constructor
-    probe = Probe(ctx)
-    ex.add_node(bridge)
-    ex.add_node(probe.node)
     veh.start()
     try:
         def spin_until(pred, timeout):
@@ -149,17 +151,9 @@ def test_operator_services_start_resume_stop(ctx):
     until ``~/resume``; a request the state does not allow answers success=False with the
     reason; ``~/stop`` stops the stream."""
     from std_srvs.srv import Trigger
-    port = free_udp_port()
-    veh = VehicleEndpoint(VehicleConfig(url=f'udpout:127.0.0.1:{port}', hover_thrust=0.5))
-    ex = SingleThreadedExecutor(context=ctx)
-    bridge = MavlinkBridgeNode(context=ctx, parameter_overrides=[
-        Parameter('url', value=f'udpin:127.0.0.1:{port}'), Parameter('autostart', value=False),
-        Parameter('hover_thrust', value=0.5)])
-    probe = Probe(ctx)
+    ex, veh, bridge, probe = _bridge_and_vehicle(ctx, autostart=False)
     clients = {n: probe.node.create_client(Trigger, f'/mavlink_bridge/{n}')
                for n in ('start', 'resume', 'stop')}
-    ex.add_node(bridge)
-    ex.add_node(probe.node)
     veh.start()
 
     def spin_until(pred, timeout):
@@ -196,19 +190,6 @@ def test_operator_services_start_resume_stop(ctx):
         assert not r.success and 'not streaming' in r.message
     finally:
         tear_down(ex, veh, bridge, probe)
-
-
-def _bridge_and_vehicle(ctx, **params):
-    port = free_udp_port()
-    veh = VehicleEndpoint(VehicleConfig(url=f'udpout:127.0.0.1:{port}', hover_thrust=0.5))
-    bridge = MavlinkBridgeNode(context=ctx, parameter_overrides=[
-        Parameter('url', value=f'udpin:127.0.0.1:{port}'), Parameter('hover_thrust', value=0.5)]
-        + [Parameter(k, value=v) for k, v in params.items()])
-    probe = Probe(ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(bridge)
-    ex.add_node(probe.node)
-    return ex, veh, bridge, probe
 
 
 def test_run_ends_without_a_mode_request_when_the_pilot_took_over(ctx):
