@@ -19,7 +19,16 @@ _counter = itertools.count()
 
 
 def fresh_domain_id() -> int:
-    """A domain id in [100, 230) unlikely to be shared with a parallel run."""
+    """A domain id for one test.
+
+    ``QGC_TEST_DOMAIN_BASE`` / ``QGC_TEST_DOMAIN_SPAN`` (e.g. 20 / 10) give a run its own
+    range, so several suites on one machine never share a domain; otherwise an id in
+    [100, 230) unlikely to be shared with a parallel run.
+    """
+    base = os.environ.get('QGC_TEST_DOMAIN_BASE')
+    if base is not None:
+        span = int(os.environ.get('QGC_TEST_DOMAIN_SPAN', '10'))
+        return int(base) + next(_counter) % span
     return 100 + (os.getpid() * 7 + next(_counter) * 13) % 130
 
 
