@@ -164,7 +164,7 @@ BAD = [
     ('attitude_control', 'K', [1.2, 1.2, 1.0], r'K: must satisfy k1 > k2 > k3 >= 1'),
     ('attitude_control', 'K', [1.2, 1.1, 0.9], r'K\[2\]: must be >= 1'),
     ('attitude_control', 'K', '1.2 1.1 1.0', r'K: must be a list'),
-    ('attitude_control', 'K', [1.2, 'x', 1.0], r'K\[1\]: must be a number'),
+    ('attitude_control', 'K', [1.2, 'x', 1.0], r'K: Sequence should be of same type'),  # rcl
     ('attitude_control', 'L_Omega_diag', [3.5, 3.5, 0.0], r'L_Omega_diag: gain must be positive definite'),
     ('attitude_control', 'kappa', 0.0, r'kappa, k_p: must be positive'),
     ('attitude_control', 'k_p', -1.0, r'k_p: must be >= 0'),
@@ -199,8 +199,8 @@ def test_validate_value_names_the_field():
 
 @pytest.mark.parametrize('text, message', [
     ('- just\n- a list\n', 'expected a mapping'),
-    ('/**:\n  h: 0.01\n', "must contain ros__parameters"),
-    ('/**: {ros__parameters: {h: [0.01}\n', 'cannot read parameter file'),
+    ('/**:\n  h: 0.01\n', "Cannot have a value before ros__parameters"),
+    ('/**: {ros__parameters: {h: [0.01}\n', 'not YAML'),
 ])
 def test_malformed_files_are_rejected(tmp_path, text, message):
     p = tmp_path / 'bad.yaml'

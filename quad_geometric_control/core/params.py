@@ -26,15 +26,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from .attitude_control import AttitudeGains
+from .param_yaml import ParamFileError, read_ros_param_file
 from .mixer import RotorParams
 from .position_control import OMEGA_D_METHODS, S_D_METHODS, PositionGains
 
 __all__ = [
     'ParamSpec', 'SCHEMA', 'NODE_GROUPS', 'VehicleParams', 'SimParams', 'Scenario',
-    'load_scenario', 'scenario_from_flat', 'flatten', 'read_param_file', 'ParameterError',
+    'load_scenario', 'scenario_from_flat', 'flatten', 'read_param_file', 'check_ros_types',
+    'ParameterError',
 ]
 
 
@@ -206,25 +207,49 @@ def flatten(d: dict, prefix: str = '') -> dict[str, Any]:
 
 
 def read_param_file(path) -> dict[str, dict[str, Any]]:
-    """Read a ROS 2 parameter file into {group: {dotted name: value}}.
+    """Read a ROS 2 parameter file into {group: {dotted name: value}}, typed as rcl types
+    it (``core/param_yaml.py``: ``1.0e6`` is a double, ``4`` an integer, arrays
+    homogeneous).
 
-    Groups are '/**' (stored as 'shared') and node names. Raises ParameterError with the
-    file name for malformed files.
+    Groups are '/**' (stored as 'shared') and node names (the last part of a node path:
+    ``/**/guidance`` and ``uav1/guidance`` are 'guidance'). Raises ParameterError with the
+    file name for malformed files and for what rcl rejects.
     """
-    path = Path(path)
     try:
-        doc = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ParameterError(f'{path}: cannot read parameter file: {exc}') from exc
-    if not isinstance(doc, dict):
-        raise ParameterError(f'{path}: expected a mapping of node names, got {type(doc).__name__}')
+        nodes = read_ros_param_file(path)
+    except ParamFileError as exc:
+        raise ParameterError(str(exc)) from exc
     out: dict[str, dict[str, Any]] = {}
-    for node, body in doc.items():
-        if not isinstance(body, dict) or 'ros__parameters' not in body:
-            raise ParameterError(f'{path}: block {node!r} must contain ros__parameters')
-        group = 'shared' if node in ('/**', '**') else str(node).lstrip('/').split('/')[-1]
-        out.setdefault(group, {}).update(flatten(body['ros__parameters'] or {}))
+    for node, params in nodes.items():
+        group = 'shared' if node in ('/**', '**') else node.rstrip('/').split('/')[-1]
+        out.setdefault(group, {}).update(params)
     return out
+
+
+def check_ros_types(raw: dict[str, dict[str, Any]], where: str = '') -> None:
+    """Refuse what a node would refuse when it declares the schema's parameters: rcl
+    reads ``4`` as an INTEGER and ``[1, 2]`` as an INTEGER_ARRAY, and rclpy will not set
+    a DOUBLE (DOUBLE_ARRAY) parameter from them (InvalidParameterTypeException). So a
+    file that flies offline also starts the nodes."""
+    pre = f'{where}: ' if where else ''
+    for group, values in raw.items():
+        if group in SELF_VALIDATING_NODES:
+            continue
+        for name, value in values.items():
+            if name not in _INDEX:
+                continue                      # validated_groups names unknown ones
+            spec = _INDEX[name][1]
+            if isinstance(spec.default, bool) or spec.choices or isinstance(spec.default, str):
+                continue
+            ints = (value if isinstance(value, list) else [value])
+            if any(isinstance(x, int) and not isinstance(x, bool) for x in ints):
+                shown = ([float(x) for x in value] if isinstance(value, list)
+                         else float(value))
+                kind = 'a DOUBLE_ARRAY' if isinstance(spec.default, list) else 'a DOUBLE'
+                raise ParameterError(
+                    f'{pre}{name}: {value!r} is an integer to ROS (rcl types a number '
+                    f'without a decimal point as INTEGER) and the node declares {name} as '
+                    f'{kind}, so it would refuse the file; write {shown!r}')
 
 
 def validate_value(name: str, value: Any) -> Any:
@@ -385,9 +410,9 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
                              k_p=ac['k_p'], kappa=ac['kappa'], p=ac['p'], eps=ac['eps'])
     if attitude.kappa <= 0.0 or attitude.k_p <= 0.0:
         raise ParameterError('kappa, k_p: must be positive')
-    for name in ('disturbance.seed', 'odom_noise.delay_steps'):
-        if float(sm[name]) != int(sm[name]):
-            raise ParameterError(f'{name}: must be a whole number, got {sm[name]}')
+    for key in ('disturbance.seed', 'odom_noise.delay_steps'):
+        if float(sm[key]) != int(sm[key]):
+            raise ParameterError(f'{key}: must be a whole number, got {sm[key]}')
     q0 = np.asarray(sm['initial.quat_wxyz'], dtype=float)
     if not np.linalg.norm(q0) > 0.0:
         raise ParameterError('initial.quat_wxyz: must be a non-zero quaternion')
@@ -433,5 +458,7 @@ def trajectory_config(gd: dict[str, Any]) -> dict:
 
 def load_scenario(path) -> Scenario:
     """Read and validate a scenario (ROS 2 parameter file). Errors name the field."""
-    groups = validated_groups(read_param_file(path))
+    raw = read_param_file(path)
+    check_ros_types(raw, str(path))
+    groups = validated_groups(raw)
     return scenario_from_flat(groups, name=Path(path).stem)
