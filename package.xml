@@ -27,12 +27,20 @@
   <exec_depend>trajectory_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ros2launch</exec_depend>
+  <!-- rosdep keys of rosdistro's rosdep/python.yaml: system packages (apt) -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <exec_depend>python3-pymavlink</exec_depend>
-  <exec_depend>python3-rosbags</exec_depend>
+  <!-- no system packages: rosdep's pip keys (on Ubuntu 24.04 rosdep's pip needs
+       PIP_BREAK_SYSTEM_PACKAGES=1, or install them in a venv: README "On a machine with
+       ROS 2"). Only mavlink_bridge needs pymavlink and only recorder/qgc-analyze rosbags;
+       without them those two exit with status 2 and one line saying what to install. -->
+  <exec_depend>python3-pymavlink-pip</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

@@ -17,15 +17,16 @@ from pathlib import Path
 
 def main(argv=None) -> int:
     from ..core.params import ParameterError
-    from .bag_analysis import AnalysisError, analyze_bag, default_scenario_path, recover_bag
+    from ..configs import resolve_scenario
+    from .bag_analysis import AnalysisError, analyze_bag, recover_bag
     from .plots import FIGURES
 
     ap = argparse.ArgumentParser(prog='qgc-analyze', description=__doc__.splitlines()[0])
     ap.add_argument('bag', help='bag directory (the recorder\'s output_dir)')
     ap.add_argument('--out', required=True, help='output directory')
     ap.add_argument('--scenario', default=None,
-                    help=f'scenario YAML with the vehicle parameters (default '
-                         f'{default_scenario_path()})')
+                    help='scenario YAML with the vehicle parameters, a path or a name in the '
+                         "package's config/ (default: paper_helix.yaml)")
     ap.add_argument('--namespace', default=None,
                     help='namespace of the vehicle (default: the only one with an odom topic)')
     ap.add_argument('--no-plots', action='store_true', help='skip the PNG figures')
@@ -35,9 +36,11 @@ def main(argv=None) -> int:
     try:
         if args.recover:
             print(f'qgc-analyze: complete bag written to {recover_bag(args.bag, args.recover)}')
-        metrics = analyze_bag(args.bag, args.out, scenario=args.scenario,
+        metrics = analyze_bag(args.bag, args.out, scenario=(
+                                  None if args.scenario is None
+                                  else resolve_scenario(args.scenario)),
                               namespace=args.namespace, plots=not args.no_plots)
-    except (AnalysisError, ParameterError, OSError) as exc:
+    except (AnalysisError, ParameterError, OSError) as exc:  # FileNotFoundError: no config
         print(f'qgc-analyze: {exc}', file=sys.stderr)
         return 2
     out = Path(args.out)

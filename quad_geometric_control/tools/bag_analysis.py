@@ -179,16 +179,9 @@ def recover_bag(src, dst=None, storage: str | None = None) -> Path:
 
 # -- the log ------------------------------------------------------------------------------
 def default_scenario_path() -> Path:
-    """config/paper_helix.yaml of the installed package, else of this source tree."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        p = Path(get_package_share_directory('quad_geometric_control')) / 'config' / \
-            'paper_helix.yaml'
-        if p.exists():
-            return p
-    except Exception:  # not installed with colcon: the source tree
-        pass
-    return Path(__file__).resolve().parents[2] / 'config' / 'paper_helix.yaml'
+    """config/paper_helix.yaml of this install (``configs.config_path``)."""
+    from ..configs import config_path
+    return config_path('paper_helix.yaml')
 
 
 def _namespace(contents: BagContents, namespace: str | None) -> str:

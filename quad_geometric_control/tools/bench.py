@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..configs import config_path
+
 
 def _median_us(fn, n: int, repeats: int = 5) -> float:
     best = []
@@ -94,10 +96,9 @@ def batch_figures(n: int = 10000, steps: int = 50, repeats: int = 2) -> dict:
     from ..core.batch import BatchClosedLoop, BatchState
     from ..core.params import load_scenario
     from ..core.so3 import exp_so3
-    cfg = Path(__file__).resolve().parents[2] / 'config'
     out = {}
     for name, f in (('paper', 'paper_helix.yaml'), ('tuned', 'helix_tuned.yaml')):
-        sc = load_scenario(str(cfg / f))
+        sc = load_scenario(config_path(f))
         rng = np.random.default_rng(0)
         st = BatchState.from_scenario(sc, n)
         st = BatchState(R=np.array([exp_so3(0.3 * rng.normal(size=3)) for _ in range(n)]),
@@ -229,8 +230,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='qgc-bench', description=__doc__.splitlines()[0])
     ap.add_argument('--json', action='store_true', help='one JSON object on the last line')
     ap.add_argument('--no-ros', action='store_true', help='core figures only')
-    ap.add_argument('--scenario', default=str(Path(__file__).resolve().parents[2] / 'config'
-                                              / 'paper_helix.yaml'))
+    ap.add_argument('--scenario', default=None,
+                    help='scenario of the graph figures (default: config/paper_helix.yaml)')
     ap.add_argument('--repeats', type=int, default=3,
                     help='bring-ups per graph figure; the median is reported (default 3)')
     ap.add_argument('--domain-id', type=int, default=None,
@@ -243,6 +244,8 @@ def main(argv=None) -> int:
     ap.add_argument('--batch-n', type=int, default=10000,
                     help='vehicles of the batch figure (default 10000)')
     args = ap.parse_args(argv)
+    if args.scenario is None:
+        args.scenario = str(config_path('paper_helix.yaml'))
     fig = core_figures(args.scenario)
     single = ['controller_step_us', 'controller_step_median_us', 'lgvi_step_us',
               'lgvi_explicit_step_us', 'closed_loop_step_median_us', 'closed_loop_step_us',

@@ -254,7 +254,9 @@ def main(argv=None) -> int:
                          'tool of yours) before leaving t_0')
     args = ap.parse_args(argv)
 
+    from ..configs import resolve_scenario
     from ..core.params import ParameterError, load_scenario
+    args.scenario = str(resolve_scenario(args.scenario))
     try:
         sc = load_scenario(args.scenario)
     except ParameterError as exc:
@@ -290,6 +292,12 @@ def main(argv=None) -> int:
         end_node = 'mavlink_bridge'
     if not args.no_record:
         names.insert(0, 'recorder')
+    from ..ros.entry import OPTIONAL, missing_dependency
+    for n in names:
+        message = missing_dependency(n) if n in OPTIONAL else None
+        if message:
+            print(f'qgc-bringup: {message}', file=sys.stderr)
+            return 2
     procs = []
     for n in names:
         params = {}

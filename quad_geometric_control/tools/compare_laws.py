@@ -31,14 +31,16 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / 'config'
+from ..configs import config_path
 
 
-def courses(config_dir=CONFIG_DIR) -> dict:
+
+def courses(config_dir=None) -> dict:
     """{name: Scenario} of the three courses (module docstring)."""
     from ..core.params import load_scenario, read_param_file, scenario_from_flat, validated_groups
     from ..core.trajectory import trajectory_from_config
 
+    config_dir = Path(config_dir) if config_dir else config_path('paper_helix.yaml').parent
     out = {'helix (paper gains)': load_scenario(config_dir / 'paper_helix.yaml'),
            'helix (tuned)': load_scenario(config_dir / 'helix_tuned.yaml')}
     enu = np.asarray(yaml.safe_load((config_dir / 'waypoints_square.yaml').read_text())
@@ -81,7 +83,7 @@ def row_metrics(log: dict, m: dict, transient: float) -> dict:
             'saturated_pct': 100.0 * m.get('saturated_fraction', 0.0)}
 
 
-def compare(transient: float = 2.0, config_dir=CONFIG_DIR):
+def compare(transient: float = 2.0, config_dir=None):
     """Fly every course with every law. Returns (rows, logs, matched-gain info)."""
     from ..core.lee_control import LEE_NOMINAL
     from .doa_study import matched_lee_gains

@@ -41,10 +41,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..configs import config_path
 from .sim_cli import ProgressBar
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / 'config'
-DEFAULT_CONFIG = CONFIG_DIR / 'waypoint_flight.yaml'
+DEFAULT_CONFIG = 'waypoint_flight.yaml'     # in the package's config/ (configs.py)
 LAWS = ('finite_time', 'lee')
 BINS_DEG = (0.0, 90.0, 150.0, 179.0, 179.9, 180.0 + 1e-9)
 
@@ -54,6 +54,8 @@ def study_scenario(config=DEFAULT_CONFIG, reference: str = 'hover', c_tauf: floa
     """The scenario of the study: ``config`` with the reference, c_τf and horizon set."""
     from ..core.params import read_param_file, scenario_from_flat, validated_groups
 
+    if config == DEFAULT_CONFIG or (not Path(config).exists() and Path(config).name == config):
+        config = config_path(str(config))          # a bare name: the package's config/
     raw = read_param_file(config)
     if c_tauf is not None:
         raw.setdefault('shared', {})['vehicle.c_tauf'] = float(c_tauf)

@@ -82,12 +82,9 @@ CASES = (
 
 
 def config_dir() -> Path:
-    """The package's config/ (source tree first, then the installed share directory)."""
-    here = Path(__file__).resolve().parents[2] / 'config'
-    if (here / 'paper_helix.yaml').exists():
-        return here
-    from ament_index_python.packages import get_package_share_directory
-    return Path(get_package_share_directory('quad_geometric_control')) / 'config'
+    """The package's config/ of this install (``configs.config_path``)."""
+    from ..configs import config_path
+    return config_path('paper_helix.yaml').parent
 
 
 def base_groups(name: str, cfg_dir: Path | None = None) -> dict:

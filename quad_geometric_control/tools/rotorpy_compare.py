@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..configs import config_path
+
 __all__ = ['rotorpy_available', 'helix_flat_output', 'rotorpy_step_cost', 'ours_step_cost',
            'compare']
 
@@ -103,7 +105,7 @@ def ours_step_cost(steps: int, scenario: str | None = None) -> dict:
     the same figures as :func:`rotorpy_step_cost`."""
     from ..core.closed_loop import build_stages, initial_state
     from ..core.params import load_scenario
-    path = scenario or str(Path(__file__).resolve().parents[2] / 'config' / 'paper_helix.yaml')
+    path = scenario or config_path('paper_helix.yaml')
     sc = load_scenario(path)
     sc = replace(sc, sim=replace(sc.sim, h=H, integrator='implicit'))
     st = build_stages(sc)

@@ -44,17 +44,18 @@ def write_results(out: Path, log: dict, metrics: dict) -> None:
 
 def main(argv=None) -> int:
     from ..core.closed_loop import realtime_factor, run_closed_loop
+    from ..configs import resolve_scenario
     from ..core.params import ParameterError, load_scenario
     from .plots import write_figures
 
     ap = argparse.ArgumentParser(prog='qgc-sim', description=__doc__.splitlines()[0])
-    ap.add_argument('scenario', help='scenario YAML (a ROS 2 parameter file), e.g. '
-                                     'config/paper_helix.yaml')
+    ap.add_argument('scenario', help='scenario YAML (a ROS 2 parameter file): a path, or a '
+                                     "name in the package's config/ (paper_helix.yaml)")
     ap.add_argument('--out', required=True, help='output directory')
     ap.add_argument('--no-plots', action='store_true', help='skip the PNG figures')
     args = ap.parse_args(argv)
     try:
-        sc = load_scenario(args.scenario)
+        sc = load_scenario(resolve_scenario(args.scenario))
     except ParameterError as exc:
         print(f'qgc-sim: {exc}', file=sys.stderr)
         return 2

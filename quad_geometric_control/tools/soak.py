@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..configs import config_path
+
 SAMPLE_S = 5.0
 
 
@@ -46,13 +48,15 @@ def children(pid: int) -> dict[int, str]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='qgc-soak', description=__doc__.splitlines()[0])
-    ap.add_argument('--scenario', default=str(Path(__file__).resolve().parents[2] / 'config'
-                                              / 'paper_helix.yaml'))
+    ap.add_argument('--scenario', default=None,
+                    help='scenario (default: config/paper_helix.yaml)')
     ap.add_argument('--sim-minutes', type=float, default=10.0)
     ap.add_argument('--mode', choices=('lockstep', 'free_running'), default='lockstep')
     ap.add_argument('--out', required=True)
     ap.add_argument('--domain-id', type=int, default=97)
     args = ap.parse_args(argv)
+    if args.scenario is None:
+        args.scenario = str(config_path('paper_helix.yaml'))
     out = Path(args.out)
     duration = args.sim_minutes * 60.0
     cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup', args.scenario, '--out',
