@@ -1,34 +1,107 @@
-"""ros2 launch quad_geometric_control helix.launch.py [scenario:=...] [namespace:=/uav1]
+"""ros2 launch quad_geometric_control helix.launch.py [scenario:=FILE] [plant:=sim|mavlink]
+[mode:=lockstep|free_running] [namespace:=/uav1] [record:=true|false]
+[storage:=mcap|sqlite3] [bag_dir:=DIR] [test_vehicle:=true|false]
 
-The same graph qgc-bringup starts: guidance, position_control, attitude_control, mixer,
-simulator and recorder, each its own process, all with the scenario parameter file.
+The graph qgc-bringup starts (tools/bringup.py), each node its own process with the
+scenario as its parameter file:
+
+* plant:=sim (default): guidance, position_control, attitude_control, mixer and the LGVI
+  simulator; the simulator's start gate (bringup.start_gate) holds t_0 until every stage
+  and the recorder subscribe, so the bag has every step;
+* plant:=mavlink: guidance, position_control and mavlink_bridge on the wall clock (PX4
+  runs attitude control and mixing); a PX4 SITL on UDP 14540, or with test_vehicle:=true
+  the project's PX4-like test vehicle (qgc-vehicle);
+* record:=true (default): the recorder, into bag_dir (default ``qgc_bag_<time>_<pid>``,
+  a new directory per launch: the recorder refuses an existing one);
+* the end of the run (the simulator, or the bridge, exiting) shuts the whole launch down.
 """
 import os
+import time
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument
-from launch.substitutions import LaunchConfiguration
+from launch.actions import (DeclareLaunchArgument, EmitEvent, ExecuteProcess, OpaqueFunction,
+                            RegisterEventHandler)
+from launch.conditions import IfCondition
+from launch.event_handlers import OnProcessExit
+from launch.events import Shutdown
+from launch.substitutions import (AndSubstitution, EqualsSubstitution, LaunchConfiguration,
+                                  PythonExpression)
 from launch_ros.actions import Node
 
-NODES = ('guidance', 'position_control', 'attitude_control', 'mixer', 'simulator')
+from quad_geometric_control.tools.bringup import start_gate, vehicle_command
+
+PACKAGE = 'quad_geometric_control'
+ARGUMENTS = {   # name: (default, description, choices)
+    'scenario': (os.path.join(get_package_share_directory(PACKAGE), 'config',
+                              'paper_helix.yaml'), 'scenario (ROS 2 parameter file)', None),
+    'plant': ('sim', 'the LGVI simulator or a PX4 vehicle over MAVLink', ['sim', 'mavlink']),
+    'mode': ('lockstep', "simulator mode (plant:=sim)", ['lockstep', 'free_running']),
+    'namespace': ('', 'namespace of every node, e.g. /uav1', None),
+    'record': ('true', 'record a bag', ['true', 'false']),
+    'storage': ('mcap', 'bag storage', ['mcap', 'sqlite3']),
+    # evaluated when the launch file is loaded: one new directory per launch
+    'bag_dir': (f'qgc_bag_{time.strftime("%Y%m%d_%H%M%S")}_{os.getpid()}',
+                'bag directory (must not exist)', None),
+    'test_vehicle': ('false', 'plant:=mavlink: start the PX4-like test vehicle instead of '
+                     'flying a PX4 SITL', ['true', 'false']),
+}
+
+
+def _node(executable, condition, *extra_params):
+    return Node(package=PACKAGE, executable=executable, name=executable,
+                namespace=LaunchConfiguration('namespace'),
+                parameters=[LaunchConfiguration('scenario'), *extra_params],
+                output='screen', condition=condition)
+
+
+def _test_vehicle(context):
+    """plant:=mavlink test_vehicle:=true: qgc-vehicle with the scenario's mass and the
+    bridge's thrust model, as qgc-bringup starts it."""
+    from quad_geometric_control.core.params import load_scenario
+    path = LaunchConfiguration('scenario').perform(context)
+    return [ExecuteProcess(cmd=vehicle_command(14540, load_scenario(path), path),
+                           name='vehicle', output='screen')]
 
 
 def generate_launch_description():
-    share = get_package_share_directory('quad_geometric_control')
-    scenario = LaunchConfiguration('scenario')
-    namespace = LaunchConfiguration('namespace')
-    record = LaunchConfiguration('bag_dir')
-    actions = [
-        DeclareLaunchArgument('scenario',
-                              default_value=os.path.join(share, 'config', 'paper_helix.yaml')),
-        DeclareLaunchArgument('namespace', default_value=''),
-        DeclareLaunchArgument('bag_dir', default_value='qgc_bag'),
+    arg = {name: LaunchConfiguration(name) for name in ARGUMENTS}
+    sim = IfCondition(EqualsSubstitution(arg['plant'], 'sim'))
+    mavlink = IfCondition(EqualsSubstitution(arg['plant'], 'mavlink'))
+    gate_on, gate_off = start_gate(record=True), start_gate(record=False)
+    recording = EqualsSubstitution(arg['record'], 'true')
+
+    def when_recording(on, off):
+        return PythonExpression([repr(on), ' if ', "'", arg['record'], "' == 'true' else ",
+                                 repr(off)])
+
+    simulator = _node('simulator', sim, {
+        'mode': arg['mode'],
+        'start_gate': when_recording(gate_on['start_gate'], gate_off['start_gate']),
+        'start_settle_s': when_recording(gate_on['start_settle_s'],
+                                         gate_off['start_settle_s'])})
+    wall_clock = {'use_sim_time': False}           # PX4 runs in real time: no /clock
+    bridge = _node('mavlink_bridge', mavlink, wall_clock)
+    actions = [DeclareLaunchArgument(name, default_value=default, description=text,
+                                     **({'choices': choices} if choices else {}))
+               for name, (default, text, choices) in ARGUMENTS.items()]
+    actions += [
+        _node('recorder', IfCondition(recording),
+              {'output_dir': arg['bag_dir'], 'storage': arg['storage']}),
+        _node('guidance', sim),
+        _node('guidance', mavlink, wall_clock, {'trajectory.start': 'first_odometry'}),
+        _node('position_control', sim),
+        _node('position_control', mavlink, wall_clock),
+        _node('attitude_control', sim),
+        _node('mixer', sim),
+        simulator,
+        bridge,
+        OpaqueFunction(function=_test_vehicle, condition=IfCondition(AndSubstitution(
+            EqualsSubstitution(arg['plant'], 'mavlink'), arg['test_vehicle']))),
     ]
-    actions += [Node(package='quad_geometric_control', executable=n, name=n,
-                     namespace=namespace, parameters=[scenario], output='screen')
-                for n in NODES]
-    actions.append(Node(package='quad_geometric_control', executable='recorder', name='recorder',
-                        namespace=namespace, parameters=[scenario, {'output_dir': record}],
-                        output='screen'))
+    # the end of the run ends the launch (the recorder closes its bag on SIGINT)
+    actions += [RegisterEventHandler(OnProcessExit(
+        target_action=end, on_exit=[EmitEvent(event=Shutdown(reason=f'{who} finished the '
+                                                             'run'))]))
+        for who, end in (('simulator', simulator), ('mavlink_bridge', bridge))]
     return LaunchDescription(actions)

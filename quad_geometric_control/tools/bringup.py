@@ -193,6 +193,18 @@ class Supervisor:
                 p.popen.wait()
 
 
+def start_gate(record: bool, extra_odom: int = 0) -> dict:
+    """The simulator's ``start_gate`` and ``start_settle_s`` for the sim-plant graph: it
+    leaves t_0 only when every stage (and the recorder, if ``record``) subscribes to its
+    inputs (odom: guidance, position_control, attitude_control; one reader of each other
+    chain topic), then waits ``start_settle_s`` for the rest of the discovery. Used by
+    bring-up and launch/helix.launch.py."""
+    rec = 1 if record else 0
+    gate = (f'odom:{3 + rec + extra_odom},reference:{1 + rec},attitude_target:{1 + rec},'
+            f'wrench_cmd:{1 + rec},rotor_cmd:{1 + rec}')
+    return {'start_gate': gate, 'start_settle_s': 1.0 if rec else 0.0}
+
+
 def graph_env(domain_id: int | None = None) -> dict:
     env = dict(os.environ)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -280,10 +292,8 @@ def main(argv=None) -> int:
     if args.duration is not None:
         sim_params['duration'] = float(args.duration)
     # Leave t_0 only when every stage (and the recorder) subscribes to its inputs.
-    rec = 0 if args.no_record else 1
-    sim_params['start_gate'] = (f'odom:{3 + rec + args.extra_odom_subscribers},reference:{1 + rec},attitude_target:{1 + rec},'
-                                f'wrench_cmd:{1 + rec},rotor_cmd:{1 + rec}')
-    sim_params['start_settle_s'] = 1.0 if rec else 0.0
+    sim_params.update(start_gate(record=not args.no_record,
+                                 extra_odom=args.extra_odom_subscribers))
     if args.plant == 'sim':
         names = ['guidance', 'position_control', 'attitude_control', 'mixer', 'simulator']
         end_node = 'simulator'
