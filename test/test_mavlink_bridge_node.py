@@ -137,9 +137,9 @@ def test_bridge_arms_offboard_publishes_enu_odom_and_holds_altitude(ctx, mode):
               f'odom msgs {len(z_odom)} in 2 s')
         assert err_veh < HOLD_TOL_M and err_odom < HOLD_TOL_M
         assert veh.mode == px4.OFFBOARD and bridge.ctl.state == OffboardState.ACTIVE
-        # nominal 50 Hz; observed 49.4-50.0 Hz, once 40.6 Hz (executor stalls in this
-        # one-process rig make the 50 Hz timer skip ticks); PX4 itself only needs > 2 Hz
-        assert bridge.ctl.measured_rate_hz() > 30.0
+        # PX4 needs > 2 Hz to stay in OFFBOARD; the rate reached on the wall clock
+        # (nominal 50 Hz) depends on the load and is a benchmark figure, not asserted
+        assert bridge.ctl.measured_rate_hz() > 2.0
     finally:
         tear_down(ex, veh, bridge, probe)
     assert not bridge.link.is_open

@@ -1,0 +1,149 @@
+"""launch/helix.launch.py starts what qgc-bringup starts.
+
+``launch`` and ``launch_ros`` are not on PyPI (no ``ros-launch*`` / ``ros-jazzy-launch*``
+wheels), so here the file is checked from its syntax tree: its arguments, the nodes of
+each plant, that every parameter it passes is one the node declares, the start gate, a
+new bag directory per launch and the shutdown at the end of the run. Where launch_ros is
+importable (a ROS 2 install) the description is also generated and walked.
+"""
+from __future__ import annotations
+
+import ast
+import importlib.util
+import re
+from pathlib import Path
+
+import pytest
+
+from quad_geometric_control.core.params import SCHEMA
+from quad_geometric_control.tools.bringup import start_gate
+
+REPO = Path(__file__).resolve().parents[1]
+LAUNCH = REPO / 'launch' / 'helix.launch.py'
+TREE = ast.parse(LAUNCH.read_text())
+SIM_GRAPH = {'recorder', 'guidance', 'position_control', 'attitude_control', 'mixer',
+             'simulator'}
+MAVLINK_GRAPH = {'recorder', 'guidance', 'position_control', 'mavlink_bridge'}
+# each node's own parameter group in core/params.py (recorder and bridge declare theirs)
+GROUP = {'guidance': 'guidance', 'position_control': 'position_control',
+         'attitude_control': 'attitude_control', 'mixer': None, 'simulator': 'simulator'}
+
+
+def _arguments() -> dict:
+    (node,) = [n for n in ast.walk(TREE) if isinstance(n, ast.Assign)
+               and any(getattr(t, 'id', '') == 'ARGUMENTS' for t in n.targets)]
+    return {k.value: v for k, v in zip(node.value.keys, node.value.values)}
+
+
+def _node_calls() -> list[tuple[str, str, list[str]]]:
+    """(executable, condition variable, parameter names) of every ``_node(...)``."""
+    out = []
+    for n in ast.walk(TREE):
+        if isinstance(n, ast.Call) and getattr(n.func, 'id', '') == '_node':
+            exe, cond = n.args[0].value, n.args[1]
+            cond = cond.id if isinstance(cond, ast.Name) else ast.unparse(cond)
+            names = [k.value for d in n.args[2:] if isinstance(d, ast.Dict)
+                     for k in d.keys]
+            names += [k for d in n.args[2:] if isinstance(d, ast.Name)
+                      for k in _dict_named(d.id)]
+            out.append((exe, cond, names))
+    return out
+
+
+def _dict_named(name: str) -> list[str]:
+    (node,) = [n for n in ast.walk(TREE) if isinstance(n, ast.Assign)
+               and any(getattr(t, 'id', '') == name for t in n.targets)]
+    return [k.value for k in node.value.keys]
+
+
+def _declared(executable: str) -> set[str]:
+    if executable in GROUP:
+        groups = ['shared'] + ([GROUP[executable]] if GROUP[executable] else [])
+        return {s.name for g in groups for s in SCHEMA[g]} | {'use_sim_time'}
+    src = (REPO / 'quad_geometric_control' / 'ros' / f'{executable}_node.py').read_text()
+    found = set(re.findall(r"declare_parameter\(\s*'([\w.]+)'", src))
+    found |= set(re.findall(r"^\s*\('([\w.]+)',", src, re.M))      # PARAMETERS tables
+    return found | {'use_sim_time'}
+
+
+def test_arguments_are_those_of_bringup():
+    args = _arguments()
+    assert {'scenario', 'plant', 'mode', 'namespace', 'record', 'storage', 'bag_dir',
+            'test_vehicle'} <= set(args)
+    choices = {k: ast.literal_eval(v.elts[2]) for k, v in args.items()}
+    assert choices['plant'] == ['sim', 'mavlink']
+    assert choices['mode'] == ['lockstep', 'free_running']
+    assert choices['storage'] == ['mcap', 'sqlite3']
+    assert choices['record'] == ['true', 'false']
+    # bag_dir: a new directory per launch (time and process id), the recorder refuses
+    # an existing one
+    default = ast.unparse(args['bag_dir'].elts[0])
+    assert 'time.strftime' in default and 'os.getpid()' in default
+
+
+def test_each_plant_starts_the_nodes_bringup_starts():
+    calls = _node_calls()
+    plant = {'sim': set(), 'mavlink': set()}
+    for exe, cond, _ in calls:
+        if cond in plant:
+            plant[cond].add(exe)
+        else:
+            assert exe == 'recorder' and cond.startswith('IfCondition(recording')
+            plant['sim'].add(exe)
+            plant['mavlink'].add(exe)
+    assert plant['sim'] == SIM_GRAPH
+    assert plant['mavlink'] == MAVLINK_GRAPH
+    # every executable is one setup.py installs for ros2 run
+    setup = (REPO / 'setup.py').read_text()
+    for exe, _, _ in calls:
+        assert f"('{exe}', 'quad_geometric_control.ros." in setup, exe
+
+
+def test_every_parameter_passed_is_declared_by_its_node():
+    for exe, _, names in _node_calls():
+        unknown = set(names) - _declared(exe)
+        assert not unknown, (exe, unknown)
+    sim = [names for exe, _, names in _node_calls() if exe == 'simulator'][0]
+    assert {'mode', 'start_gate', 'start_settle_s'} <= set(sim)
+    rec = [names for exe, _, names in _node_calls() if exe == 'recorder'][0]
+    assert set(rec) == {'output_dir', 'storage'}
+
+
+def test_start_gate_is_bringups():
+    src = LAUNCH.read_text()
+    assert 'from quad_geometric_control.tools.bringup import start_gate' in src
+    assert 'start_gate(record=True), start_gate(record=False)' in src
+    # the gate counts every reader of the chain: 3 stages read odom, one reads each other
+    # topic, and the recorder reads them all
+    assert start_gate(True)['start_gate'] == ('odom:4,reference:2,attitude_target:2,'
+                                              'wrench_cmd:2,rotor_cmd:2')
+    assert start_gate(False) == {'start_gate': 'odom:3,reference:1,attitude_target:1,'
+                                               'wrench_cmd:1,rotor_cmd:1',
+                                 'start_settle_s': 0.0}
+
+
+def test_the_end_of_the_run_shuts_the_launch_down():
+    handlers = [n for n in ast.walk(TREE) if isinstance(n, ast.Call)
+                and getattr(n.func, 'id', '') == 'OnProcessExit']
+    assert len(handlers) == 1
+    text = ast.unparse(handlers[0])
+    assert 'target_action=end' in text and 'Shutdown(' in text
+    loop = ast.unparse([n for n in ast.walk(TREE) if isinstance(n, ast.ListComp)
+                        and 'OnProcessExit' in ast.unparse(n)][0])
+    assert "('simulator', simulator)" in loop and "('mavlink_bridge', bridge)" in loop
+
+
+def test_launch_description_where_launch_ros_is_installed():
+    pytest.importorskip('launch_ros', reason='launch_ros is not on PyPI: no ROS 2 install')
+    from launch import LaunchDescription
+    from launch.actions import DeclareLaunchArgument
+    from launch_ros.actions import Node
+    spec = importlib.util.spec_from_file_location('helix_launch', LAUNCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    ld = mod.generate_launch_description()
+    assert isinstance(ld, LaunchDescription)
+    names = {e.name for e in ld.entities if isinstance(e, DeclareLaunchArgument)}
+    assert set(_arguments()) == names
+    nodes = [e for e in ld.entities if isinstance(e, Node)]
+    assert len(nodes) == len(_node_calls())
