@@ -161,12 +161,25 @@ class _Scalar:
         self.line = ev.start_mark.line + 1
 
 
-class _Seq(list):
-    line = 0
+class _Collection(list):
+    def __init__(self, ev):
+        super().__init__()
+        self.line = ev.start_mark.line + 1
 
 
-class _Map(list):   # [(key _Scalar, value node)], in file order
-    line = 0
+class _Seq(_Collection):
+    pass
+
+
+class _Map(_Collection):   # [(key _Scalar, value node)], in file order
+    pass
+
+
+def _until(events, end_type):
+    """Iterate until the next event is ``end_type``, then consume it."""
+    while not isinstance(events.peek(), end_type):
+        yield
+    next(events)
 
 
 def _tree(events, where: str):
@@ -178,27 +191,19 @@ def _tree(events, where: str):
     if isinstance(ev, yaml.ScalarEvent):
         return _Scalar(ev)
     if isinstance(ev, yaml.SequenceStartEvent):
-        seq = _Seq()
-        seq.line = ev.start_mark.line + 1
-        while True:
-            nxt = _peek(events)
-            if isinstance(nxt, yaml.SequenceEndEvent):
-                next(events)
-                return seq
+        seq = _Seq(ev)
+        for _ in _until(events, yaml.SequenceEndEvent):
             seq.append(_tree(events, where))
+        return seq
     if isinstance(ev, yaml.MappingStartEvent):
-        mp = _Map()
-        mp.line = ev.start_mark.line + 1
-        while True:
-            nxt = _peek(events)
-            if isinstance(nxt, yaml.MappingEndEvent):
-                next(events)
-                return mp
+        mp = _Map(ev)
+        for _ in _until(events, yaml.MappingEndEvent):
             key = _tree(events, where)
             if not isinstance(key, _Scalar):
                 raise ParamFileError(f'{where}: Sequences cannot be key at line {key.line} '
                                      '(rcl): a key must be a plain name')
             mp.append((key, _tree(events, where)))
+        return mp
     raise ParamFileError(f'{where}: unexpected YAML event {type(ev).__name__}')
 
 
@@ -216,10 +221,6 @@ class _Peekable:
         if not self._buf:
             self._buf.append(next(self._it))
         return self._buf[-1]
-
-
-def _peek(events):
-    return events.peek()
 
 
 def _param_value(node, name: str, where: str) -> Any:
