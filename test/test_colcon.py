@@ -60,14 +60,16 @@ def test_share_found_through_ament_index(install):
 
 def test_installed_executable_runs(install):
     site = next(install.glob('lib/python3*/site-packages'))
-    env = graph_env(fresh_domain_id())
+    domain = fresh_domain_id()
+    env = graph_env(domain)
     env['PYTHONPATH'] = str(site)
     cfg = install / 'share' / 'quad_geometric_control' / 'config' / 'paper_helix.yaml'
     p = subprocess.Popen([str(install / 'lib' / 'quad_geometric_control' / 'mixer'),
                           '--ros-args', '--params-file', str(cfg)], env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=install)
-    time.sleep(2.0)
-    assert p.poll() is None, p.stdout.read()
+    # up when it is in the graph (not after a fixed sleep: a loaded machine may still be
+    # importing numpy after seconds, and SIGINT there is a KeyboardInterrupt traceback)
+    assert _node_appears(domain, 'mixer', p, timeout_s=120.0), p.stdout.read()
     p.send_signal(signal.SIGINT)
     out, _ = p.communicate(timeout=15)
     assert p.returncode == 0, out
@@ -75,6 +77,24 @@ def test_installed_executable_runs(install):
     r = subprocess.run([sys.executable, '-c', 'import quad_geometric_control as q;print(q.__file__)'],
                        env=env, capture_output=True, text=True, timeout=30, cwd=install)
     assert str(site) in r.stdout
+
+
+def _node_appears(domain: int, name: str, proc, timeout_s: float) -> bool:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.node import Node
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    try:
+        probe = Node('colcon_probe', context=ctx)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and proc.poll() is None:
+            if name in probe.get_node_names():
+                return True
+            time.sleep(0.1)
+        return False
+    finally:
+        rclpy.shutdown(context=ctx)
 
 
 def test_launch_file_compiles_and_loads():

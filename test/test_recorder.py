@@ -99,6 +99,18 @@ def wait_for(pred, timeout_s: float, probe=None) -> bool:
     return pred()
 
 
+def wait_until_quiet(probe, quiet_s: float = 1.0, timeout_s: float = 60.0) -> int:
+    """Spin ``probe`` until no new /clock arrived for ``quiet_s`` (a paused simulator's
+    last messages have all been delivered, however loaded the machine); its /clock."""
+    last, t_last = probe.sim_ns(), time.monotonic()
+    deadline = t_last + timeout_s
+    while time.monotonic() < deadline and time.monotonic() - t_last < quiet_s:
+        probe.spin(0.05)
+        if probe.sim_ns() != last:
+            last, t_last = probe.sim_ns(), time.monotonic()
+    return last
+
+
 def stop(p: subprocess.Popen, sig=signal.SIGINT, timeout_s: float = 15.0) -> int:
     if p.poll() is None:
         p.send_signal(sig)
@@ -354,10 +366,9 @@ def test_signals_mid_flight_leave_readable_bags(tmp_path, fast_discovery):
         wait_for(lambda: False, 0.3, probe)
         # 2. SIGINT / SIGTERM with the simulator paused (SIGSTOP), so that "the simulator's
         #    time at the signal" is one number: the stamp of the last odom it published,
-        #    which the probe has had time to receive
+        #    which the probe has received once its input is quiet
         sim.send_signal(signal.SIGSTOP)
-        wait_for(lambda: False, 0.5, probe)
-        t_stop = probe.sim_ns()
+        t_stop = wait_until_quiet(probe)
         procs['int_mcap'].send_signal(signal.SIGINT)
         procs['term_sqlite'].send_signal(signal.SIGTERM)
         rcs = {n: p.wait(timeout=15) for n, p in procs.items()}
