@@ -180,3 +180,16 @@ def test_accepted_forms_agree_with_rcl(tmp_path, value, want):
 def test_rejected_forms_agree_with_rcl(tmp_path, value, message):
     got = _rcl_read(tmp_path, _doc(value))
     assert got[0] == 'rejected', got
+
+
+def test_dump_reads_back_to_the_same_values_and_types(tmp_path):
+    from quad_geometric_control.core.param_yaml import dump_ros_params
+    nodes = {'/**': {'h': 0.01, 'vehicle.mass': 4.0, 'vehicle.k_f': 2.5e-5, 'n': 4,
+                     'flag': True, 'name': '1.0e6', 'word': 'yes', 'xs': [1.0, 2.0e6]},
+             '/**/guidance': {'trajectory.type': 'helix', 'big': 1.0e300}}
+    back = parse_ros_params(dump_ros_params(nodes))
+    assert _same(back, nodes), back
+    # strings PyYAML would leave plain although rcl reads them as numbers
+    for text in ('1.0e6', '08', '0x1p3', 'nan', '1e-3'):
+        assert _same(parse_ros_params(dump_ros_params({'/**': {'s': text}})),
+                     {'/**': {'s': text}}), text

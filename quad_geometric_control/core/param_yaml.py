@@ -314,3 +314,36 @@ def read_ros_param_file(path) -> dict[str, dict[str, Any]]:
     except OSError as exc:
         raise ParamFileError(f'{path}: cannot read parameter file: {exc}') from exc
     return parse_ros_params(text, str(path))
+
+
+def dump_ros_params(nodes: dict[str, dict[str, Any]]) -> str:
+    """{node path: {dotted name: value}} → a parameter file rcl reads back to the same
+    values and types (the inverse of :func:`parse_ros_params`): dotted names nest,
+    floats keep a decimal point or an exponent (``4.0``, ``1e-06``: R5), strings that
+    look like numbers or booleans are quoted (R2)."""
+    doc: dict = {}
+    for node, params in nodes.items():
+        nested: dict = {}
+        for name, value in params.items():
+            d = nested
+            *parents, leaf = name.split('.')
+            for part in parents:
+                d = d.setdefault(part, {})
+            d[leaf] = value
+        doc[node] = {PARAMS_KEY: nested}
+    return yaml.dump(doc, Dumper=_RclDumper, sort_keys=False)
+
+
+class _RclDumper(yaml.SafeDumper):
+    """SafeDumper whose plain strings are the ones rcl reads back as strings: PyYAML
+    leaves ``1.0e6`` or ``08`` unquoted (not numbers in YAML 1.1), rcl would read them
+    as doubles."""
+
+
+def _represent_str(dumper, value: str):
+    plain = scalar_value(value)
+    style = None if isinstance(plain, str) and plain == value else "'"
+    return dumper.represent_scalar('tag:yaml.org,2002:str', value, style=style)
+
+
+_RclDumper.add_representer(str, _represent_str)

@@ -151,8 +151,7 @@ def graph_figures(scenario: str, duration: float, h: float, mode: str,
     import os
     import re
 
-    import yaml
-
+    from ..core.param_yaml import dump_ros_params, read_ros_param_file
     from .bringup import main as bringup
     old_executor = os.environ.get('QGC_EXECUTOR')
     if executor:
@@ -160,9 +159,10 @@ def graph_figures(scenario: str, duration: float, h: float, mode: str,
     try:
         with tempfile.TemporaryDirectory() as d:
             merged = Path(d) / 'scenario.yaml'
-            doc = yaml.safe_load(Path(scenario).read_text())
-            doc['/**']['ros__parameters']['h'] = float(h)
-            merged.write_text(yaml.safe_dump(doc))
+            # read and written as rcl does (a PyYAML round trip would quote 1.0e6)
+            doc = read_ros_param_file(scenario)
+            doc.setdefault('/**', {})['h'] = float(h)
+            merged.write_text(dump_ros_params(doc))
             argv = [str(merged), '--out', str(Path(d) / 'run'), '--no-record', '--duration',
                     str(duration), '--mode', mode, '--timeout', '300']
             if domain_id is not None:

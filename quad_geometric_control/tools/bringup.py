@@ -106,16 +106,9 @@ def node_command(name: str, scenario: str, namespace: str, params: dict,
 
 def write_override_file(path: Path, node_name: str, params: dict) -> Path:
     """A ROS 2 parameter file holding ``params`` for ``/**/node_name``."""
-    import yaml
+    from ..core.param_yaml import dump_ros_params
     path.parent.mkdir(parents=True, exist_ok=True)
-    nested: dict = {}
-    for key, value in params.items():
-        d = nested
-        parts = key.split('.')
-        for part in parts[:-1]:
-            d = d.setdefault(part, {})
-        d[parts[-1]] = value
-    path.write_text(yaml.safe_dump({f'/**/{node_name}': {'ros__parameters': nested}}))
+    path.write_text(dump_ros_params({f'/**/{node_name}': params}))
     return path
 
 
