@@ -154,14 +154,17 @@ def test_waypoint_flight_replan_and_rejection(tmp_path, domain):
     stamps = sorted(probe.ref)
     refs = [probe.ref[s] for s in stamps]
     # reference continuity across both replans: position, velocity, acceleration change by
-    # no more than what one step of bounded jerk allows
+    # no more than what one step of bounded jerk allows (between consecutive steps: the
+    # writer keeps its last 10 samples (qos.STATE) and the probe is not in the lockstep
+    # loop, so a loaded probe can miss some; a difference across a gap is not one step's)
     v = np.array([r.v for r in refs])
     a = np.array([r.a for r in refs])
     b = np.array([r.b for r in refs])
     h = 0.01
-    assert np.max(np.linalg.norm(np.diff(b, axis=0), axis=1)) < 1.5 * 1.5 * h
-    assert np.max(np.linalg.norm(np.diff(v, axis=0), axis=1)) < 2.0 * 1.5 * h
-    assert np.max(np.linalg.norm(np.diff(a, axis=0), axis=1)) < 0.2
+    one_step = np.diff(np.array(stamps)) == int(round(h * 1e9))
+    assert one_step.mean() > 0.5, one_step.mean()
+    for x, bound in ((b, 1.5 * 1.5 * h), (v, 2.0 * 1.5 * h), (a, 0.2)):
+        assert np.max(np.linalg.norm(np.diff(x, axis=0), axis=1)[one_step]) < bound
     # the first plan's waypoints before the replan were passed
     odom_stamps = sorted(s for s in probe.odom if cv.ns_to_s(s) <= cv.ns_to_s(max(stamps)))
     pos = np.array([probe.odom[s].b for s in odom_stamps])

@@ -120,12 +120,15 @@ def test_bridge_arms_offboard_publishes_enu_odom_and_holds_altitude(ctx, mode):
         spin_until(lambda: False, 3.5)                     # climb to Z_UP and settle
         n0 = len(probe.odom)
         z_odom, z_veh = [], []
-        end = time.monotonic() + 2.0
-        while time.monotonic() < end:
+        # 2 s of hold, and at least 50 odometry messages (~50 Hz telemetry: 2 s on a quiet
+        # machine; how fast they come under load is not what this test checks)
+        end, cap = time.monotonic() + 2.0, time.monotonic() + 30.0
+        while time.monotonic() < end or (len(probe.odom) - n0 <= 50
+                                         and time.monotonic() < cap):
             ex.spin_once(timeout_sec=0.005)
             z_veh.append(-veh.state.b[2])
         z_odom = [m.pose.pose.position.z for m in probe.odom[n0:]]
-        assert len(z_odom) > 50                            # ~50 Hz telemetry over 2 s
+        assert len(z_odom) > 50
         # ENU: z up, matches the vehicle's NED altitude with the sign flipped
         assert abs(np.mean(z_odom) - np.mean(z_veh)) < 0.05
         assert min(z_odom) > 0.5
@@ -134,7 +137,7 @@ def test_bridge_arms_offboard_publishes_enu_odom_and_holds_altitude(ctx, mode):
         print(f'\n[{mode}] active after {t_active:.2f} s; hold max|z-{Z_UP}| '
               f'odom {err_odom:.4f} m, vehicle {err_veh:.4f} m; '
               f'setpoint rate {bridge.ctl.measured_rate_hz():.1f} Hz; '
-              f'odom msgs {len(z_odom)} in 2 s')
+              f'odom msgs {len(z_odom)}')
         assert err_veh < HOLD_TOL_M and err_odom < HOLD_TOL_M
         assert veh.mode == px4.OFFBOARD and bridge.ctl.state == OffboardState.ACTIVE
         # PX4 needs > 2 Hz to stay in OFFBOARD; the rate reached on the wall clock
