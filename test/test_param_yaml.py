@@ -12,6 +12,7 @@ import math
 
 import pytest
 
+from graph_util import fresh_domain_id
 from quad_geometric_control.core.param_yaml import ParamFileError, parse_ros_params
 from quad_geometric_control.core.params import ParameterError, load_scenario
 
@@ -147,7 +148,8 @@ def _rcl_read(tmp_path, text: str):
     p.write_text(text)
     ctx = Context()
     try:
-        rclpy.init(args=['--ros-args', '--params-file', str(p)], context=ctx)
+        rclpy.init(args=['--ros-args', '--params-file', str(p)], context=ctx,
+                   domain_id=fresh_domain_id())
     except Exception as exc:        # rclpy._rclpy_pybind11.RCLError
         return ('rejected', str(exc))
     try:
