@@ -106,16 +106,9 @@ def node_command(name: str, scenario: str, namespace: str, params: dict,
 
 def write_override_file(path: Path, node_name: str, params: dict) -> Path:
     """A ROS 2 parameter file holding ``params`` for ``/**/node_name``."""
-    import yaml
+    from ..core.param_yaml import dump_ros_params
     path.parent.mkdir(parents=True, exist_ok=True)
-    nested: dict = {}
-    for key, value in params.items():
-        d = nested
-        parts = key.split('.')
-        for part in parts[:-1]:
-            d = d.setdefault(part, {})
-        d[parts[-1]] = value
-    path.write_text(yaml.safe_dump({f'/**/{node_name}': {'ros__parameters': nested}}))
+    path.write_text(dump_ros_params({f'/**/{node_name}': params}))
     return path
 
 
@@ -193,6 +186,18 @@ class Supervisor:
                 p.popen.wait()
 
 
+def start_gate(record: bool, extra_odom: int = 0) -> dict:
+    """The simulator's ``start_gate`` and ``start_settle_s`` for the sim-plant graph: it
+    leaves t_0 only when every stage (and the recorder, if ``record``) subscribes to its
+    inputs (odom: guidance, position_control, attitude_control; one reader of each other
+    chain topic), then waits ``start_settle_s`` for the rest of the discovery. Used by
+    bring-up and launch/helix.launch.py."""
+    rec = 1 if record else 0
+    gate = (f'odom:{3 + rec + extra_odom},reference:{1 + rec},attitude_target:{1 + rec},'
+            f'wrench_cmd:{1 + rec},rotor_cmd:{1 + rec}')
+    return {'start_gate': gate, 'start_settle_s': 1.0 if rec else 0.0}
+
+
 def graph_env(domain_id: int | None = None) -> dict:
     env = dict(os.environ)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -254,7 +259,9 @@ def main(argv=None) -> int:
                          'tool of yours) before leaving t_0')
     args = ap.parse_args(argv)
 
+    from ..configs import resolve_scenario
     from ..core.params import ParameterError, load_scenario
+    args.scenario = str(resolve_scenario(args.scenario))
     try:
         sc = load_scenario(args.scenario)
     except ParameterError as exc:
@@ -278,10 +285,8 @@ def main(argv=None) -> int:
     if args.duration is not None:
         sim_params['duration'] = float(args.duration)
     # Leave t_0 only when every stage (and the recorder) subscribes to its inputs.
-    rec = 0 if args.no_record else 1
-    sim_params['start_gate'] = (f'odom:{3 + rec + args.extra_odom_subscribers},reference:{1 + rec},attitude_target:{1 + rec},'
-                                f'wrench_cmd:{1 + rec},rotor_cmd:{1 + rec}')
-    sim_params['start_settle_s'] = 1.0 if rec else 0.0
+    sim_params.update(start_gate(record=not args.no_record,
+                                 extra_odom=args.extra_odom_subscribers))
     if args.plant == 'sim':
         names = ['guidance', 'position_control', 'attitude_control', 'mixer', 'simulator']
         end_node = 'simulator'
@@ -290,6 +295,12 @@ def main(argv=None) -> int:
         end_node = 'mavlink_bridge'
     if not args.no_record:
         names.insert(0, 'recorder')
+    from ..ros.entry import OPTIONAL, missing_dependency
+    for n in names:
+        message = missing_dependency(n) if n in OPTIONAL else None
+        if message:
+            print(f'qgc-bringup: {message}', file=sys.stderr)
+            return 2
     procs = []
     for n in names:
         params = {}
