@@ -26,9 +26,9 @@ CLI = [
     ('qgc-waypoints', 'quad_geometric_control.tools.waypoints_cli:main'),
     ('qgc-analyze', 'quad_geometric_control.tools.analyze_cli:main'),
     ('qgc-bench', 'quad_geometric_control.tools.bench:main'),
-    ('qgc-robustness', 'quad_geometric_control.tools.robustness_report:main'),
-    ('qgc-doa', 'quad_geometric_control.tools.doa_study:main'),
-    ('qgc-compare', 'quad_geometric_control.tools.compare_laws:main'),
+    ('qgc-robustness', 'quad_geometric_control.tools.experiments.robustness_report:main'),
+    ('qgc-doa', 'quad_geometric_control.tools.experiments.doa_study:main'),
+    ('qgc-compare', 'quad_geometric_control.tools.experiments.compare_laws:main'),
     ('qgc-vehicle', 'quad_geometric_control.mavlink.vehicle_endpoint:main'),
 ]
 

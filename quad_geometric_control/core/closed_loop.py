@@ -17,32 +17,25 @@ paper's Figures 2–5 is logged (see :class:`Log`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from . import disturbances as dist
-from .attitude_control import FiniteTimeAttitudeController, attitude_errors
-from .fast_control import (FastControlMixin, FastFiniteTimeAttitudeController, FastMixer,
-                           FastPositionController)
+from .laws.attitude import (FastFiniteTimeAttitudeController, FiniteTimeAttitudeController,
+                            attitude_errors)
+from .laws.mixer import FastMixer, Mixer
+from .laws.position import (FastPositionController, PositionController, _raise_non_finite,
+                            thrust_magnitude)
 from .lgvi import LGVI
 from .metrics import compute_metrics
-from .mixer import Mixer
 from .params import Scenario
-from .position_control import PositionController, thrust_magnitude
 from .so3 import matrix_from_quat_wxyz, principal_angle
-from .trajectory import trajectory_from_config
-from .types import FlatOutput, RigidBodyState
+from .trajectory import HelixTrajectory, trajectory_from_config
+from .types import FlatOutput, RigidBodyState, frozen_instance, resolve_heading, with_heading
 
-__all__ = ['Stages', 'FastStages', 'build_stages', 'with_heading', 'initial_state',
-           'run_closed_loop', 'LOG_FIELDS']
-
-
-def with_heading(ref: FlatOutput, default_yaw: float) -> FlatOutput:
-    """The reference guidance publishes: a heading is always present (default if none)."""
-    if ref.yaw is not None:
-        return ref
-    return replace(ref, yaw=float(default_yaw), yaw_rate=0.0, yaw_acc=0.0)
+__all__ = ['Stages', 'FastStages', 'build_stages', 'initial_state', 'run_closed_loop',
+           'LOG_FIELDS']
 
 
 @dataclass
@@ -68,17 +61,68 @@ class Stages:
         return ref, target, f, tau, mix
 
 
-class FastStages(FastControlMixin, Stages):
-    """Stages whose ``control`` is the fast step of core/fast_control.py (same results)."""
+_array = np.array
+
+
+class FastStages(Stages):
+    """Stages whose ``control`` is the fast step (same results as :class:`Stages`).
+
+    f is taken from the target, where the position stage computed it by eq. (18) from the
+    same φ̄_c and R (``Stages.control`` evaluates it a second time). When the stages are
+    the fast forms of the laws (:class:`FastPositionController`,
+    :class:`FastFiniteTimeAttitudeController`, :class:`FastMixer`), the step is fused: the
+    stages hand each other floats instead of converting their output arrays back (R, Ω,
+    R_d, Ω_d, Ω̇_d, τ), and the paper's helix is sampled on floats
+    (:meth:`HelixTrajectory.sample_floats`); the outputs are the same objects with the
+    same values (test/test_closed_loop_fast.py).
+    """
+
+    def control(self, state: RigidBodyState):
+        """Guidance + position + attitude + mixer at ``state.t``. Returns
+        (ref, target, f, tau, mix), as :meth:`Stages.control`."""
+        pos, att, mixer, traj = self.position, self.attitude, self.mixer, self.trajectory
+        if (type(pos) is FastPositionController and type(att) is FastFiniteTimeAttitudeController
+                and type(mixer) is FastMixer):
+            return self._fused_control(state, pos, att, mixer, traj)
+        ref = with_heading(traj.sample(state.t), self.default_yaw)
+        target = pos.update(state, ref)
+        f = target.f
+        tau = att.update(state, target)
+        return ref, target, f, tau, mixer.mix(f, tau)
+
+    def _fused_control(self, state, pos, att, mixer, traj):
+        """:meth:`control` for the fast stages (same calls, floats between)."""
+        t = state.t
+        if type(traj) is HelixTrajectory and traj.t_start <= t <= traj.t_end:
+            t = float(t)
+            rf = traj.sample_floats(t)
+            if rf[15] is None:
+                rf = rf[:15] + resolve_heading(None, 0.0, 0.0, self.default_yaw)
+            ref = frozen_instance(FlatOutput, t=t, b=_array(rf[0:3]), v=_array(rf[3:6]),
+                                  a=_array(rf[6:9]), j=_array(rf[9:12]), s=_array(rf[12:15]),
+                                  yaw=rf[15], yaw_rate=rf[16], yaw_acc=rf[17])
+        else:  # outside [t_start, t_end] (held boundary), non-finite t, other trajectories
+            ref, rf = with_heading(traj.sample(t), self.default_yaw), None
+        try:
+            target, (R9, o0, o1, o2, Rd9, W0, W1, W2, X0, X1, X2) = pos.update_floats(
+                state, ref, rf)
+        except (ZeroDivisionError, OverflowError):
+            _raise_non_finite(state, ref)  # as FastPositionController.update
+        f = target.f
+        t0, t1, t2 = att.torque_floats(R9, o0, o1, o2, Rd9, W0, W1, W2, X0, X1, X2)
+        if not math.isfinite(t0 + t1 + t2):
+            tau = att.update(state, target)  # raises the reference's error, as update()
+            return ref, target, f, tau, mixer.mix(f, tau)
+        return ref, target, f, _array((t0, t1, t2)), mixer.mix_floats(f, t0, t1, t2)
 
 
 def build_stages(sc: Scenario, trajectory=None, attitude=None, fast: bool = True) -> Stages:
     """Stages for a scenario; ``trajectory`` / ``attitude`` override the configured ones
     (e.g. a baseline attitude law with the same ``update(state, target)`` contract).
 
-    ``fast`` (default) builds the float implementations of core/fast_control.py, which
-    agree with the reference stages to round-off (test/test_fast_path.py) and run ~10×
-    faster; ``fast=False`` builds the reference stages (the paper's equations on arrays).
+    ``fast`` (default) builds the fast scalar forms of the laws (core/laws/), which agree
+    with the reference forms to round-off (test/test_laws_*.py) and run ~10× faster;
+    ``fast=False`` builds the reference forms (the paper's equations on arrays).
     """
     veh = sc.vehicle
     traj = trajectory if trajectory is not None else trajectory_from_config(sc.trajectory)

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from .trajectory import HoverTrajectory, WaypointTrajectory
-from .types import FlatOutput
+from .types import FlatOutput, with_heading
 
 # Slack on the speed/acceleration limits when checking a plan with given times: the
 # sampled maximum of a polynomial may exceed a limit that its knots satisfy by a hair.
@@ -77,11 +77,7 @@ class Guidance:
 
     def sample(self, t: float) -> FlatOutput:
         """Reference at t (NED), heading filled in (plan's, else held default)."""
-        ref = self.trajectory.sample(t)
-        if ref.yaw is None:
-            return FlatOutput(t=ref.t, b=ref.b, v=ref.v, a=ref.a, j=ref.j, s=ref.s,
-                              yaw=self.default_yaw, yaw_rate=0.0, yaw_acc=0.0)
-        return ref
+        return with_heading(self.trajectory.sample(t), self.default_yaw)
 
     def replan(self, points_ned, times_s, yaws_ned, t_now: float):
         """Replace the plan by one through ``points_ned`` starting from the reference at

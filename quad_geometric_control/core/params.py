@@ -28,9 +28,9 @@ from typing import Any
 import numpy as np
 import yaml
 
-from .attitude_control import AttitudeGains
-from .mixer import RotorParams
-from .position_control import OMEGA_D_METHODS, S_D_METHODS, PositionGains
+from .laws.attitude import AttitudeGains
+from .laws.mixer import RotorParams
+from .laws.position import OMEGA_D_METHODS, S_D_METHODS, PositionGains
 
 __all__ = [
     'ParamSpec', 'SCHEMA', 'NODE_GROUPS', 'VehicleParams', 'SimParams', 'Scenario',

@@ -684,23 +684,30 @@ class HelixTrajectory(_AnalyticTrajectory):
         self.center = _vector3('center', center)
         self._finish_init()
 
-    def _sample_inside(self, t: float) -> FlatOutput:
+    def sample_floats(self, t: float) -> tuple:
+        """The sample at t in [t_start, t_end] as 18 Python floats: b, v, a, j, s (3 each,
+        NED), then yaw (None when the helix has no heading), yaw rate, yaw acceleration.
+        (The fast control step reads the reference as floats.)"""
         tau = t - self.t_start
         w = self.omega
         sn, cs = math.sin(w * tau), math.cos(w * tau)
         rx, ry = self.radius_x, self.radius_y
-        c0, c1, c2 = self.center
+        c0, c1, c2 = self.center.tolist()
         w2 = w * w
         w3 = w2 * w
         w4 = w2 * w2
-        return FlatOutput(
-            t=t,
-            b=np.array([c0 + rx * sn, c1 + ry * cs, c2 + self.climb_rate * tau]),
-            v=np.array([rx * w * cs, -ry * w * sn, self.climb_rate]),
-            a=np.array([-rx * w2 * sn, -ry * w2 * cs, 0.0]),
-            j=np.array([-rx * w3 * cs, ry * w3 * sn, 0.0]),
-            s=np.array([rx * w4 * sn, ry * w4 * cs, 0.0]),
-            yaw=self._yaw_const)
+        climb = self.climb_rate
+        return (c0 + rx * sn, c1 + ry * cs, c2 + climb * tau,
+                rx * w * cs, -ry * w * sn, climb,
+                -rx * w2 * sn, -ry * w2 * cs, 0.0,
+                -rx * w3 * cs, ry * w3 * sn, 0.0,
+                rx * w4 * sn, ry * w4 * cs, 0.0,
+                self._yaw_const, 0.0, 0.0)
+
+    def _sample_inside(self, t: float) -> FlatOutput:
+        f = self.sample_floats(t)
+        return FlatOutput(t=t, b=np.array(f[0:3]), v=np.array(f[3:6]), a=np.array(f[6:9]),
+                          j=np.array(f[9:12]), s=np.array(f[12:15]), yaw=f[15])
 
     def _sample_many_inside(self, ts: np.ndarray) -> dict:
         tau = ts - self.t_start

@@ -10,6 +10,25 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+__all__ = ['RigidBodyState', 'FlatOutput', 'AttitudeTarget', 'Wrench', 'resolve_heading',
+           'with_heading', 'frozen_instance']
+
+_new = object.__new__
+
+
+def frozen_instance(cls, **fields):
+    """An instance of the frozen dataclass ``cls`` with ``fields`` (all of them).
+
+    The generated ``__init__`` of a frozen dataclass sets each field through
+    ``object.__setattr__`` (~1.2 µs for AttitudeTarget, a tenth of a fast control step);
+    filling ``__dict__`` directly gives the same object. Only for the types of this module
+    and :class:`~.laws.mixer.MixResult`, which have no ``__post_init__``, no slots and no
+    validation in ``__init__``.
+    """
+    obj = _new(cls)
+    obj.__dict__.update(fields)
+    return obj
+
 
 @dataclass(frozen=True)
 class RigidBodyState:
@@ -99,3 +118,25 @@ class Wrench:
 
     f: float
     tau: np.ndarray
+
+
+def resolve_heading(yaw, yaw_rate, yaw_acc, default_yaw: float) -> tuple:
+    """The heading the stages fly: (yaw, yaw_rate, yaw_acc) of a reference, or, when it
+    carries none (``yaw is None``), ``default_yaw`` held (rates 0). rad, rad/s, rad/s², NED.
+
+    The one place where the default heading is filled in: guidance, the closed loop, the
+    position law (all three forms) and the fleet call it.
+    """
+    if yaw is None:
+        return float(default_yaw), 0.0, 0.0
+    return float(yaw), float(yaw_rate), float(yaw_acc)
+
+
+def with_heading(ref: FlatOutput, default_yaw: float) -> FlatOutput:
+    """The reference guidance publishes: ``ref`` with a heading always present
+    (:func:`resolve_heading`)."""
+    if ref.yaw is not None:
+        return ref
+    yaw, yaw_rate, yaw_acc = resolve_heading(None, 0.0, 0.0, default_yaw)
+    return frozen_instance(FlatOutput, t=ref.t, b=ref.b, v=ref.v, a=ref.a, j=ref.j, s=ref.s,
+                           yaw=yaw, yaw_rate=yaw_rate, yaw_acc=yaw_acc)

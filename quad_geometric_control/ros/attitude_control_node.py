@@ -9,8 +9,8 @@ from __future__ import annotations
 from geometry_msgs.msg import WrenchStamped
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
-from ..core.fast_control import FastFiniteTimeAttitudeController as FiniteTimeAttitudeController
-from ..core.position_control import thrust_magnitude
+from ..core.laws.attitude import FastFiniteTimeAttitudeController
+from ..core.laws.position import thrust_magnitude
 from . import cdr
 from . import conversions as cv
 from .node_base import StampedStage, run_node
@@ -26,7 +26,7 @@ class AttitudeControlNode(StampedStage):
 
     def _make_stage(self):
         sc = self.scenario
-        self.stage = FiniteTimeAttitudeController(sc.vehicle.J, sc.attitude)
+        self.stage = FastFiniteTimeAttitudeController(sc.vehicle.J, sc.attitude)
         self.f_min, self.f_max = sc.position.f_min, sc.position.f_max
 
     def on_scenario_changed(self) -> None:

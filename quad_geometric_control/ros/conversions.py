@@ -188,7 +188,7 @@ def state_from_odom(msg: Odometry, frame_id: str = WORLD_FRAME,
 def reference_msg(ref: FlatOutput, t_ns: int, frame_id: str = WORLD_FRAME, types=ROS_TYPES):
     """trajectory_msgs/MultiDOFJointTrajectory of a reference sample (heading required)."""
     if ref.yaw is None:
-        raise MessageError('reference.yaw must be set (use closed_loop.with_heading)')
+        raise MessageError('reference.yaw must be set (use core.types.with_heading)')
     msg = types.MultiDOFJointTrajectory()
     _set_stamp(msg.header, t_ns)
     msg.header.frame_id = frame_id

@@ -55,8 +55,8 @@ from nav_msgs.msg import Odometry
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
-from ..core.attitude_control import AttitudeGains, kinematic_rate_command
-from ..core.position_control import thrust_magnitude
+from ..core.laws.attitude import AttitudeGains, kinematic_rate_command
+from ..core.laws.position import thrust_magnitude
 from ..mavlink import px4
 from ..mavlink.connection import MavlinkLink, TelemetrySample
 from ..mavlink.offboard import OffboardConfig, OffboardController, OffboardState

@@ -1,4 +1,4 @@
-"""Rotor mixing node, eq. (44) with priority saturation (core/mixer.py).
+"""Rotor mixing node, eq. (44) with priority saturation (core/laws/mixer.py).
 
 Subscribes ``wrench_cmd`` (WrenchStamped, base_link FLU); publishes ``rotor_cmd``
 (sensor_msgs/JointState: rotor_1..rotor_4, velocity = ω̄_i rad/s, effort = rotor thrust
@@ -9,7 +9,7 @@ from __future__ import annotations
 from geometry_msgs.msg import WrenchStamped
 from sensor_msgs.msg import JointState
 
-from ..core.fast_control import FastMixer as Mixer
+from ..core.laws.mixer import FastMixer
 from . import cdr
 from . import conversions as cv
 from . import qos
@@ -19,7 +19,7 @@ from .node_base import LogThrottle, QgcNode, run_node
 class MixerNode(QgcNode):
     def __init__(self, **kwargs):
         super().__init__('mixer', None, reads_clock=False, **kwargs)
-        self.mixer = Mixer(self.scenario.vehicle.rotor)
+        self.mixer = FastMixer(self.scenario.vehicle.rotor)
         self.saturated_count = 0
         self._saturation_log = LogThrottle(2.0)
         self.pub = self.create_publisher(JointState, 'rotor_cmd', qos.STATE)

@@ -1,7 +1,7 @@
 """Position / thrust-direction control node, eq. (17)–(21) and Ω_d, Ω̇_d.
 
 Subscribes ``odom`` and ``reference``; when both are present for the same stamp it runs
-``core.position_control.PositionController.update`` and publishes ``attitude_target``
+``core.laws.position.FastPositionController.update`` (eq. 17–21 on floats) and publishes ``attitude_target``
 (MultiDOFJointTrajectory: R_d, Ω_d, Ω̇_d, φ̄_c/m). Nothing is published without fresh
 odometry and a reference for that very stamp, so stale inputs never produce commands.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
-from ..core.fast_control import FastPositionController as PositionController
+from ..core.laws.position import FastPositionController
 from . import cdr
 from . import conversions as cv
 from .node_base import StampedStage, run_node
@@ -24,7 +24,7 @@ class PositionControlNode(StampedStage):
 
     def _make_stage(self):
         sc = self.scenario
-        self.stage = PositionController(sc.vehicle.mass, sc.vehicle.g, sc.position, sc.sim.h)
+        self.stage = FastPositionController(sc.vehicle.mass, sc.vehicle.g, sc.position, sc.sim.h)
 
     def on_scenario_changed(self) -> None:
         self._make_stage()

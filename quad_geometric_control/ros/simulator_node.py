@@ -35,7 +35,7 @@ from sensor_msgs.msg import JointState
 from ..core import disturbances as dist
 from ..core.closed_loop import initial_state
 from ..core.lgvi import LGVI
-from ..core.mixer import Mixer
+from ..core.laws.mixer import Mixer
 from . import cdr
 from . import conversions as cv
 from . import qos

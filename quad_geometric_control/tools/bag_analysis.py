@@ -10,9 +10,9 @@ NED/FRD, SI), one row per control instant t_k: the distinct ``odom`` header stam
 which every stage answered (reference, attitude_target, wrench_cmd, rotor_cmd carry the
 same stamp in lockstep). Re-published duplicates of a stamp are dropped (the first copy
 is kept; copies whose contents differ are counted). Messages are deserialised with rclpy's own
-classes and converted with ``ros/conversions.py``; Φ and ω from ``core.attitude_control
+classes and converted with ``ros/conversions.py``; Φ and ω from ``core.laws.attitude
 .attitude_errors`` and ``core.so3.principal_angle``; the produced wrench K ω̄² and the
-unsaturated K⁻¹[f, τ] from ``core.mixer.Mixer`` — hence the vehicle parameters come from a
+unsaturated K⁻¹[f, τ] from ``core.laws.mixer.Mixer`` — hence the vehicle parameters come from a
 scenario file (``--scenario``; default the package's ``config/paper_helix.yaml``).
 ``s_d_branch`` is not on the wire and is NaN.
 """
@@ -212,9 +212,9 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
     """
     from rclpy.serialization import deserialize_message
 
-    from ..core.attitude_control import attitude_errors
+    from ..core.laws.attitude import attitude_errors
     from ..core.closed_loop import LOG_FIELDS
-    from ..core.mixer import Mixer
+    from ..core.laws.mixer import Mixer
     from ..core.so3 import principal_angle
     from ..ros import conversions as cv
     from ..ros.recorder_node import message_class

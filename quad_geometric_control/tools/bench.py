@@ -10,7 +10,7 @@ Prints, in sections:
 * rotorpy: the same 100 Hz helix loop with rotorpy's SE3Control and Multirotor, its µs per
   step and the ratio to ours (tools/rotorpy_compare.py; skipped with one line when rotorpy
   is not installed: ``pip install -r requirements-bench.txt``);
-* batch: vehicle-steps per second of core/batch.py at N = 10⁴ on the paper and the tuned
+* batch: vehicle-steps per second of core/fleet.py at N = 10⁴ on the paper and the tuned
   helix, and the ratio to the single-vehicle ``run_closed_loop``;
 * unless ``--no-ros``: the lockstep graph's real-time factor at h = 0.01 and h = 0.002, the
   free-running odom → rotor_cmd latency at 250 Hz (separate processes over DDS, measured by
@@ -91,7 +91,7 @@ def batch_figures(n: int = 10000, steps: int = 50, repeats: int = 2) -> dict:
     """Vehicle-steps per second of BatchClosedLoop at N = ``n`` (best of ``repeats`` runs of
     ``steps`` steps; random initial attitudes within ~0.3 rad, seed 0) on the paper helix
     and the tuned helix (implicit LGVI, analytic Ω_d, body s_d)."""
-    from ..core.batch import BatchClosedLoop, BatchState
+    from ..core.fleet import BatchClosedLoop, BatchState
     from ..core.params import load_scenario
     from ..core.so3 import exp_so3
     cfg = Path(__file__).resolve().parents[2] / 'config'

@@ -5,7 +5,7 @@ error, odometry noise and delay, tight rotor limits, a combination) on the paper
 with the tuned gains (config/helix_tuned.yaml), with the paper's gains
 (config/paper_helix.yaml) and on a waypoint course (config/waypoint_flight.yaml flying the
 square of config/waypoints_square.yaml), for our finite-time law and — when
-``core/lee_control.py`` is present — the Lee et al. baseline with its nominal gains.
+``core/laws/lee.py`` is present — the Lee et al. baseline with its nominal gains.
 Cases are scenario parameter overrides (``core/params.py`` SCHEMA, ``simulator`` group;
 see core/disturbances.py), so any of them can be flown through the ROS graph too.
 
@@ -83,7 +83,7 @@ CASES = (
 
 def config_dir() -> Path:
     """The package's config/ (source tree first, then the installed share directory)."""
-    here = Path(__file__).resolve().parents[2] / 'config'
+    here = Path(__file__).resolve().parents[3] / 'config'
     if (here / 'paper_helix.yaml').exists():
         return here
     from ament_index_python.packages import get_package_share_directory
@@ -93,8 +93,8 @@ def config_dir() -> Path:
 def base_groups(name: str, cfg_dir: Path | None = None) -> dict:
     """Validated parameter groups of a report scenario: 'helix_tuned', 'paper_helix' or
     'waypoints' (the square course, duration = end of the plan + WAYPOINT_HOLD_S)."""
-    from ..core.params import read_param_file, validated_groups
-    from ..core.trajectory import WaypointTrajectory
+    from ...core.params import read_param_file, validated_groups
+    from ...core.trajectory import WaypointTrajectory
     d = cfg_dir or config_dir()
     if name in ('helix_tuned', 'paper_helix'):
         return validated_groups(read_param_file(d / f'{name}.yaml'))
@@ -114,7 +114,7 @@ def base_groups(name: str, cfg_dir: Path | None = None) -> dict:
 
 def case_scenario(groups: dict, overrides: dict, name: str = 'case'):
     """A Scenario: ``groups`` with ``overrides`` (dotted names, any group) applied."""
-    from ..core.params import _INDEX, scenario_from_flat, validate_value
+    from ...core.params import _INDEX, scenario_from_flat, validate_value
     out = {g: dict(v) for g, v in groups.items()}
     for key, value in overrides.items():
         home, _ = _INDEX[key]
@@ -125,7 +125,7 @@ def case_scenario(groups: dict, overrides: dict, name: str = 'case'):
 def lee_factory():
     """``f(sc) -> attitude stage`` for the Lee baseline, or None if it is not available."""
     try:
-        from ..core.lee_control import LEE_NOMINAL, LeeAttitudeController
+        from ...core.laws.lee import LEE_NOMINAL, LeeAttitudeController
     except ImportError:
         return None
     return lambda sc: LeeAttitudeController(sc.vehicle.J, LEE_NOMINAL)
@@ -133,7 +133,7 @@ def lee_factory():
 
 def evaluate(sc, attitude=None) -> tuple[dict, dict | None]:
     """Fly one scenario; (row of report metrics, log or None if it blew up)."""
-    from ..core.closed_loop import build_stages, run_closed_loop
+    from ...core.closed_loop import build_stages, run_closed_loop
     row = {'diverged': False, 'error': ''}
     try:
         stages = build_stages(sc, attitude=attitude)

@@ -11,7 +11,7 @@ plant, position stage, mixer and LGVI for every law; only the attitude law diffe
 Laws: ``finite-time`` (eq. 32, the course's gains); ``Lee (matched)`` — k_R, k_Ω scaled
 along the constant-damping-ratio curve until its peak commanded ‖τ‖ equals the
 finite-time law's on the reference manoeuvre of qgc-doa (hover at the course's start
-point, 90° roll error, 3 s; core/lee_control.match_peak_torque). Matching on the course
+point, 90° roll error, 3 s; tools/experiments/matched_gains.py). Matching on the course
 itself is ill-posed for a gentle course: there the peak is the feed-forward torque, the
 same for both laws, and the match drives k_R to ~150. ``Lee (nominal)`` — Lee et al.'s
 k_R = 8.81, k_Ω = 2.54.
@@ -31,13 +31,13 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / 'config'
+CONFIG_DIR = Path(__file__).resolve().parents[3] / 'config'
 
 
 def courses(config_dir=CONFIG_DIR) -> dict:
     """{name: Scenario} of the three courses (module docstring)."""
-    from ..core.params import load_scenario, read_param_file, scenario_from_flat, validated_groups
-    from ..core.trajectory import trajectory_from_config
+    from ...core.params import load_scenario, read_param_file, scenario_from_flat, validated_groups
+    from ...core.trajectory import trajectory_from_config
 
     out = {'helix (paper gains)': load_scenario(config_dir / 'paper_helix.yaml'),
            'helix (tuned)': load_scenario(config_dir / 'helix_tuned.yaml')}
@@ -61,8 +61,8 @@ def courses(config_dir=CONFIG_DIR) -> dict:
 
 def fly(sc, law: str, lee_gains=None):
     """(log, metrics) of one course with one attitude law ('finite_time' or 'lee')."""
-    from ..core.closed_loop import build_stages, run_closed_loop
-    from ..core.lee_control import LeeAttitudeController
+    from ...core.closed_loop import build_stages, run_closed_loop
+    from ...core.laws.lee import LeeAttitudeController
 
     att = None if law == 'finite_time' else LeeAttitudeController(sc.vehicle.J, lee_gains)
     return run_closed_loop(sc, stages=build_stages(sc, attitude=att))
@@ -83,8 +83,8 @@ def row_metrics(log: dict, m: dict, transient: float) -> dict:
 
 def compare(transient: float = 2.0, config_dir=CONFIG_DIR):
     """Fly every course with every law. Returns (rows, logs, matched-gain info)."""
-    from ..core.lee_control import LEE_NOMINAL
-    from .doa_study import matched_lee_gains
+    from ...core.laws.lee import LEE_NOMINAL
+    from .matched_gains import matched_lee_gains
 
     rows, logs, matched = [], {}, {}
     for name, sc in courses(config_dir).items():
@@ -156,7 +156,7 @@ def main(argv=None) -> int:
     ap.add_argument('--transient', type=float, default=2.0,
                     help='position errors are taken for t >= this, s (default 2)')
     args = ap.parse_args(argv)
-    from ..core.params import ParameterError
+    from ...core.params import ParameterError
     try:
         rows, logs, matched = compare(args.transient)
     except (ParameterError, ValueError) as exc:

@@ -11,11 +11,11 @@ Initial conditions (one seeded ``numpy.random.Generator``):
   ``--vel-max`` (m/s) around the reference at t = 0 (NED).
 
 R_d(0) is what eq. (17)–(21) give for that position and velocity, so Φ(0) is exactly the
-sampled angle. Every sample is flown by the batch closed loop (core/batch.py) twice on the
+sampled angle. Every sample is flown by the batch closed loop (core/fleet.py) twice on the
 same plant: with our finite-time law (eq. 32, the scenario's gains) and with the
 Lee–Leok–McClamroch law, its gains matched to the same peak commanded torque on a
 reference manoeuvre (hover at the reference's start point, a 90° roll error, 3 s;
-core/lee_control.match_peak_torque).
+tools/experiments/matched_gains.py).
 
 A run *converges* when Φ < ``--phi-tol`` (deg) and ‖b − b_d‖ < ``--pos-tol`` (m) hold from
 some time t_c ≤ T − ``--dwell`` to the end of the horizon T; t_c is its convergence time.
@@ -41,9 +41,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .sim_cli import ProgressBar
+from ..sim_cli import ProgressBar
+from .matched_gains import matched_lee_gains
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / 'config'
+CONFIG_DIR = Path(__file__).resolve().parents[3] / 'config'
 DEFAULT_CONFIG = CONFIG_DIR / 'waypoint_flight.yaml'
 LAWS = ('finite_time', 'lee')
 BINS_DEG = (0.0, 90.0, 150.0, 179.0, 179.9, 180.0 + 1e-9)
@@ -52,7 +53,7 @@ BINS_DEG = (0.0, 90.0, 150.0, 179.0, 179.9, 180.0 + 1e-9)
 def study_scenario(config=DEFAULT_CONFIG, reference: str = 'hover', c_tauf: float | None = 0.016,
                    horizon: float = 10.0):
     """The scenario of the study: ``config`` with the reference, c_τf and horizon set."""
-    from ..core.params import read_param_file, scenario_from_flat, validated_groups
+    from ...core.params import read_param_file, scenario_from_flat, validated_groups
 
     raw = read_param_file(config)
     if c_tauf is not None:
@@ -106,7 +107,7 @@ def sample_initial_conditions(rng: np.random.Generator, n: int, near_pi: float =
 
 def initial_states(sc, ic: dict):
     """BatchState with R(0) = R_d(0) Q0, b(0) = b_d(0) + db, v(0) = v_d(0) + dv."""
-    from ..core.batch import BatchClosedLoop, BatchState
+    from ...core.fleet import BatchClosedLoop, BatchState
 
     n = ic['Q0'].shape[0]
     loop = BatchClosedLoop(sc, n)
@@ -115,24 +116,6 @@ def initial_states(sc, ic: dict):
     v0 = ref.v[None] + ic['dv']
     R_d0 = loop.desired_attitude(b0, v0)
     return BatchState(R=R_d0 @ ic['Q0'], b=b0, v=v0, Omega=ic['Omega0'].copy())
-
-
-def matched_lee_gains(sc, roll_deg: float = 90.0, seconds: float = 3.0):
-    """Lee gains with the finite-time law's peak commanded torque on the reference
-    manoeuvre: hover at the reference's start point with a ``roll_deg`` roll error."""
-    from dataclasses import replace
-
-    from ..core.batch import BatchClosedLoop
-    from ..core.lee_control import match_peak_torque
-    from ..core.so3 import exp_so3, quat_wxyz_from_matrix
-
-    loop = BatchClosedLoop(sc, 1)
-    ref = loop.traj.sample(0.0)
-    R_d0 = loop.desired_attitude(ref.b[None], ref.v[None])[0]
-    R0 = R_d0 @ exp_so3([math.radians(roll_deg), 0.0, 0.0])
-    sim = replace(sc.sim, b0=ref.b.copy(), v0=ref.v.copy(), Omega0=np.zeros(3),
-                  quat0_wxyz=quat_wxyz_from_matrix(R0))
-    return match_peak_torque(replace(sc, sim=sim), steps=int(round(seconds / sc.sim.h)))
 
 
 def _stats(x):
@@ -148,7 +131,7 @@ def _stats(x):
 def run_law(sc, state0, law: str, lee_gains, phi_tol_deg: float, pos_tol: float,
             dwell: float, progress=None) -> dict:
     """Fly every sample with one law; per-vehicle arrays and the wall time."""
-    from ..core.batch import BatchClosedLoop
+    from ...core.fleet import BatchClosedLoop
 
     loop = BatchClosedLoop(sc, state0.n, attitude=law, lee_gains=lee_gains)
     t0 = time.perf_counter()
@@ -305,7 +288,7 @@ def main(argv=None) -> int:
     if args.n < 1 or not args.horizon > args.dwell:
         print('qgc-doa: need --n >= 1 and --horizon > --dwell', file=sys.stderr)
         return 2
-    from ..core.params import ParameterError
+    from ...core.params import ParameterError
     try:
         summary, outs, phi0 = run_study(
             args.n, args.seed, args.horizon, args.config, args.reference,
