@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from quad_geometric_control.core.closed_loop import build_stages, run_closed_loop
-from quad_geometric_control.core.mixer import Mixer
+from quad_geometric_control.core.laws.mixer import Mixer
 from quad_geometric_control.core.params import (
     load_scenario, read_param_file, scenario_from_flat, validated_groups)
 

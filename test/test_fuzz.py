@@ -17,12 +17,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from quad_geometric_control.core.attitude_control import (AttitudeGains,
-                                                          FiniteTimeAttitudeController)
 from quad_geometric_control.core.guidance import Guidance, PlanRejected
+from quad_geometric_control.core.laws.attitude import AttitudeGains, FiniteTimeAttitudeController
+from quad_geometric_control.core.laws.mixer import Mixer, RotorParams
+from quad_geometric_control.core.laws.position import PositionController, PositionGains
 from quad_geometric_control.core.lgvi import LGVI
-from quad_geometric_control.core.mixer import Mixer, RotorParams
-from quad_geometric_control.core.position_control import PositionController, PositionGains
 from quad_geometric_control.core.so3 import is_rotation, matrix_from_quat_wxyz
 from quad_geometric_control.core.trajectory import HoverTrajectory
 from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidBodyState

@@ -14,13 +14,13 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
 from graph_util import CONFIG, fresh_domain_id, spin_until
-from quad_geometric_control.core.attitude_control import FiniteTimeAttitudeController
-from quad_geometric_control.core.closed_loop import build_stages, with_heading
-from quad_geometric_control.core.mixer import Mixer
+from quad_geometric_control.core.closed_loop import build_stages
+from quad_geometric_control.core.laws.attitude import FiniteTimeAttitudeController
+from quad_geometric_control.core.laws.mixer import Mixer
+from quad_geometric_control.core.laws.position import PositionController, thrust_magnitude
 from quad_geometric_control.core.params import load_scenario
-from quad_geometric_control.core.position_control import PositionController, thrust_magnitude
 from quad_geometric_control.core.so3 import exp_so3
-from quad_geometric_control.core.types import RigidBodyState
+from quad_geometric_control.core.types import RigidBodyState, with_heading
 from quad_geometric_control.ros import conversions as cv
 from quad_geometric_control.ros import qos
 

@@ -15,12 +15,11 @@ import numpy as np
 import pytest
 import yaml
 
-from quad_geometric_control.core.attitude_control import (
-    AttitudeGains, FiniteTimeAttitudeController)
 from quad_geometric_control.core.closed_loop import build_stages, initial_state
+from quad_geometric_control.core.laws.attitude import AttitudeGains, FiniteTimeAttitudeController
+from quad_geometric_control.core.laws.position import PositionController, PositionGains
 from quad_geometric_control.core.params import (
     SCHEMA, ParameterError, load_scenario, read_param_file, validate_value)
-from quad_geometric_control.core.position_control import PositionController, PositionGains
 from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidBodyState
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'

@@ -21,7 +21,7 @@ from quad_geometric_control.core.params import ParameterError, read_param_file
 from quad_geometric_control.core.so3 import is_rotation
 from quad_geometric_control.core.trajectory import HoverTrajectory, WaypointTrajectory
 from quad_geometric_control.core.types import FlatOutput, RigidBodyState
-from quad_geometric_control.tools import robustness_report as rr
+from quad_geometric_control.tools.experiments import robustness_report as rr
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
 HOVER = np.array([0.0, 0.0, -1.0])

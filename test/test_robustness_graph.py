@@ -10,7 +10,7 @@ from quad_geometric_control.core import disturbances as dist
 from quad_geometric_control.core.closed_loop import run_closed_loop
 from quad_geometric_control.core.params import read_param_file, validated_groups
 from quad_geometric_control.core.types import RigidBodyState
-from quad_geometric_control.tools.robustness_report import case_scenario
+from quad_geometric_control.tools.experiments.robustness_report import case_scenario
 from test_graph import Probe
 
 DISTURBED = {

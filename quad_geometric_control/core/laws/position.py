@@ -688,7 +688,7 @@ class BatchPositionLaw:
         order of the written-out formulas in the comments."""
         pg, m, g, ws = self.pg, self.m, self.g, self.ws
         ref = with_heading(ref, pg.default_yaw)
-        mul, add, sub = np.multiply, np.add, np.subtract
+        mul, sub = np.multiply, np.subtract
         Pd, Lvd = self._Pd[:, None], self._Lvd[:, None]
         T3 = ws.v('T3')
         bt = sub(b, ref.b[:, None], out=ws.v('bt'))

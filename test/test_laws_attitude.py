@@ -1,4 +1,4 @@
-"""Tests of the finite-time attitude law, eq. (27)–(38) (core/attitude_control.py).
+"""The finite-time attitude law, eq. (27)–(38) (core/laws/attitude.py), in its three forms.
 
 Physics checked:
 
@@ -19,6 +19,12 @@ Physics checked:
   torque there is the rigid-body feedforward;
 * the discrete-time period-2 chatter of NOTES.md item 16: its amplitude
   (h l^{1/p}/(2 J_min))^{p/(2(p−1))}, its axis (the smallest inertia) and its h² scaling.
+
+The convergence runs integrate 1000 vehicles at once with the law's batch kernel
+(:class:`BatchFiniteTimeLaw`), which is tested equal to the reference first; so is the fast
+scalar form (:class:`FastFiniteTimeAttitudeController`), from the same (Q, ω) and from a
+state and a target — to within first-order round-off bounds derived per case
+(test/roundoff.py: the divisors (sᵀs + ε²)^{1−1/p}, (ψᵀL_Ωψ + ε²)^{1−1/p} set them).
 """
 import math
 
@@ -26,12 +32,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from quad_geometric_control.core.attitude_control import (
-    AttitudeGains, FiniteTimeAttitudeController, H_matrix, V_rot, V_rot_dot_predicted,
-    attitude_errors, finite_time_torque, in_set_S, kappa_theorem1, kinematic_rate_command,
-    psi_vec, s_K, w_K, z_K)
+import roundoff
+from quad_geometric_control.core.laws.attitude import (
+    AttitudeGains, BatchFiniteTimeLaw, FastFiniteTimeAttitudeController,
+    FiniteTimeAttitudeController, H_matrix, V_rot, V_rot_dot_predicted, attitude_errors,
+    fast_finite_time_torque, finite_time_torque, in_set_S, kappa_theorem1,
+    kinematic_rate_command, psi_vec, s_K, w_K, z_K)
 from quad_geometric_control.core.lgvi import LGVI
-from quad_geometric_control.core.so3 import exp_so3, hat, principal_angle
+from quad_geometric_control.core.so3 import exp_so3, hat, matrix_from_quat_wxyz, principal_angle
+from quad_geometric_control.core.soa import Scratch, principal_angle_soa
 from quad_geometric_control.core.types import AttitudeTarget, RigidBodyState
 
 J_DIAG = np.array([0.0820, 0.0845, 0.1377])  # NOTES.md item 1
@@ -52,10 +61,10 @@ def _spd(rng, eig):
 
 # ---------------------------------------------------------------------------------------
 # Reference closed loop: the rigid body Ṙ = RΩ^, JΩ̇ = τ − Ω × JΩ and the desired
-# attitude Ṙ_d = R_dΩ_d^, with eq. (32), integrated by a hand-written RK4 vectorised over
-# a batch (component-major arrays: vectors (3, N), matrices (3, 3, N)). The batch law is a
-# transcription of eq. (32) for diagonal J and L_Ω; test_batch_law_equals_core checks it
-# against the core function, so the convergence tests are tests of the core law.
+# attitude Ṙ_d = R_dΩ_d^, with eq. (32) from the law's batch kernel, integrated by a
+# hand-written RK4 vectorised over a batch (component-major arrays: vectors (3, N),
+# matrices (3, 3, N)). test_batch_kernel_equals_reference checks the kernel against the
+# reference form, so the convergence tests are tests of the law.
 # ---------------------------------------------------------------------------------------
 
 def _cr(a, b):
@@ -88,30 +97,6 @@ def _z_b(s, a, eps):
     return np.where(pos, s / bs ** a, 0.0), pos, bs
 
 
-def _torque_b(Q, om, Wd, dWd, g):
-    K, a, eps, kap = g.K, g.a, g.eps, g.kappa
-    Jd = J_DIAG[:, None]
-    Ld = np.diag(np.asarray(g.L_Omega, float))[:, None]
-    s = _s_b(Q, K)
-    w = np.zeros_like(s)
-    for i in range(3):
-        v = _cr(om, Q[i])
-        e = np.zeros((3, 1))
-        e[i] = 1.0
-        w += K[i] * _cr(np.broadcast_to(e, v.shape), v)
-    z, pos, bs = _z_b(s, a, eps)
-    Hw = w - np.where(pos, 2.0 * a * np.sum(s * w, 0) / bs, 0.0) * s
-    deriv = np.where(pos, Hw / bs ** a, 0.0)
-    psi = om + kap * z
-    QtWd = _mtv(Q, Wd)
-    Lpsi = Ld * psi
-    bp = np.sum(psi * Lpsi, 0) + eps * eps
-    pp = bp > 0.0
-    damp = np.where(pp, Lpsi / np.where(pp, bp, 1.0) ** a, 0.0)
-    return (Jd * (_mtv(Q, dWd) - kap * deriv) + _cr(QtWd, Jd * (QtWd - kap * z))
-            + kap * Jd * _cr(z, QtWd) + kap * _cr(Jd * (om + QtWd), z) - g.k_p * s - damp)
-
-
 def _V_b(Q, om, g):
     s = _s_b(Q, g.K)
     z, _, _ = _z_b(s, g.a, g.eps)
@@ -119,11 +104,6 @@ def _V_b(Q, om, g):
     K = np.asarray(g.K)[:, None]
     return (g.k_p * np.sum(K * (1.0 - np.array([Q[0, 0], Q[1, 1], Q[2, 2]])), 0)
             + 0.5 * np.sum(J_DIAG[:, None] * psi * psi, 0))
-
-
-def _phi_b(Q):
-    v = np.array([Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]])
-    return np.arctan2(0.5 * np.sqrt(np.sum(v * v, 0)), 0.5 * (Q[0, 0] + Q[1, 1] + Q[2, 2] - 1))
 
 
 def _Wd_moving(t):
@@ -142,13 +122,14 @@ def _run_batch(R0, Omega0, g, Wd_fun, T, dt, record_every=10):
     N) and the final R, R_d (3, 3, N)."""
     n = R0.shape[2]
     Jd = J_DIAG[:, None]
+    law = BatchFiniteTimeLaw(J, g, Scratch(n))
 
     def rhs(t, R, W, Rd):
         wd, dwd = Wd_fun(t)
         Wd = np.repeat(wd[:, None], n, 1)
         dWd = np.repeat(dwd[:, None], n, 1)
         Q = np.einsum('jin,jkn->ikn', Rd, R)
-        tau = _torque_b(Q, W - _mtv(Q, Wd), Wd, dWd, g)
+        tau = law.torque(Q, W, _mtv(Q, Wd), _mtv(Q, dWd))
         return _mm(R, _hat_b(W)), (tau - _cr(W, Jd * W)) / Jd, _mm(Rd, _hat_b(Wd))
 
     def record(t, R, W, Rd):
@@ -156,7 +137,7 @@ def _run_batch(R0, Omega0, g, Wd_fun, T, dt, record_every=10):
         wd, _ = Wd_fun(t)
         om = W - _mtv(Q, np.repeat(wd[:, None], n, 1))
         ts.append(t)
-        phis.append(_phi_b(Q))
+        phis.append(principal_angle_soa(Q))
         Vs.append(_V_b(Q, om, g))
 
     R, W = R0.copy(), Omega0.copy()
@@ -197,17 +178,146 @@ def _initial_errors(rng):
 
 
 # ------------------------------------------------------------------ definitions (27)–(34)
-def test_batch_law_equals_core():
+def test_batch_kernel_equals_reference():
+    """BatchFiniteTimeLaw equals finite_time_torque vehicle by vehicle, to the round-off
+    bound of each (Q, ω) (both forms compute QᵀΩ_d; the kernel gets it from the caller)."""
     rng = np.random.default_rng(10)
+    ratios = []
     for g in (AttitudeGains(p=P_THEOREM, kappa=KAPPA_THM),
-              AttitudeGains(p=4.0 / 3.0, kappa=0.04, eps=0.05, L_Omega=np.diag([3.0, 4.0, 0.5]))):
-        Q = _rot(rng, 300)
-        om = rng.normal(size=(300, 3))
+              AttitudeGains(p=4.0 / 3.0, kappa=0.04, eps=0.05, L_Omega=np.diag([3.0, 4.0, 0.5])),
+              AttitudeGains(p=1.9, kappa=2.0), AttitudeGains(p=0.75, kappa=0.04)):
+        n = 300
+        Q = _rot(rng, n)
+        Q[:5] = np.eye(3)                                 # s_K = 0 exactly
+        Q[5:40] = [exp_so3(rng.normal(size=3) * 1e-5) for _ in range(35)]
+        om = rng.normal(size=(n, 3)) * np.where(np.arange(n) % 3 == 0, 1e-3, 1.0)[:, None]
+        om[:3] = 0.0                                      # ψ = 0 exactly
         wd, dwd = rng.normal(size=3), rng.normal(size=3)
-        core = np.array([finite_time_torque(Q[i], om[i], wd, dwd, J, g) for i in range(300)])
-        batch = _torque_b(np.transpose(Q, (1, 2, 0)), om.T, np.repeat(wd[:, None], 300, 1),
-                          np.repeat(dwd[:, None], 300, 1), g).T
-        np.testing.assert_allclose(batch, core, rtol=1e-12, atol=1e-12)
+        Qs = np.ascontiguousarray(np.transpose(Q, (1, 2, 0)))
+        QtWd, QtdWd = _mtv(Qs, np.repeat(wd[:, None], n, 1)), _mtv(Qs, np.repeat(dwd[:, None], n, 1))
+        law = BatchFiniteTimeLaw(J, g, Scratch(n))
+        tau = law.torque(Qs, om.T + QtWd, QtWd, QtdWd).copy()
+        for i in range(n):
+            ref = finite_time_torque(Q[i], om[i], wd, dwd, J, g)
+            b = roundoff.torque_bound(Q[i], om[i], Q[i].T @ wd, Q[i].T @ dwd, J, g,
+                                      e_omega=2.0 * roundoff.U * (np.linalg.norm(om[i])
+                                                                  + np.linalg.norm(wd)),
+                                      e_c=3.0 * roundoff.U * np.linalg.norm(wd))
+            d = float(np.max(np.abs(tau[:, i] - ref)))
+            assert d <= roundoff.tol(b), f'vehicle {i}: {d:.3e} > {roundoff.tol(b):.3e}'
+            if math.isfinite(b.e) and b.e > 0.0:
+                ratios.append(d / roundoff.tol(b))
+    assert 0.0 < max(ratios) <= 1.0
+
+
+def test_fast_form_equals_reference():
+    """FastFiniteTimeAttitudeController / fast_finite_time_torque equal the reference: from
+    the same (Q, ω), and from a state and a target (Q, ω recomputed on floats), to the
+    round-off bound of each case — which grows without limit where s_K or ψ is within
+    round-off of 0 (ε = 0): there one ulp of R moves τ by more than 1e-6 (next test)."""
+    rng = np.random.default_rng(20)
+    tight = []
+    for p in (4.0 / 3.0, 0.75, 1.1, 1.9):
+        for eps in (0.0, 0.05):
+            gains = AttitudeGains(K=(1.2, 1.1, 1.0), L_Omega=np.diag([10.0, 10.5, 60.0]),
+                                  k_p=40.0, kappa=2.0, p=p, eps=eps)
+            fast = FastFiniteTimeAttitudeController(J, gains)
+            ref_ctl = FiniteTimeAttitudeController(J, gains)
+            for k in range(200):
+                Q = matrix_from_quat_wxyz(rng.normal(size=4))
+                if k % 50 == 0:
+                    Q = np.eye(3)                        # s_K = 0 exactly
+                elif k % 7 == 0:
+                    Q = exp_so3(rng.normal(size=3) * 1e-4)   # near the equilibrium
+                omega = rng.normal(size=3) * (1e-3 if k % 5 == 0 else 1.0)
+                if k % 50 == 0:
+                    omega = np.zeros(3)                  # ψ = 0 exactly
+                Wd, dWd = rng.normal(size=3), rng.normal(size=3) * 3.0
+                tau = finite_time_torque(Q, omega, Wd, dWd, J, gains)
+                b = roundoff.torque_bound(Q, omega, Q.T @ Wd, Q.T @ dWd, J, gains)
+                got = fast_finite_time_torque(Q, omega, Wd, dWd, J, gains)
+                assert np.max(np.abs(got - tau)) <= roundoff.tol(b), (p, eps, k)
+                # from a state and a target
+                R_d = matrix_from_quat_wxyz(rng.normal(size=4))
+                st = RigidBodyState(R=R_d @ Q, b=np.zeros(3), v=np.zeros(3),
+                                    Omega=omega + Q.T @ Wd)
+                tg = AttitudeTarget(R_d=R_d, Omega_d=Wd, dOmega_d=dWd, phi_c=np.zeros(3), f=40.0)
+                Qs, oms = attitude_errors(st.R, st.Omega, R_d, Wd)
+                b = roundoff.torque_bound(Qs, oms, Qs.T @ Wd, Qs.T @ dWd, J, gains,
+                                          **roundoff.state_error_inputs(oms, Wd))
+                d = float(np.max(np.abs(fast.update(st, tg) - ref_ctl.update(st, tg))))
+                assert d <= roundoff.tol(b), (p, eps, k, d, roundoff.tol(b))
+                tight.append(roundoff.tol(b) < 1e-9 * max(1.0, float(np.max(np.abs(tau)))))
+    # the bound is small (relative 1e-9) in most cases: the comparison means something
+    assert np.mean(tight) > 0.8
+
+
+def test_attitude_law_is_ill_conditioned_at_the_equilibrium():
+    """Why the bounds above grow without limit at s_K ≈ 0: there the reference itself
+    moves by far more than 1e-12 when R changes by one ulp (p near 2, ε = 0: z_K takes
+    the direction of the rounding error), so no other rounding can be expected to agree."""
+    gains = AttitudeGains(p=1.9, eps=0.0)
+    ctl = FiniteTimeAttitudeController(J, gains)
+    R_d = matrix_from_quat_wxyz([1.0, 0.2, -0.3, 0.1])
+    tg = AttitudeTarget(R_d=R_d, Omega_d=np.zeros(3), dOmega_d=np.zeros(3),
+                        phi_c=np.zeros(3), f=40.0)
+    st = RigidBodyState(R=R_d.copy(), b=np.zeros(3), v=np.zeros(3), Omega=np.zeros(3))
+    R1 = R_d.copy()
+    R1[0, 1] = np.nextafter(R1[0, 1], 1.0)
+    st1 = RigidBodyState(R=R1, b=st.b, v=st.v, Omega=st.Omega)
+    moved = np.max(np.abs(ctl.update(st1, tg) - ctl.update(st, tg)))
+    assert moved > 1e-6
+
+
+@pytest.mark.filterwarnings('ignore::RuntimeWarning')
+def test_fast_form_names_the_non_finite_field():
+    gains = AttitudeGains()
+    fast = FastFiniteTimeAttitudeController(J, gains)
+    ref_ctl = FiniteTimeAttitudeController(J, gains)
+    st = RigidBodyState(R=np.eye(3), b=np.zeros(3), v=np.zeros(3), Omega=np.ones(3))
+    tg = AttitudeTarget(R_d=np.eye(3), Omega_d=np.zeros(3), dOmega_d=np.zeros(3),
+                        phi_c=np.zeros(3), f=40.0)
+    bad = np.array([0.0, np.nan, 0.0])
+    for s, t, field in ((RigidBodyState(R=st.R, b=st.b, v=st.v, Omega=bad), tg, 'state.Omega'),
+                        (st, AttitudeTarget(R_d=tg.R_d, Omega_d=bad, dOmega_d=tg.dOmega_d,
+                                            phi_c=tg.phi_c, f=tg.f), 'target.Omega_d'),
+                        (st, AttitudeTarget(R_d=tg.R_d, Omega_d=tg.Omega_d, dOmega_d=bad,
+                                            phi_c=tg.phi_c, f=tg.f), 'target.dOmega_d')):
+        with pytest.raises(ValueError) as expected:
+            ref_ctl.update(s, t)
+        with pytest.raises(ValueError) as got:
+            fast.update(s, t)
+        assert str(got.value) == str(expected.value) and field in str(got.value)
+
+
+def test_fast_and_batch_forms_take_diagonal_J_and_L_only():
+    full = AttitudeGains(L_Omega=((3.5, 0.1, 0.0), (0.1, 3.5, 0.0), (0.0, 0.0, 3.5)))
+    FiniteTimeAttitudeController(J, full)             # the reference takes any
+    with pytest.raises(ValueError, match='L_Omega must be a diagonal'):
+        FastFiniteTimeAttitudeController(J, full)
+    with pytest.raises(ValueError, match='J must be a diagonal'):
+        BatchFiniteTimeLaw(J + 0.001, AttitudeGains(), Scratch(2))
+
+
+def test_batch_lyapunov_function_equals_V_rot():
+    """_V_b (eq. 36 on the batch layout, used by the convergence runs) is V_rot: ~10
+    products and sums of terms ≤ k_p Σk_i · 2 + ½ J_max ‖ψ‖², each form within 12 u of
+    that size."""
+    rng = np.random.default_rng(13)
+    g = AttitudeGains(p=P_THEOREM, kappa=KAPPA_THM)
+    Q = _rot(rng, 200)
+    om = rng.normal(size=(200, 3))
+    Vb = _V_b(np.ascontiguousarray(np.transpose(Q, (1, 2, 0))), om.T, g)
+    for i in range(200):
+        V = V_rot(Q[i], om[i], J, g)
+        psi = psi_vec(om[i], z_K(s_K(Q[i], g.K), g.a, g.eps), g.kappa)
+        size = g.k_p * 2.0 * sum(g.K) + 0.5 * J_DIAG.max() * float(psi @ psi)
+        # ψ = ω + κ z_K carries the z_K error of the law: ≤ κ·2(2 + a)·4u·Σk/|s|^{2a}
+        s = float(np.linalg.norm(s_K(Q[i], g.K)))
+        e_psi = g.kappa * 8.0 * 4.0 * roundoff.U * sum(g.K) / max(s, 1e-300) ** (2 * g.a)
+        tol = roundoff.SAFETY * 2.0 * (12.0 * roundoff.U * size
+                                       + J_DIAG.max() * np.linalg.norm(psi) * e_psi)
+        assert abs(Vb[i] - V) <= tol, i
 
 
 def test_kappa_theorem1_definition():

@@ -1,4 +1,4 @@
-"""Tests of the rotor mixer, eq. (44) with priority saturation (core/mixer.py).
+"""The rotor mixer, eq. (44) with priority saturation (core/laws/mixer.py), in its three forms.
 
 Physics checked: the matrix K equals the wrench of four rotors built from the geometry
 (positions r_i, thrust −k_f ω̄² b3 at each, drag ±k_τ ω̄² b3) of the documented layout
@@ -7,13 +7,18 @@ positive roll comes from rotor 4, positive pitch from rotor 1; feasible commands
 reproduced exactly; infeasible ones stay inside [ω_min², ω_max²] and keep roll/pitch
 exactly when they fit, then thrust, then the largest feasible fraction of yaw; a plain
 per-rotor clip loses roll/pitch and thrust on the same commands (NOTES.md item 14).
+The fast scalar form (:class:`FastMixer`) and the batch kernel (:class:`BatchMixer`, both
+of its saturation paths) equal the reference to the round-off bound of each wrench
+(test/roundoff.py), with the same saturation decisions.
 """
 import math
 
 import numpy as np
 import pytest
 
-from quad_geometric_control.core.mixer import Mixer, RotorParams, mixer_matrix
+import roundoff
+from quad_geometric_control.core.laws.mixer import (
+    BatchMixer, FastMixer, Mixer, RotorParams, mixer_matrix)
 
 ROTOR = RotorParams()   # k_f 2.5e-5, c_tauf 8.004e-4 m, D 0.315 m, 100…1000 rad/s
 M, G = 4.34, 9.81
@@ -189,3 +194,92 @@ def test_extreme_commands_are_finite_and_in_band():
 def test_non_finite_command_is_rejected(f, tau, field):
     with pytest.raises(ValueError, match=f'mixer: {field} must be finite'):
         Mixer(ROTOR).mix(f, np.array(tau))
+
+
+# ------------------------------------------------------ the fast form and the batch kernel
+def _wrenches(rng, n):
+    """Feasible … roll/pitch alone out of band, and negative thrust."""
+    for k in range(n):
+        scale = (0.01, 0.5, 5.0, 50.0)[k % 4]
+        yield float(rng.uniform(-5.0, 120.0)), rng.normal(size=3) * scale * np.array([1.0, 1.0, 0.1])
+
+
+_REF = Mixer(ROTOR)
+
+
+def _assert_mix_within(got: dict, ref, f, tau, what):
+    b = roundoff.mixer_bounds(f, tau, _REF)
+    if b['band_margin'] > roundoff.tol(b['omega_sq_unsat']):
+        assert got['saturated'] == ref.saturated, what   # not at a band edge: same decision
+    for name in ('omega', 'omega_sq', 'omega_sq_unsat', 'f', 'tau'):
+        d = float(np.max(np.abs(np.asarray(got[name]) - np.asarray(getattr(ref, name)))))
+        assert d <= roundoff.tol(b[name]), f'{what}: {name} differs by {d:.3e}'
+
+
+def test_fast_form_equals_reference_including_saturation():
+    rng = np.random.default_rng(11)
+    fast, ref_mix = FastMixer(ROTOR), Mixer(ROTOR)
+    sat = 0
+    for f, tau in _wrenches(rng, 3000):
+        a, b = fast.mix(f, tau), ref_mix.mix(f, tau)
+        assert isinstance(a.omega, np.ndarray) and isinstance(a.saturated, bool)
+        _assert_mix_within({k: getattr(a, k) for k in ('omega', 'omega_sq', 'omega_sq_unsat',
+                                                       'f', 'tau', 'saturated')},
+                           b, f, tau, f'({f}, {tau})')
+        sat += b.saturated
+    assert 300 < sat < 2900  # both branches exercised
+
+
+def test_fast_form_names_the_non_finite_input():
+    fast, ref_mix = FastMixer(ROTOR), Mixer(ROTOR)
+    for f, tau in ((math.nan, np.zeros(3)), (40.0, np.array([0.0, math.inf, 0.0]))):
+        with pytest.raises(ValueError) as expected:
+            ref_mix.mix(f, tau)
+        with pytest.raises(ValueError) as got:
+            fast.mix(f, tau)
+        assert str(got.value) == str(expected.value)
+
+
+def test_batch_kernel_whole_block_and_gathered_paths_equal_reference():
+    """Most vehicles saturating (whole-block path, no gathers) and few saturating (gathered
+    path) give identical rotor speeds for the same wrench (the same operations on the same
+    numbers), and both equal Mixer.mix to the round-off bound."""
+    rng = np.random.default_rng(21)
+    m = 60
+    f_sat = rng.uniform(0.0, 80.0, m)
+    tau_sat = rng.normal(size=(3, m)) * np.array([[6.0], [6.0], [0.5]])
+    few = 400  # padding of gentle hover wrenches
+    f_pad = np.full(few, 42.0)
+    tau_pad = rng.normal(size=(3, few)) * 1e-3
+    mixer = BatchMixer(ROTOR)
+    w_whole, fa_w, ta_w, sat_w = (x.copy() for x in mixer.mix(f_sat, tau_sat.copy()))
+    assert sat_w.mean() > 0.25, 'the whole-block path must be taken'
+    w_g, fa_g, ta_g, sat_g = mixer.mix(np.concatenate([f_sat, f_pad]),
+                                       np.concatenate([tau_sat, tau_pad], axis=1))
+    assert 0 < sat_g.mean() < 0.25, 'the gathered path must be taken'
+    assert np.array_equal(sat_w, sat_g[:m])
+    assert np.array_equal(w_whole, w_g[:, :m])
+    assert np.array_equal(fa_w, fa_g[:m]) and np.array_equal(ta_w, ta_g[:, :m])
+    ref = Mixer(ROTOR)
+    for i in range(m + few):
+        f_i = f_sat[i] if i < m else f_pad[i - m]
+        t_i = tau_sat[:, i] if i < m else tau_pad[:, i - m]
+        mx = ref.mix(f_i, t_i)
+        _assert_mix_within({'omega': np.sqrt(w_g[:, i]), 'omega_sq': w_g[:, i],
+                            'omega_sq_unsat': mx.omega_sq_unsat, 'f': fa_g[i],
+                            'tau': ta_g[:, i], 'saturated': bool(sat_g[i])},
+                           mx, f_i, t_i, f'vehicle {i}')
+
+
+def test_batch_kernel_equals_reference_over_random_wrenches():
+    rng = np.random.default_rng(12)
+    f, tau = zip(*_wrenches(rng, 2000))
+    f, tau = np.array(f), np.array(tau).T.copy()
+    w, fa, ta, sat = BatchMixer(ROTOR).mix(f, tau)
+    ref = Mixer(ROTOR)
+    for i in range(len(f)):
+        mx = ref.mix(f[i], tau[:, i])
+        _assert_mix_within({'omega': np.sqrt(w[:, i]), 'omega_sq': w[:, i],
+                            'omega_sq_unsat': mx.omega_sq_unsat, 'f': fa[i], 'tau': ta[:, i],
+                            'saturated': bool(sat[i])}, mx, f[i], tau[:, i], f'wrench {i}')
+    assert 0.1 < sat.mean() < 0.9

@@ -1,8 +1,5 @@
-"""The Lee–Leok–McClamroch baseline (core/lee_control.py) and the qgc-doa study.
+"""The experiments of tools/experiments/: matched Lee gains, qgc-doa and qgc-compare.
 
-* e_R and e_Ω against scipy's rotation vector (|e_R| = sin Φ about the error axis);
-* zero tracking error gives exactly the feed-forward torque Ω × JΩ + J Ω̇_d;
-* the law flies the paper's helix through the ordinary closed loop (build_stages accepts it);
 * gains matched to the finite-time law's peak torque do match it, on the damping-ratio curve;
 * the study's attitude samples are Haar-uniform, with the near-180° stratum;
 * ``qgc-doa`` on a small N: our law converges from every initial error below 179° —
@@ -12,78 +9,19 @@
 """
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from quad_geometric_control.core.closed_loop import build_stages, run_closed_loop
-from quad_geometric_control.core.lee_control import (
-    LEE_NOMINAL, LeeAttitudeController, LeeGains, lee_errors, lee_torque)
-from quad_geometric_control.core.params import load_scenario
-from quad_geometric_control.core.so3 import cross, exp_so3
-from quad_geometric_control.core.types import AttitudeTarget, RigidBodyState
-from quad_geometric_control.tools import doa_study
+from quad_geometric_control.core.laws.lee import LEE_NOMINAL
+from quad_geometric_control.tools.experiments import doa_study, matched_gains
 
-CONFIG = Path(__file__).resolve().parents[1] / 'config'
-J = np.diag([0.0820, 0.0845, 0.1377])
-
-
-def test_lee_errors_against_scipy_rotation_vector():
-    rng = np.random.default_rng(4)
-    for _ in range(50):
-        R_d = Rotation.random(random_state=rng).as_matrix()
-        R = Rotation.random(random_state=rng).as_matrix()
-        W, W_d = rng.normal(size=3), rng.normal(size=3)
-        e_R, e_W, Q, _ = lee_errors(R, W, R_d, W_d)
-        rv = Rotation.from_matrix(R_d.T @ R).as_rotvec()
-        phi = np.linalg.norm(rv)
-        assert np.allclose(e_R, math.sin(phi) * rv / phi, atol=1e-12)
-        assert np.allclose(e_W, W - (R_d.T @ R).T @ W_d, atol=1e-12)
-
-
-def test_zero_error_gives_exact_feedforward_torque():
-    rng = np.random.default_rng(5)
-    R = exp_so3(rng.normal(size=3))
-    W, dW = rng.normal(size=3), rng.normal(size=3)
-    tau = lee_torque(R, W, R, W, dW, J, LEE_NOMINAL)
-    assert np.allclose(tau, cross(W, J @ W) + J @ dW, atol=1e-13)
-
-
-def test_lee_gains_are_validated():
-    with pytest.raises(ValueError, match='k_R'):
-        LeeGains(k_R=-1.0)
-    with pytest.raises(ValueError, match='k_Omega'):
-        LeeGains(k_Omega=(1.0, float('nan'), 1.0))
-
-
-def test_lee_controller_names_bad_input():
-    ctl = LeeAttitudeController(J)
-    st = RigidBodyState(R=np.eye(3), b=np.zeros(3), v=np.zeros(3), Omega=np.zeros(3))
-    tgt = AttitudeTarget(R_d=np.eye(3), Omega_d=np.array([np.nan, 0, 0]),
-                         dOmega_d=np.zeros(3), phi_c=np.zeros(3), f=40.0)
-    with pytest.raises(ValueError, match='Omega_d'):
-        ctl.update(st, tgt)
-
-
-def test_lee_law_converges_on_the_paper_helix():
-    """config/helix_tuned.yaml (paper's helix, start 1 m off, h = 1 ms) with the Lee law
-    at Lee et al.'s gains: measured 1.15 mm RMS, Φ < 0.1° from 1.42 s, < 0.075° after 2 s."""
-    sc = load_scenario(CONFIG / 'helix_tuned.yaml')
-    stages = build_stages(sc, attitude=LeeAttitudeController(sc.vehicle.J, LEE_NOMINAL))
-    log, m = run_closed_loop(sc, stages=stages)
-    assert m['rms_position_error_m'] < 2e-3
-    assert m['final_position_error_m'] < 2e-3
-    assert m['t_attitude_0p1deg_s'] is not None and m['t_attitude_0p1deg_s'] < 2.0
-    assert np.degrees(log['Phi'][log['t'] >= 2.0].max()) < 0.1
-    # and not by accident: the initial error is large
-    assert log['pos_err'][0, 0] == pytest.approx(1.0)
 
 
 def test_matched_gains_give_the_same_peak_torque():
     sc = doa_study.study_scenario(horizon=3.0)
-    gains, info = doa_study.matched_lee_gains(sc)
+    gains, info = matched_gains.matched_lee_gains(sc)
     assert info['peak_torque_lee_Nm'] == pytest.approx(info['peak_torque_finite_time_Nm'],
                                                        rel=0.01)
     kR, kW = gains.diag()
@@ -129,7 +67,7 @@ def test_doa_command_small_n(tmp_path):
 
 def test_compare_courses_waypoints_converted_to_ned():
     from quad_geometric_control.core.trajectory import trajectory_from_config
-    from quad_geometric_control.tools import compare_laws
+    from quad_geometric_control.tools.experiments import compare_laws
 
     cs = compare_laws.courses()
     assert list(cs) == ['helix (paper gains)', 'helix (tuned)', 'waypoint course']

@@ -1,6 +1,7 @@
-"""Tests of the position / desired-attitude stage, eq. (17)–(25) (core/position_control.py).
+"""The position / desired-attitude law, eq. (17)–(25) (core/laws/position.py), in its three
+forms.
 
-Physics checked:
+Physics checked (on the reference form):
 
 * eq. (17)–(19): the control force, its sign on a_d (eq. 14's typo, NOTES.md item 2), the
   thrust projection and its clamps, the thrust direction;
@@ -14,8 +15,16 @@ Physics checked:
 * analytic Ω_d, Ω̇_d agree with central differences of R_d(t) along a closed-loop
   trajectory, and the finite-difference mode is eq. (45) literally (log map / h, warm
   start), lagging the analytic Ω_d by h/2.
+
+The fast scalar form (:class:`FastPositionController`) and the batch kernel
+(:class:`BatchPositionLaw`) equal the reference over random states and references for
+every s_d and Ω_d option, clamps and hysteresis bands — to within first-order round-off
+bounds derived for each case (test/roundoff.py: the law's divisors ‖φ̄_c‖ and ‖r3d × s_d‖
+and the sizes of its terms set them), with the same s_d branches and switch counts; and
+both raise the reference's errors.
 """
 import math
+from dataclasses import replace as _replace
 from pathlib import Path
 
 import numpy as np
@@ -23,13 +32,15 @@ import pytest
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+import roundoff
 from quad_geometric_control.core.closed_loop import run_closed_loop
+from quad_geometric_control.core.laws.position import (
+    A2, A2B, OMEGA_D_METHODS, S_D_METHODS, BatchPositionLaw, FastPositionController,
+    PositionController, PositionGains, control_force, thrust_magnitude, transverse_vector)
 from quad_geometric_control.core.params import (
     read_param_file, scenario_from_flat, validated_groups)
-from quad_geometric_control.core.position_control import (
-    A2, A2B, PositionController, PositionGains, control_force, thrust_magnitude,
-    transverse_vector)
-from quad_geometric_control.core.types import FlatOutput, RigidBodyState
+from quad_geometric_control.core.so3 import exp_so3, matrix_from_quat_wxyz
+from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidBodyState
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
 M, G = 4.34, 9.81
@@ -341,22 +352,25 @@ def test_finite_difference_mode_is_eq45_literally(smooth_run):
         Rd.append(tg.R_d)
         Wd.append(tg.Omega_d)
         dWd.append(tg.dOmega_d)
+        # the same R_d as the closed loop's (fast form, analytic Ω_d: R_d does not depend
+        # on the Ω_d method), to the round-off bound of this step
+        bound = roundoff.position_law_bounds(sc.vehicle.mass, sc.vehicle.g, gains, st, ref,
+                                             tg.s_d_branch)['R_d']
+        assert np.max(np.abs(tg.R_d - log['R_d'][k])) <= roundoff.tol(bound), k
     Rd, Wd, dWd = np.array(Rd), np.array(Wd), np.array(dWd)
-    np.testing.assert_allclose(Rd, log['R_d'][:n], atol=1e-12)   # same R_d either way
     assert np.all(Wd[0] == 0.0) and np.all(dWd[:2] == 0.0)
+    # our log map against scipy's on the same matrices: each within 4κ(3 + 4)u of the
+    # exact rotation vector (entries of size ≤ 1, κ ≈ 1 at these angles of ~1e-3 rad), /h
     lit = Rotation.from_matrix(np.transpose(Rd[:-1], (0, 2, 1)) @ Rd[1:]).as_rotvec() / h
-    np.testing.assert_allclose(Wd[1:], lit, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(dWd[2:], (Wd[2:] - Wd[1:-1]) / h, rtol=0, atol=1e-9)
+    tol_log = roundoff.SAFETY * 2.0 * 4.0 * 7.0 * roundoff.U / h
+    np.testing.assert_allclose(Wd[1:], lit, rtol=0, atol=tol_log)
+    # Ω̇_d is this very expression on these very arrays: equal
+    np.testing.assert_array_equal(dWd[2:], (Wd[2:] - Wd[1:-1]) / h)
 
 
 def test_body_heading_keeps_the_vehicles_yaw():
     """s_d = 'body': R_d has the commanded thrust direction and the vehicle's own heading
     (r2d ⟂ R e1), so a level vehicle at any yaw gets R_d = R when φ̄_c is vertical."""
-    from dataclasses import replace as _replace
-
-    from quad_geometric_control.core.position_control import PositionController, PositionGains
-    from quad_geometric_control.core.so3 import exp_so3
-    from quad_geometric_control.core.types import FlatOutput, RigidBodyState
     rng = np.random.default_rng(11)
     pc = PositionController(4.34, 9.81, PositionGains(s_d_method='body'), 0.01)
     for _ in range(200):
@@ -377,16 +391,11 @@ def test_body_heading_keeps_the_vehicles_yaw():
     tg = pc.update(st, FlatOutput(t=0.0, b=np.zeros(3), v=np.zeros(3), a=np.zeros(3)))
     np.testing.assert_allclose(tg.R_d, R, atol=1e-12)
     np.testing.assert_allclose(tg.Omega_d, 0.0, atol=1e-12)
-    del _replace
 
 
 def test_time_jump_backwards_resets_the_finite_differences():
     """A simulation reset (t jumps back) restarts the eq. (45) finite differences from
     the warm start instead of differencing across the jump (which would spike Ω_d, Ω̇_d)."""
-    from quad_geometric_control.core.fast_control import FastPositionController
-    from quad_geometric_control.core.position_control import PositionController, PositionGains
-    from quad_geometric_control.core.so3 import exp_so3
-    from quad_geometric_control.core.types import FlatOutput, RigidBodyState
     gains = PositionGains(s_d_method='heading', omega_d_method='finite_difference')
     for cls in (PositionController, FastPositionController):
         pc = cls(4.34, 9.81, gains, 0.01)
@@ -406,3 +415,211 @@ def test_time_jump_backwards_resets_the_finite_differences():
         out = pc.update(st, ref)
         np.testing.assert_array_equal(out.dOmega_d, 0.0)   # warm start, second sample
         assert np.linalg.norm(out.Omega_d) < 1.0           # no Ω_d/h spike across the jump
+
+
+# ------------------------------------------------------ the fast form and the batch kernel
+CLAMPS = ((0.0, math.inf), (5.0, 60.0))           # unclamped; clamped (|φ̄_c| often > 60)
+# s_d_switch, s_d_return: the default, and a wide band (scaled to each method's ‖r3d × s_d‖)
+# so that the branch flips often
+HYSTERESIS = {'prop1': ((0.2, 0.4), (3.0, 3.6)), 'prop2': ((0.2, 0.4), (0.9, 1.1)),
+              'heading': ((0.2, 0.4), (0.85, 0.95)), 'body': ((0.2, 0.4), (0.85, 0.95))}
+DIAG_P, DIAG_L = ((30.0, 0.0, 0.0), (0.0, 35.0, 0.0), (0.0, 0.0, 40.0)), \
+    ((20.0, 0.0, 0.0), (0.0, 22.0, 0.0), (0.0, 0.0, 25.0))
+OUTPUTS = ('phi_c', 'f', 'R_d', 'Omega_d', 'dOmega_d')
+
+
+def _random_state(rng, t):
+    return RigidBodyState(R=matrix_from_quat_wxyz(rng.normal(size=4)), b=rng.normal(size=3),
+                          v=rng.normal(size=3), Omega=rng.normal(size=3) * 2.0, t=t)
+
+
+def _random_ref(rng, t, with_yaw):
+    yaw = float(rng.uniform(-4, 4)) if with_yaw else None
+    return FlatOutput(t=t, b=rng.normal(size=3), v=rng.normal(size=3),
+                      a=rng.normal(size=3) * 3.0, j=rng.normal(size=3) * 5.0,
+                      s=rng.normal(size=3) * 10.0, yaw=yaw,
+                      yaw_rate=float(rng.normal()) if with_yaw else 0.0,
+                      yaw_acc=float(rng.normal()) if with_yaw else 0.0)
+
+
+def _tols(bounds, state, ref, out) -> dict:
+    """Allowed differences between two forms for this step (roundoff.PositionBounds)."""
+    e = bounds.step(state, ref, out)
+    return {k: (v if k == 'ambiguous' else 2.0 * roundoff.SAFETY * v) for k, v in e.items()}
+
+
+def _assert_within(got: dict, ref: AttitudeTarget, tols: dict, what: str) -> float:
+    """Every output within its bound; returns the largest |difference| / bound."""
+    worst = 0.0
+    for name in OUTPUTS:
+        d = float(np.max(np.abs(np.asarray(got[name]) - np.asarray(getattr(ref, name)))))
+        assert d <= tols[name], f'{what}: {name} differs by {d:.3e} > bound {tols[name]:.3e}'
+        if tols[name] > 0.0:
+            worst = max(worst, d / tols[name])
+    return worst
+
+
+def _cases(rng, s_d, every=True):
+    """(gains, sequence of (state, ref)) for every clamp × hysteresis band (or, with
+    ``every`` False, two of them: unclamped with the wide band, clamped with the default
+    one): random jumps in everything, t increasing (steps back once, to check the reset)."""
+    combos = [(c, hb) for c in CLAMPS for hb in HYSTERESIS[s_d]]
+    for (f_min, f_max), (sw, ret) in (combos if every else combos[1:3]):
+        seq, t = [], 0.0
+        for k in range(60):
+            t = t + 0.01 if k != 30 else 0.0
+            st = _random_state(rng, t)
+            rf = _random_ref(rng, t, with_yaw=k % 3 != 0)
+            if k % 4 == 0:  # near hover: φ̄_c ≈ m g e3, the scaled and unscaled cases
+                rf = FlatOutput(t=t, b=st.b.copy(), v=st.v.copy(), a=np.zeros(3), j=rf.j,
+                                s=rf.s, yaw=rf.yaw, yaw_rate=rf.yaw_rate, yaw_acc=rf.yaw_acc)
+            seq.append((st, rf))
+        yield (f_min, f_max, sw, ret), seq
+
+
+@pytest.mark.parametrize('s_d', S_D_METHODS)
+@pytest.mark.parametrize('omega_d', OMEGA_D_METHODS)
+def test_fast_form_equals_reference(s_d, omega_d):
+    rng = np.random.default_rng(S_D_METHODS.index(s_d) * 10 + OMEGA_D_METHODS.index(omega_d))
+    h = 0.01
+    branches, flips, ratios = set(), 0, []
+    for (f_min, f_max, sw, ret), seq in _cases(rng, s_d):
+        gains = PositionGains(P=DIAG_P, L_v=DIAG_L, f_min=f_min, f_max=f_max, s_d_method=s_d,
+                              mu=4.0, s_d_switch=sw, s_d_return=ret, omega_d_method=omega_d,
+                              default_yaw=0.3)
+        fast, ref_ctl = FastPositionController(M, G, gains, h), PositionController(M, G, gains, h)
+        bounds, last = roundoff.PositionBounds(M, G, gains, h), 0
+        for k, (st, rf) in enumerate(seq):
+            a, b = fast.update(st, rf), ref_ctl.update(st, rf)
+            tols = _tols(bounds, st, rf, b)
+            assert a.t == b.t and a.s_d_branch == b.s_d_branch, k
+            assert fast.branch == ref_ctl.branch and fast.switches == ref_ctl.switches
+            assert isinstance(a, AttitudeTarget) and isinstance(a.R_d, np.ndarray)
+            if not tols['ambiguous']:
+                ratios.append(_assert_within({n: getattr(a, n) for n in OUTPUTS}, b, tols,
+                                             f'{s_d}/{omega_d} k={k}'))
+            branches.add(a.s_d_branch)
+            flips += a.s_d_branch != last
+            last = a.s_d_branch
+    # the comparison covered both s_d branches and the hysteresis switching, and the
+    # bounds are not vacuous: the forms do differ (by up to a fair share of the bound)
+    assert branches == {0, 1} and flips > 5
+    assert 0.0 < max(ratios) <= 1.0
+
+
+@pytest.mark.parametrize('s_d', S_D_METHODS)
+@pytest.mark.parametrize('omega_d', OMEGA_D_METHODS)
+def test_batch_kernel_equals_reference(s_d, omega_d):
+    """N = 8 vehicles, one shared reference per step, random states: every vehicle equals
+    its own reference controller (branch, switches, outputs within their bounds)."""
+    rng = np.random.default_rng(100 + S_D_METHODS.index(s_d) * 10
+                                + OMEGA_D_METHODS.index(omega_d))
+    h, n = 0.01, 8
+    flips = 0
+    for (f_min, f_max, sw, ret), seq in _cases(rng, s_d, every=False):
+        gains = PositionGains(P=DIAG_P, L_v=DIAG_L, f_min=f_min, f_max=f_max, s_d_method=s_d,
+                              mu=4.0, s_d_switch=sw, s_d_return=ret, omega_d_method=omega_d,
+                              default_yaw=0.3)
+        law = BatchPositionLaw(M, G, gains, h, n)
+        refs = [PositionController(M, G, gains, h) for _ in range(n)]
+        bounds = [roundoff.PositionBounds(M, G, gains, h) for _ in range(n)]
+        for k, (_, rf) in enumerate(seq):
+            if k == 30:
+                law.reset()  # the time step back: the kernel's owner resets it
+            sts = [_random_state(rng, rf.t) for _ in range(n)]
+            if k % 4 == 0:
+                sts = [RigidBodyState(R=s.R, b=rf.b + 0.01 * rng.normal(size=3), v=rf.v,
+                                      Omega=s.Omega, t=rf.t) for s in sts]
+            soa = [np.ascontiguousarray(np.moveaxis(np.array([getattr(s, x) for s in sts]), 0, -1))
+                   for x in ('R', 'b', 'v', 'Omega')]
+            phi, f, R_d, W_d, dW_d = (x.copy() for x in law.update(*soa, rf))
+            for i, st in enumerate(sts):
+                b = refs[i].update(st, rf)
+                tols = _tols(bounds[i], st, rf, b)
+                assert law.branch[i] == b.s_d_branch and law.switches[i] == refs[i].switches
+                if not tols['ambiguous']:
+                    _assert_within({'phi_c': phi[:, i], 'f': f[i], 'R_d': R_d[:, :, i],
+                                    'Omega_d': W_d[:, i], 'dOmega_d': dW_d[:, i]}, b, tols,
+                                   f'{s_d}/{omega_d} k={k} vehicle {i}')
+        flips += int(law.switches.sum())
+    assert flips > 5
+
+
+def test_batch_body_fallback_derivatives_sparse_and_dense_paths_agree():
+    """ṡ_d, s̈_d of the 'body' s_d: when few vehicles are on the fallback branch only theirs
+    are overwritten, when many np.where selects; the values are the same, and they are
+    ṡ = R(Ω × e), s̈ = R(Ω × (Ω × e)) to the round-off of ≤ 6 (12) operations on
+    quantities of size ‖Ω‖ (‖Ω‖²), in either form."""
+    rng = np.random.default_rng(4)
+    n = 40
+    law = BatchPositionLaw(M, G, PositionGains(s_d_method='body'), 0.01, n)
+    R = np.transpose(np.array([exp_so3(rng.normal(size=3)) for _ in range(n)]), (1, 2, 0))
+    W = rng.normal(size=(3, n)) * 2.0
+    law._RW = (R, W)
+    zero = np.zeros((3, n))
+    sparse = np.zeros(n, dtype=bool)
+    sparse[[3, 17]] = True
+    dense = sparse | (np.arange(n) % 2 == 0)
+    # copies: the kernel's results live in its scratch until its next call
+    ds_s, dds_s = (x.copy() for x in law._derivs(sparse, zero, zero, None))
+    ds_d, dds_d = law._derivs(dense, zero, zero, None)
+    for i in range(n):
+        if sparse[i] == dense[i]:
+            assert np.array_equal(ds_s[:, i], ds_d[:, i])
+            assert np.array_equal(dds_s[:, i], dds_d[:, i])
+        e = np.eye(3)[1 if dense[i] else 0]
+        Om = W[:, i]
+        w = float(np.linalg.norm(Om))
+        tol1 = roundoff.SAFETY * 2.0 * 6.0 * roundoff.U * w
+        tol2 = roundoff.SAFETY * 2.0 * 12.0 * roundoff.U * w * w
+        assert np.max(np.abs(ds_d[:, i] - R[:, :, i] @ np.cross(Om, e))) <= tol1
+        assert np.max(np.abs(dds_d[:, i] - R[:, :, i] @ np.cross(Om, np.cross(Om, e)))) <= tol2
+
+
+def test_fast_and_batch_forms_take_diagonal_gains_only():
+    full = PositionGains(P=((30.0, 2.0, 0.0), (2.0, 35.0, 0.0), (0.0, 0.0, 40.0)))
+    PositionController(M, G, full, 0.01)          # the reference takes any P
+    with pytest.raises(ValueError, match='FastPositionController: P must be a diagonal'):
+        FastPositionController(M, G, full, 0.01)
+    with pytest.raises(ValueError, match='BatchPositionLaw: P must be a diagonal'):
+        BatchPositionLaw(M, G, full, 0.01, 3)
+    with pytest.raises(ValueError, match='s_d_method'):
+        BatchPositionLaw(M, G, PositionGains(s_d_method='nope'), 0.01, 3)
+
+
+def _bad_inputs():
+    rng = np.random.default_rng(3)
+    st, rf = _random_state(rng, 0.5), _random_ref(rng, 0.5, with_yaw=True)
+    for name in ('R', 'b', 'v', 'Omega'):
+        val = getattr(st, name).copy()
+        val.flat[1] = np.nan
+        yield f'state.{name}', _replace(st, **{name: val}), rf
+    for name in ('b', 'v', 'a', 'j', 's'):
+        val = getattr(rf, name).copy()
+        val[2] = np.inf
+        yield f'ref.{name}', st, _replace(rf, **{name: val})
+    yield 'ref.yaw_acc', st, _replace(rf, yaw_acc=math.nan)
+
+
+@pytest.mark.filterwarnings('ignore::RuntimeWarning')  # the reference's numpy NaN warnings
+@pytest.mark.parametrize('omega_d', OMEGA_D_METHODS)
+@pytest.mark.parametrize('field, state, ref', list(_bad_inputs()))
+def test_fast_form_names_the_non_finite_field(omega_d, field, state, ref):
+    gains = PositionGains(s_d_method='heading', omega_d_method=omega_d)
+    fast = FastPositionController(M, G, gains, 0.01)
+    ref_ctl = PositionController(M, G, gains, 0.01)
+    try:
+        ref_ctl.update(state, ref)
+    except ValueError as exc:
+        expected = str(exc)
+    else:  # e.g. a non-finite jerk/snap/yaw rate is not read by the finite difference
+        expected = None
+    if expected is None:
+        a, b = fast.update(state, ref), PositionController(M, G, gains, 0.01).update(state, ref)
+        tol = roundoff.tol(roundoff.position_law_bounds(M, G, gains, state, ref,
+                                                        b.s_d_branch)['R_d'])
+        assert np.max(np.abs(a.R_d - b.R_d)) <= tol, field
+        return
+    with pytest.raises(ValueError) as info:
+        fast.update(state, ref)
+    assert str(info.value) == expected and field in expected

@@ -1,15 +1,18 @@
-"""The fused control step of core/fast_control.py equals the fast stages called one by one.
+"""The fast closed loop (closed_loop.FastStages) against the stages called one by one and
+against the reference forms.
 
-``FastControlMixin.control`` fuses guidance, position, eq. (32) and the mixer when the stages
-are the fast ones: the stages hand each other floats, the paper's helix is sampled on floats
-and diagonal J, L_Ω take three products. None of that may change a result: every output
-(reference, target, f, τ, mixer result) must be *equal* (bit for bit up to the sign of a
-zero) to calling ``trajectory.sample`` + ``with_heading``, ``position.update``,
+``FastStages.control`` fuses guidance, position, eq. (32) and the mixer when the stages are
+the laws' fast forms: the stages hand each other floats and the paper's helix is sampled on
+floats. None of that may change a result: every output (reference, target, f, τ, mixer
+result) must be *equal* (bit for bit up to the sign of a zero: the same float operations)
+to calling ``trajectory.sample`` + ``with_heading``, ``position.update``,
 ``attitude.update`` and ``mixer.mix`` in sequence — over random states and every s_d and
-Ω_d option, full and diagonal gains, and across the trajectory's boundaries. (Agreement of
-the fast stages with the reference stages, to 1e-12, is test/test_fast_path.py's.)
-Also here: the whole-run logs of ``run_closed_loop`` against a plain re-implementation of
-its logging, the rotorpy helix used by qgc-bench, and its "skipped" path.
+Ω_d option, and across the trajectory's boundaries. A whole fast run of the paper's and
+the tuned helix is replayed through the reference forms step by step, to the round-off
+bound of each stage (test/roundoff.py; the fast forms' per-call agreement with their
+reference forms is test/test_laws_*.py's). Also here: the whole-run logs of
+``run_closed_loop`` against a plain re-implementation of its logging, the rotorpy helix
+used by qgc-bench, and its "skipped" path.
 """
 import math
 from dataclasses import replace
@@ -18,16 +21,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from quad_geometric_control.core import fast_control as fc
-from quad_geometric_control.core.attitude_control import AttitudeGains, attitude_errors
+import roundoff
 from quad_geometric_control.core.closed_loop import (
-    LOG_FIELDS, build_stages, initial_state, run_closed_loop, with_heading)
-from quad_geometric_control.core.fast_control import FastFiniteTimeAttitudeController
-from quad_geometric_control.core.lee_control import LEE_NOMINAL, LeeAttitudeController
+    LOG_FIELDS, FastStages, Stages, build_stages, initial_state, run_closed_loop)
+from quad_geometric_control.core.laws.attitude import (
+    FastFiniteTimeAttitudeController, attitude_errors)
+from quad_geometric_control.core.laws.lee import LEE_NOMINAL, LeeAttitudeController
+from quad_geometric_control.core.laws.mixer import FastMixer, Mixer
+from quad_geometric_control.core.laws.position import FastPositionController, PositionController
 from quad_geometric_control.core.params import load_scenario
 from quad_geometric_control.core.so3 import exp_so3, principal_angle
 from quad_geometric_control.core.trajectory import CircleTrajectory, HelixTrajectory
-from quad_geometric_control.core.types import RigidBodyState
+from quad_geometric_control.core.types import RigidBodyState, with_heading
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
 
@@ -61,15 +66,9 @@ def _assert_same(out_a, out_b):
     assert type(ref_a) is type(ref_b) and type(tg_a) is type(tg_b)
 
 
-def _scenario(cfg, s_d, omega_d, L_full=False):
+def _scenario(cfg, s_d, omega_d):
     sc = load_scenario(CONFIG / cfg)
-    pos = replace(sc.position, s_d_method=s_d, omega_d_method=omega_d)
-    att = sc.attitude
-    if L_full:  # a full damping matrix takes the general product path
-        L = np.array(att.L_Omega, float) + 0.3 * np.array([[0, 1, 0], [1, 0, 0.5], [0, 0.5, 0]])
-        att = AttitudeGains(K=att.K, L_Omega=L, k_p=att.k_p, kappa=att.kappa, p=att.p,
-                            eps=att.eps)
-    return replace(sc, position=pos, attitude=att)
+    return replace(sc, position=replace(sc.position, s_d_method=s_d, omega_d_method=omega_d))
 
 
 def _random_states(rng, n, t_max, att=1.2):
@@ -83,7 +82,7 @@ def _random_states(rng, n, t_max, att=1.2):
 @pytest.mark.parametrize('s_d', ['prop1', 'prop2', 'heading', 'body'])
 @pytest.mark.parametrize('omega_d', ['analytic', 'finite_difference'])
 def test_fused_step_equals_stage_calls(cfg, s_d, omega_d):
-    sc = _scenario(cfg, s_d, omega_d, L_full=(s_d == 'prop2'))
+    sc = _scenario(cfg, s_d, omega_d)
     fused, seq = build_stages(sc), build_stages(sc)
     assert type(fused.trajectory) is HelixTrajectory
     rng = np.random.default_rng(7)
@@ -95,8 +94,6 @@ def test_fused_step_equals_stage_calls(cfg, s_d, omega_d):
         assert fused.position.branch == seq.position.branch
         switches = fused.position.switches
     assert switches == seq.position.switches
-    # the diagonal-J torque took the three-product path, the full-L one the general path
-    assert fused.attitude._consts[-1] is (s_d != 'prop2')
 
 
 def test_fused_step_along_a_closed_loop_run_and_outside_the_helix_interval():
@@ -143,21 +140,29 @@ def test_fused_step_raises_the_reference_errors():
                  _sequential(build_stages(sc), replace(good, t=0.01)))
 
 
-def test_diagonal_torque_equals_the_general_products():
-    """_torque's three-product path for diagonal J, L_Ω gives the general path's values."""
-    sc = load_scenario(CONFIG / 'helix_tuned.yaml')
-    ctl = FastFiniteTimeAttitudeController(sc.vehicle.J, sc.attitude)
-    diag = ctl._consts
-    assert diag[-1] is True
-    full = diag[:-1] + (False,)
-    rng = np.random.default_rng(11)
-    for _ in range(2000):
-        Q = exp_so3(rng.normal(size=3) * 1.5)
-        q = tuple(Q.reshape(9).tolist())
-        o, c, X = rng.normal(size=(3, 3)) * 2.0
-        a = fc._torque(q, *o, *c, *X, diag)
-        b = fc._torque(q, *o, *c, *X, full)
-        assert a == b  # 0.0 == -0.0: equal values
+def test_build_stages_selects_the_implementation():
+    sc = load_scenario(CONFIG / 'paper_helix.yaml')
+    fast, ref = build_stages(sc), build_stages(sc, fast=False)
+    assert isinstance(fast, FastStages) and type(fast.position) is FastPositionController
+    assert type(fast.attitude) is FastFiniteTimeAttitudeController
+    assert type(fast.mixer) is FastMixer
+    assert type(ref) is Stages and type(ref.position) is PositionController
+    assert type(ref.mixer) is Mixer
+
+
+@pytest.mark.parametrize('name', ['paper_helix', 'helix_tuned'])
+def test_fast_closed_loop_replays_through_the_reference_forms(name):
+    """Every step of a whole fast run, replayed through the reference stages from the
+    run's own states (roundoff.replay_log): the same commands, decisions and next states
+    to the round-off bound of each stage. (The paper's set, 5 s; the tuned one's first
+    1.5 s at h = 1 ms: its transient, with the mixer saturating.)"""
+    sc = load_scenario(CONFIG / f'{name}.yaml')
+    if name == 'helix_tuned':
+        sc = replace(sc, sim=replace(sc.sim, T=1.5))
+    log, _ = run_closed_loop(sc, stages=build_stages(sc, fast=True))
+    skipped = roundoff.replay_log(sc, log, build_stages(sc, fast=False), name)
+    assert skipped <= 0.01 * len(log['t'])
+    assert log['saturated'].mean() > (0.5 if name == 'paper_helix' else 0.01)
 
 
 def _log_reference(sc):
