@@ -1,4 +1,5 @@
-"""The offline closed loop on N vehicles at once (sweeps, Monte Carlo, domain of attraction).
+"""The fleet: the offline closed loop on N vehicles at once (sweeps, Monte Carlo, domain of
+attraction).
 
 Same sequence, same equations and same per-vehicle state as
 :func:`~.closed_loop.run_closed_loop` — guidance sample → position control (eq. 17–21,
@@ -6,13 +7,15 @@ analytic or finite-difference Ω_d, s_d with per-vehicle hysteresis) → attitud
 (finite-time eq. 32, or the Lee–Leok–McClamroch baseline) → mixer (eq. 44, the same priority
 saturation) → implicit (or explicit) LGVI step (eq. 45) — for N vehicles that share one
 :class:`~.params.Scenario` (gains, vehicle, reference) and differ in their initial state.
-Tests check every vehicle against the single-vehicle path to 1e-9.
+The laws are their batch kernels (:class:`~.laws.position.BatchPositionLaw`,
+:class:`~.laws.attitude.BatchFiniteTimeLaw` / :class:`~.laws.lee.BatchLeeLaw`,
+:class:`~.laws.mixer.BatchMixer`); this module holds the fleet's state, the run loop and
+its results. test/test_fleet.py replays every vehicle through the single-vehicle stages
+step by step, to the round-off bound of each stage.
 
-Layout: structure of arrays. Inside, a vector field over the fleet is a (3, N) array and a
-matrix field a (3, 3, N) array, so that every component is one contiguous (N,) row and the
-algebra is written out component-wise (a handful of numpy calls per formula, no Python loop
-over vehicles, no batched ``np.linalg`` calls, whose per-matrix overhead dominates at 3×3).
-The public :class:`BatchState` uses the natural (N, 3, 3) / (N, 3) shapes.
+Layout: structure of arrays (core/soa.py): a vector field over the fleet is a (3, N)
+array, a matrix field a (3, 3, N) array. The public :class:`BatchState` uses the natural
+(N, 3, 3) / (N, 3) shapes.
 
 The reference is shared, so it is sampled once per step (scalar) and broadcast.
 A vehicle whose state becomes non-finite, or whose LGVI Newton solve fails, is marked
@@ -27,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .laws.attitude import BatchFiniteTimeLaw, attitude_errors_soa
-from .laws.lee import LEE_NOMINAL, BatchLeeLaw, LeeGains
+from .laws.lee import LEE_NOMINAL, BatchLeeLaw
 from .laws.mixer import BatchMixer
 from .laws.position import BatchPositionLaw
 from .lgvi import LGVI
@@ -117,9 +120,9 @@ class BatchClosedLoop:
     ----------
     sc : Scenario shared by every vehicle (vehicle, gains, s_d / Ω_d methods, h, reference).
     n : number of vehicles N.
-    attitude : 'finite_time' (eq. 32, gains sc.attitude) or 'lee' (lee_control).
+    attitude : 'finite_time' (eq. 32, gains sc.attitude) or 'lee' (core/laws/lee.py).
     lee_gains : LeeGains, or a pair (k_R, k_Ω) of arrays broadcastable to (3, N) — per-vehicle
-        gains, used by lee_control.match_peak_torque to scan gains in one run.
+        gains, used by tools/experiments/matched_gains.py to scan gains in one run.
     trajectory : optional override of the scenario's reference (a core Trajectory).
 
     Per-vehicle state between steps: the s_d branch (hysteresis) and, for
@@ -138,12 +141,7 @@ class BatchClosedLoop:
         self.J = np.asarray(veh.J, dtype=float)
         self._Jd = self._diag_or_none(self.J)  # the LGVI step's
         self.pg, self.ag = sc.position, sc.attitude
-        if isinstance(lee_gains, LeeGains):
-            kR, kW = lee_gains.diag()
-            self.kR, self.kW = kR[:, None], kW[:, None]
-        else:
-            self.kR = np.broadcast_to(np.asarray(lee_gains[0], float).reshape(3, -1), (3, n))
-            self.kW = np.broadcast_to(np.asarray(lee_gains[1], float).reshape(3, -1), (3, n))
+        self.kR, self.kW = BatchLeeLaw.gain_arrays(lee_gains, self.n)
         self.traj = trajectory if trajectory is not None else trajectory_from_config(sc.trajectory)
         self.mixer = BatchMixer(veh.rotor)
         plant = LGVI(veh.mass, veh.J, sc.sim.h, g=veh.g, method=sc.sim.integrator)

@@ -95,7 +95,7 @@ def log_so3(R) -> np.ndarray:
 def log_so3_elements(r00, r01, r02, r10, r11, r12, r20, r21, r22) -> tuple:
     """:func:`log_so3` of the matrix given row by row as nine floats; returns a 3-tuple.
 
-    The scalar form lets the fast control path (core/fast_control.py) take the log map
+    The scalar form lets the fast position law (core/laws/position.py) take the log map
     without building small arrays; :func:`log_so3` calls it, so both agree bit for bit.
     """
     w, x, y, z = quat_wxyz_from_elements(r00, r01, r02, r10, r11, r12, r20, r21, r22)

@@ -115,12 +115,17 @@ class BatchLeeLaw:
 
     def __init__(self, J, gains, n: int, ws: Scratch | None = None):
         self._Jd = diagonal_of(J, 'J', 'BatchLeeLaw')
+        self.kR, self.kW = self.gain_arrays(gains, n)
+
+    @staticmethod
+    def gain_arrays(gains, n: int) -> tuple:
+        """(k_R, k_Ω) as arrays: (3, 1) for a :class:`LeeGains`, (3, n) for per-vehicle
+        gains (a pair of arrays broadcastable to (3, n))."""
         if isinstance(gains, LeeGains):
             kR, kW = gains.diag()
-            self.kR, self.kW = kR[:, None], kW[:, None]
-        else:
-            self.kR = np.broadcast_to(np.asarray(gains[0], float).reshape(3, -1), (3, n))
-            self.kW = np.broadcast_to(np.asarray(gains[1], float).reshape(3, -1), (3, n))
+            return kR[:, None], kW[:, None]
+        return (np.broadcast_to(np.asarray(gains[0], float).reshape(3, -1), (3, n)),
+                np.broadcast_to(np.asarray(gains[1], float).reshape(3, -1), (3, n)))
 
     def torque(self, Q, W, QtWd, QtdWd):
         """τ = −k_R e_R − k_Ω e_Ω + Ω×JΩ − J(Ω × QᵀΩ_d − QᵀΩ̇_d) for every vehicle."""
