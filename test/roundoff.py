@@ -131,7 +131,8 @@ def position_law_bounds(m: float, g: float, gains, state, ref, branch: int) -> d
     """Bounds (:class:`B`) on φ̄_c, f, R_d (max entry), and for 'analytic' Ω_d and Ω̇_d, of
     one step of the position law at ``state``, ``ref`` with s_d branch ``branch`` (the one
     the reference took). Also 'phi_norm' and 'c_norm', the divisors ‖φ̄_c‖ and
-    ‖r3d × s_d‖, and 'f_unclamped', (R e3)·φ̄_c before the thrust clamps. The sizes of the intermediate vectors are the exact ones, evaluated with
+    ‖r3d × s_d‖, and 'f_unclamped', (R e3)·φ̄_c before the thrust clamps. The sizes
+    of the intermediate vectors are the exact ones, evaluated with
     the reference's own functions (φ̄̇_c and φ̄̈_c are eq. 17's form with g = 0, as the law
     differentiates it); the errors are propagated through the law's steps in order."""
     nrm = _norm

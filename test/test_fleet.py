@@ -16,8 +16,9 @@ finite-difference Ω̇_d, saturated yaw — drifts from 1e-16 to ~1e-9 in a seco
 comparing two free runs needs a tolerance that depends on the horizon and on how the CPU
 rounds (issue 14: a fixed 1e-9 failed on an AVX2 machine). Replayed, a difference cannot
 grow: each step starts from the same state, and the allowed difference is the first-order
-round-off bound of that one stage (test/roundoff.py) for those inputs. Decisions (s_d branch, saturation, thrust clamps) must be
-equal except where the deciding quantity is within its round-off bound of the threshold.
+round-off bound of that one stage (test/roundoff.py) for those inputs. Decisions (s_d
+branch, saturation, thrust clamps) must be equal except where the deciding quantity is
+within its round-off bound of the threshold.
 The SoA kernels' own paths (principal angle, rotation log, the LGVI step) are checked
 against the scalar core functions at the end.
 """

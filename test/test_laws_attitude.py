@@ -194,7 +194,8 @@ def test_batch_kernel_equals_reference():
         om[:3] = 0.0                                      # ψ = 0 exactly
         wd, dwd = rng.normal(size=3), rng.normal(size=3)
         Qs = np.ascontiguousarray(np.transpose(Q, (1, 2, 0)))
-        QtWd, QtdWd = _mtv(Qs, np.repeat(wd[:, None], n, 1)), _mtv(Qs, np.repeat(dwd[:, None], n, 1))
+        QtWd = _mtv(Qs, np.repeat(wd[:, None], n, 1))
+        QtdWd = _mtv(Qs, np.repeat(dwd[:, None], n, 1))
         law = BatchFiniteTimeLaw(J, g, Scratch(n))
         tau = law.torque(Qs, om.T + QtWd, QtWd, QtdWd).copy()
         for i in range(n):

@@ -201,7 +201,8 @@ def _wrenches(rng, n):
     """Feasible … roll/pitch alone out of band, and negative thrust."""
     for k in range(n):
         scale = (0.01, 0.5, 5.0, 50.0)[k % 4]
-        yield float(rng.uniform(-5.0, 120.0)), rng.normal(size=3) * scale * np.array([1.0, 1.0, 0.1])
+        tau = rng.normal(size=3) * scale * np.array([1.0, 1.0, 0.1])
+        yield float(rng.uniform(-5.0, 120.0)), tau
 
 
 _REF = Mixer(ROTOR)

@@ -619,7 +619,7 @@ class FastPositionController(PositionController):
 
 
 # ========================================================================= batch kernel
-def _onescross(r):
+def _ones_cross(r):
     """𝟙 × r = (r2 − r1, r0 − r2, r1 − r0), 𝟙 = (1, 1, 1) (Prop. 1, eq. 22)."""
     out = np.empty_like(r)
     np.subtract(r[2], r[1], out=out[0])
@@ -629,7 +629,8 @@ def _onescross(r):
 
 
 def unit_vector_derivs_into(u, du, ddu, ws, tag, r_out):
-    """unit_vector_derivs for N vehicles in aligned scratch (names prefixed ``tag``), r written to r_out."""
+    """:func:`unit_vector_derivs` for N vehicles in aligned scratch (names prefixed
+    ``tag``), r written to r_out."""
     mul = np.multiply
     inv = np.einsum('in,in->n', u, u, out=ws.s(tag + 'inv'))
     np.sqrt(inv, out=inv)
@@ -647,7 +648,6 @@ def unit_vector_derivs_into(u, du, ddu, ws, tag, r_out):
     ddr -= mul(r, ddn, out=ws.v(tag + 'T'))
     ddr *= inv
     return r, dr, ddr
-
 
 
 class BatchPositionLaw:
@@ -782,7 +782,7 @@ class BatchPositionLaw:
         (transverse_vector / body_transverse_vector)."""
         pg = self.pg
         if pg.s_d_method == 'prop1':  # 𝟙 × r3d + μ e1, fallback 𝟙 × r3d + μ e2
-            s0 = _onescross(r3)
+            s0 = _ones_cross(r3)
             s1 = s0.copy()
             s0[0] += pg.mu
             s1[1] += pg.mu
@@ -801,7 +801,7 @@ class BatchPositionLaw:
         """ṡ_d, s̈_d of the selected branch (use1: (N,) bool, fallback branch)."""
         pg = self.pg
         if pg.s_d_method == 'prop1':
-            return _onescross(dr3), _onescross(ddr3)
+            return _ones_cross(dr3), _ones_cross(ddr3)
         if pg.s_d_method == 'prop2':
             out = [A2 @ dr3, A2 @ ddr3]
             if use1.any():
