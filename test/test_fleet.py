@@ -158,12 +158,11 @@ def test_soa_lgvi_step_equals_scalar_step(method):
     assert not failed.any()
     plant = LGVI(sc.vehicle.mass, sc.vehicle.J, sc.sim.h, g=sc.vehicle.g, method=method)
     for i in range(n):
-        s1 = plant.step(RigidBodyState(R=st.R[i], b=st.b[i], v=st.v[i], Omega=st.Omega[i]),
-                        f[i], tau[i])
-        assert np.max(np.abs(s1.R - R[:, :, i])) < 1e-14
-        assert np.max(np.abs(s1.Omega - W[:, i])) < 1e-13
-        assert np.max(np.abs(s1.v - v[:, i])) < 1e-14
-        assert np.max(np.abs(s1.b - b[:, i])) < 1e-15
+        s0 = RigidBodyState(R=st.R[i], b=st.b[i], v=st.v[i], Omega=st.Omega[i])
+        s1 = plant.step(s0, f[i], tau[i])
+        e = roundoff.lgvi_step_errors(plant, s0, s1, f[i], tau[i])
+        for name, got in (('R', R[:, :, i]), ('Omega', W[:, i]), ('v', v[:, i]), ('b', b[:, i])):
+            assert np.max(np.abs(getattr(s1, name) - got)) <= TWO_SAFETY * e[name], (i, name)
 
 
 def test_soa_angle_and_log_match_scalar_everywhere():
@@ -178,11 +177,14 @@ def test_soa_angle_and_log_match_scalar_everywhere():
     M = np.transpose(np.array(Rs), (1, 2, 0))
     phi = principal_angle_soa(M)
     logs = rotation_log_soa(M)
+    # Φ of the same exact R: roundoff.principal_angle_error. The log is ill-conditioned
+    # near π (±axis·π), the rotation it gives is not: both forms go through a unit
+    # quaternion (Shepperd, ≤ 16 roundings) and exp_so3 (≤ 10 operations, sin and cos)
+    tol_phi = TWO_SAFETY * roundoff.principal_angle_error(0.0)
+    tol_rot = TWO_SAFETY * (16.0 + 10.0 * roundoff.ULP_FN) * roundoff.U
     for i, R in enumerate(Rs):
-        assert abs(phi[i] - principal_angle(R)) < 1e-12
-        ref = log_so3(R)
-        # near π the log is ±axis·π: compare the rotations they give
-        assert np.max(np.abs(exp_so3(logs[:, i]) - exp_so3(ref))) < 1e-12
+        assert abs(phi[i] - principal_angle(R)) <= tol_phi
+        assert np.max(np.abs(exp_so3(logs[:, i]) - exp_so3(log_so3(R)))) <= tol_rot
 
 
 def test_rotation_log_small_angle_path_equals_general_path():
@@ -195,5 +197,7 @@ def test_rotation_log_small_angle_path_equals_general_path():
     big = np.transpose(np.array(small + [exp_so3(np.array([3.1, 0.0, 0.0]))]), (1, 2, 0))
     fast, general = rotation_log_soa(M), rotation_log_soa(big)
     assert np.array_equal(fast, general[:, :40])
+    # below 1.5 rad the log is well conditioned (κ = θ/sin θ ≤ 1.6): ≤ 4κ(16 + ULP_FN)u
+    tol = TWO_SAFETY * 4.0 * 1.6 * (16.0 + roundoff.ULP_FN) * roundoff.U
     for i, R in enumerate(small):
-        assert np.max(np.abs(fast[:, i] - log_so3(R))) < 1e-12
+        assert np.max(np.abs(fast[:, i] - log_so3(R))) <= tol
