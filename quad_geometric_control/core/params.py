@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from .attitude_control import AttitudeGains
+from .laws.attitude import AttitudeGains
 from .param_yaml import ParamFileError, read_ros_param_file
-from .mixer import RotorParams
-from .position_control import OMEGA_D_METHODS, S_D_METHODS, PositionGains
+from .laws.mixer import RotorParams
+from .laws.position import OMEGA_D_METHODS, S_D_METHODS, PositionGains
 
 __all__ = [
     'ParamSpec', 'SCHEMA', 'NODE_GROUPS', 'VehicleParams', 'SimParams', 'Scenario',
