@@ -67,10 +67,11 @@ _ALLOC_SAFETY = 1e-9
 _ALLOC_TOL = 1e-3
 _ALLOC_MAX_ITER = 60
 _ALLOC_MAX_SCALE = 1e4
-# max_speed_accel: grid points per segment added to the stationary points of |v|², |a|²,
-# and how far from the real axis (in normalised time) a root may be and still count.
-_MAX_SEARCH_GRID = 33
-_ROOT_IMAG_TOL = 1e-6
+# segment_max_norms: grid points per segment, then bisection and Newton steps in each cell
+# that holds a maximum.
+_MAX_SEARCH_GRID = 65
+_BISECTION_STEPS = 8
+_NEWTON_STEPS = 4
 
 
 # ============================================================================ validation
@@ -118,15 +119,20 @@ def _array(name: str, value, ndim: int) -> np.ndarray:
     return x
 
 
-def _validate_points(points) -> np.ndarray:
-    """(n, 3) waypoints in NED, m; ≥ 2, finite, no consecutive duplicates."""
+def _validate_points(points, held=None) -> np.ndarray:
+    """(n, 3) waypoints in NED, m; ≥ 2, finite, no consecutive duplicates except across a
+    held segment (``held[k]``: the trajectory is at rest at both of its knots, so it
+    stays put; see ``stops``)."""
     pts = _array('points', points, 2)
     if pts.shape[1] != 3:
         raise ValueError(f'points must have shape (n, 3), got {pts.shape}')
     if pts.shape[0] < 2:
         raise ValueError(f'points must hold at least two waypoints, got {pts.shape[0]}')
     step = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    dup = np.flatnonzero(step < _DUPLICATE_DISTANCE)
+    dup_mask = step < _DUPLICATE_DISTANCE
+    if held is not None:
+        dup_mask &= ~held
+    dup = np.flatnonzero(dup_mask)
     if dup.size:
         i = int(dup[0]) + 1
         raise ValueError(f'points[{i}] duplicates points[{i - 1}] '
@@ -153,6 +159,26 @@ def _validate_yaws(yaws, n: int) -> np.ndarray | None:
     if ys.shape[0] != n:
         raise ValueError(f'yaws must have one entry per waypoint ({n}), got {ys.shape[0]}')
     return np.unwrap(ys)
+
+
+def _validate_stops(stops, n: int) -> tuple[int, ...]:
+    """Sorted interior knot indices (1 … n−2) where the trajectory comes to rest."""
+    try:
+        out = sorted({int(k) for k in stops})
+    except (TypeError, ValueError):
+        raise ValueError(f'stops must be a sequence of knot indices, got {stops!r}') from None
+    if out and (out[0] < 1 or out[-1] > n - 2):
+        raise ValueError(f'stops must be interior knot indices 1 … {n - 2}, got {out}')
+    return tuple(out)
+
+
+def _at_rest(n: int, stops: tuple[int, ...], start_at_rest: bool) -> np.ndarray:
+    """(n,) knots where the trajectory is at rest: the stops, the end, the start if so."""
+    rest = np.zeros(n, dtype=bool)
+    rest[list(stops)] = True
+    rest[-1] = True
+    rest[0] = start_at_rest
+    return rest
 
 
 def _validate_order(order) -> int:
@@ -271,7 +297,7 @@ def _falling(P: int) -> np.ndarray:
 
 
 def _solve_min_derivative(durations: np.ndarray, values: np.ndarray,
-                          start_derivs: np.ndarray, r: int) -> np.ndarray:
+                          start_derivs: np.ndarray, r: int, stops=()) -> np.ndarray:
     """Exact minimum-∫|b^(r)|² piecewise polynomial through the knots, one banded solve.
 
     Each of the M segments is p_k(τ) = Σ_i c_{k,i} τ^i, τ = (t − t_k)/T_k ∈ [0, 1], of
@@ -279,12 +305,19 @@ def _solve_min_derivative(durations: np.ndarray, values: np.ndarray,
     derivatives 1 … r−1 prescribed at the two ends of the whole trajectory (start from
     ``start_derivs``, end zero); derivatives 1 … 2r−2 continuous at interior knots. This is
     the Euler–Lagrange optimum (C^{2r−2}); with only C^{r−1} imposed a QP reaches the same.
+    At an interior knot listed in ``stops`` the trajectory comes to rest instead:
+    derivatives 1 … r−1 are zero on both sides (the same number of rows, so the system
+    stays square and banded), and the pieces on either side are independent optima.
+
+    The rows are assembled with numpy index arithmetic, not per row in Python: for
+    10⁴ segments the assembly was ~20× the cost of the banded solve itself.
 
     Parameters
     ----------
     durations : (M,) segment durations T_k, s.
     values : (M+1, C) knot values, one column per independent axis.
     start_derivs : (r−1, C) physical derivatives 1 … r−1 at the start.
+    stops : interior knot indices (1 … M−1) where the trajectory is at rest.
 
     Returns
     -------
@@ -296,39 +329,66 @@ def _solve_min_derivative(durations: np.ndarray, values: np.ndarray,
     C = values.shape[1]
     F = _falling(P)
     bw = 3 * r - 1  # lower = upper bandwidth of this row/column ordering
-    ab = np.zeros((2 * bw + 1, N))
+    W = P + 1       # widest row: a continuity row has P − d + 1 ≤ P entries
+    cols = np.zeros((N, W), dtype=np.intp)
+    vals = np.zeros((N, W))
     rhs = np.zeros((N, C))
-    row_entries: list[list[tuple[int, float]]] = []
+    d_lo = np.arange(1, r)                      # derivative orders 1 … r−1
+    i_all = np.arange(P)
 
-    def add_row(entries, value):
-        row_entries.append(entries)
-        rhs[len(row_entries) - 1] = value
+    def put(rows, c, v):
+        """Entries (rows[n], c[n, w]) = v[n, w]; unused slots have v = 0."""
+        cols[rows, :c.shape[1]] = c
+        vals[rows, :v.shape[1]] = v
 
-    # start of the trajectory: position and derivatives 1 … r−1 at τ = 0 of segment 0
-    add_row([(0, 1.0)], values[0])
-    for d in range(1, r):
-        add_row([(d, F[d, d])], start_derivs[d - 1] * durations[0] ** d)
-    for k in range(1, M):
+    # start: position and derivatives 1 … r−1 at τ = 0 of segment 0
+    put(np.array([0]), np.array([[0]]), np.array([[1.0]]))
+    rhs[0] = values[0]
+    put(d_lo, d_lo[:, None], F[d_lo, d_lo][:, None])
+    rhs[d_lo] = start_derivs * (durations[0] ** d_lo)[:, None]
+    # interior knots k = 1 … M−1: block of 2r rows starting at 2rk − r
+    if M > 1:
+        k = np.arange(1, M)
+        base = P * k - r
         left, right = P * (k - 1), P * k
-        add_row([(left + i, 1.0) for i in range(P)], values[k])
-        add_row([(right, 1.0)], values[k])
-        # physical d-th derivative continuity, scaled by (T_{k−1} T_k)^{d/2} for balance
-        rho = math.sqrt(durations[k] / durations[k - 1])
+        put(base, left[:, None] + i_all, np.ones((M - 1, P)))
+        rhs[base] = values[1:M]
+        put(base + 1, right[:, None], np.ones((M - 1, 1)))
+        rhs[base + 1] = values[1:M]
+        # continuity of the physical d-th derivative, scaled by (T_{k−1} T_k)^{d/2}
+        rho = np.sqrt(durations[1:] / durations[:-1])
         for d in range(1, 2 * r - 1):
-            entries = [(left + i, F[d, i] * rho ** d) for i in range(d, P)]
-            entries.append((right + d, -F[d, d] / rho ** d))
-            add_row(entries, 0.0)
+            rows = base + 1 + d
+            c = np.concatenate([left[:, None] + np.arange(d, P), (right + d)[:, None]], axis=1)
+            v = np.concatenate([np.outer(rho ** d, F[d, d:]),
+                                (-F[d, d] / rho ** d)[:, None]], axis=1)
+            put(rows, c, v)
+        stops = np.asarray(sorted(set(int(x) for x in stops)), dtype=np.intp)
+        if stops.size:
+            if stops.min() < 1 or stops.max() > M - 1:
+                raise ValueError(f'stops must be interior knot indices 1 … {M - 1}, '
+                                 f'got {stops.tolist()}')
+            sb = P * stops - r
+            cols[sb[:, None] + 2 + np.arange(2 * r - 2)] = 0
+            vals[sb[:, None] + 2 + np.arange(2 * r - 2)] = 0.0
+            sl, sr = P * (stops - 1), P * stops
+            for d in range(1, r):
+                put(sb + 1 + d, sl[:, None] + np.arange(d, P),
+                    np.broadcast_to(F[d, d:], (stops.size, P - d)))
+                put(sb + r + d, (sr + d)[:, None], np.full((stops.size, 1), F[d, d]))
     last = P * (M - 1)
-    add_row([(last + i, 1.0) for i in range(P)], values[M])
-    for d in range(1, r):
-        add_row([(last + i, F[d, i]) for i in range(d, P)], 0.0)
+    put(np.array([N - r]), last + i_all[None, :], np.ones((1, P)))
+    rhs[N - r] = values[M]
+    put(N - r + d_lo, last + np.array([np.arange(P)] * (r - 1)),
+        np.array([F[d] for d in d_lo]))
 
-    for i, entries in enumerate(row_entries):
-        scale = 1.0 / max(abs(v) for _, v in entries)  # row equilibration
-        rhs[i] *= scale
-        for j, v in entries:
-            ab[bw + i - j, j] = v * scale
-    coef = solve_banded((bw, bw), ab, rhs)
+    scale = 1.0 / np.max(np.abs(vals), axis=1)          # row equilibration
+    rhs *= scale[:, None]
+    rows = np.broadcast_to(np.arange(N)[:, None], cols.shape)
+    used = vals != 0.0
+    ab = np.zeros((2 * bw + 1, N))
+    ab[bw + rows[used] - cols[used], cols[used]] = (vals * scale[:, None])[used]
+    coef = solve_banded((bw, bw), ab, rhs, check_finite=False)
     return coef.reshape(M, P, C)
 
 
@@ -369,6 +429,11 @@ class WaypointTrajectory(Trajectory):
     start_derivs : (v0, a0[, j0]) start derivatives (m/s, m/s², m/s³), NED; missing
         higher ones are zero. At most r−1 entries (3 for snap, 2 for jerk).
     start_yaw_derivs : (yaw_rate0[, yaw_acc0[, yaw_jerk0]]) rad/s, rad/s², rad/s³.
+    stops : interior knot indices (1 … n−2) where the trajectory comes to rest
+        (derivatives 1 … r−1 zero, heading included): the pieces between stops are
+        independent optima, and a piece that starts and ends at rest on one segment is a
+        straight line between its knots. Two equal consecutive points are allowed when
+        the trajectory rests at both (a hold).
 
     Raises
     ------
@@ -376,16 +441,20 @@ class WaypointTrajectory(Trajectory):
     """
 
     def __init__(self, times, points, yaws=None, order: str = 'snap', start_derivs=None,
-                 start_yaw_derivs=None):
+                 start_yaw_derivs=None, stops=()):
         r = _validate_order(order)
-        pts = _validate_points(points)
-        n = pts.shape[0]
+        pts = _array('points', points, 2)
+        n = pts.shape[0] if pts.ndim == 2 else 0
+        stops = _validate_stops(stops, n) if n >= 2 else ()
+        d0 = _validate_start_derivs('start_derivs', start_derivs, r, 3)
+        rest = _at_rest(max(n, 1), stops, not np.any(d0))
+        pts = _validate_points(pts, held=rest[:-1] & rest[1:] if n >= 2 else None)
         ts = _validate_times(times, n)
         ys = _validate_yaws(yaws, n)
-        d0 = _validate_start_derivs('start_derivs', start_derivs, r, 3)
         if ys is None and start_yaw_derivs is not None:
             raise ValueError('start_yaw_derivs given but yaws is None')
         yd0 = _validate_start_derivs('start_yaw_derivs', start_yaw_derivs, r, 1)
+        self.stops = stops
 
         self.order = order
         self._r = r
@@ -403,7 +472,7 @@ class WaypointTrajectory(Trajectory):
             values = np.column_stack([pts, ys])
             starts = np.column_stack([d0, yd0])
         self._durations = durations
-        self._coef = _solve_min_derivative(durations, values, starts, r)
+        self._coef = _solve_min_derivative(durations, values, starts, r, stops)
         self._H = _horner_tables(self._coef, durations)
         # hot-path tables: python lists, and per segment the Horner rows high → low power
         self._knots = [float(x) for x in ts]
@@ -419,14 +488,14 @@ class WaypointTrajectory(Trajectory):
     # ------------------------------------------------------------------ constructors
     @classmethod
     def from_limits(cls, points, v_max: float, a_max: float, t0: float = 0.0, yaws=None,
-                    order: str = 'snap', start_derivs=None,
-                    start_yaw_derivs=None) -> 'WaypointTrajectory':
+                    order: str = 'snap', start_derivs=None, start_yaw_derivs=None,
+                    stops=()) -> 'WaypointTrajectory':
         """Trajectory through ``points`` starting at ``t0`` (s) with knot times from
         :func:`allocate_times`, so that max |v| ≤ v_max (m/s) and max |a| ≤ a_max (m/s²)."""
         times = allocate_times(points, v_max, a_max, t0=t0, start_derivs=start_derivs,
-                               order=order)
+                               order=order, stops=stops)
         return cls(times, points, yaws=yaws, order=order, start_derivs=start_derivs,
-                   start_yaw_derivs=start_yaw_derivs)
+                   start_yaw_derivs=start_yaw_derivs, stops=stops)
 
     # ---------------------------------------------------------------------- read-only
     @property
@@ -514,30 +583,72 @@ class WaypointTrajectory(Trajectory):
     def max_speed_accel(self) -> tuple[float, float]:
         """(max |v_d|, max |a_d|) over [t_start, t_end], m/s and m/s².
 
-        Exact up to round-off: |v|² and |a|² are polynomials on each segment, evaluated at
-        their real stationary points plus a grid (the grid guards against a root lost to
-        the eigenvalue solver).
+        Exact up to round-off (see :meth:`segment_max_norms`).
         """
-        return self._max_norm(1), self._max_norm(2)
+        return (float(np.max(self.segment_max_norms(1))),
+                float(np.max(self.segment_max_norms(2))))
 
-    def _max_norm(self, d: int) -> float:
-        grid = np.linspace(0.0, 1.0, _MAX_SEARCH_GRID)
-        best = 0.0
-        for k in range(self._n_seg):
-            c = self._H[k, :, d, :3]
-            sq = npoly.polytrim(sum(npoly.polymul(c[:, i], c[:, i]) for i in range(3)))
-            cand = grid
-            if sq.shape[0] > 2:
-                roots = npoly.polyroots(npoly.polyder(sq))
-                real = roots.real[np.abs(roots.imag) <= _ROOT_IMAG_TOL]
-                real = real[(real >= 0.0) & (real <= 1.0)]
-                cand = np.concatenate([grid, real])
-            best = max(best, float(np.max(npoly.polyval(cand, sq))))
-        return math.sqrt(max(best, 0.0))
+    def segment_max_norms(self, d: int) -> np.ndarray:
+        """(M,) max over each segment of |b_d^(d)| (d = 1: speed, m/s; 2: acceleration,
+        m/s²), exact up to round-off (:func:`_segment_max_norms`)."""
+        return _segment_max_norms(self._H[:, :, d, :3])
 
     def __repr__(self) -> str:
         return (f'WaypointTrajectory(order={self.order!r}, n_points={self._points.shape[0]}, '
                 f't=[{self.t_start:g}, {self.t_end:g}] s, yaw={self.has_yaw})')
+
+
+def _segment_max_norms(c: np.ndarray) -> np.ndarray:
+    """(M,) max over τ ∈ [0, 1] of |x_k(τ)|, x_k = Σ_p c[k, p] τ^p, c (M, P, 3).
+
+    |x|² is a polynomial in τ on each segment. Its derivative is evaluated on a grid of
+    ``_MAX_SEARCH_GRID`` points; every grid cell where it changes sign from + to − holds
+    a maximum, bracketed by bisection and found by Newton steps to round-off. The result
+    is exact unless two stationary points share one cell of width 1/64 (a polynomial of
+    degree ≤ 12 cannot wiggle that fast at the scale of its own segment except by
+    accident), and then the grid value is within (1/64)²·max|p''|/8 of it. All segments
+    at once (numpy): no per-segment loop, no eigenvalue solve.
+    """
+    p = np.arange(c.shape[1])
+    dc = c[:, 1:] * p[1:, None]                                # d/dτ
+
+    def ev(coef, tau):
+        """coef (K, Q, 3) at tau (K, G) → (K, G, 3), by Horner."""
+        t = tau[..., None]
+        acc = coef[:, None, -1] * t
+        for q in range(coef.shape[1] - 2, 0, -1):
+            acc += coef[:, None, q]
+            acc *= t
+        return acc + coef[:, None, 0]
+
+    M = c.shape[0]
+    grid = np.broadcast_to(np.linspace(0.0, 1.0, _MAX_SEARCH_GRID), (M, _MAX_SEARCH_GRID))
+    x, dx = ev(c, grid), ev(dc, grid)
+    best = np.einsum('kgi,kgi->kg', x, x).max(axis=1)
+    slope = np.einsum('kgi,kgi->kg', x, dx)                    # ½ d|x|²/dτ
+    k_idx, g_idx = np.nonzero((slope[:, :-1] > 0.0) & (slope[:, 1:] < 0.0))
+    if k_idx.size:
+        h = 1.0 / (_MAX_SEARCH_GRID - 1)
+        lo, hi = g_idx * h, (g_idx + 1) * h
+        ck, dck = c[k_idx], dc[k_idx]
+        ddck = dck[:, 1:] * p[1:-1, None]
+        for _ in range(_BISECTION_STEPS):
+            mid = 0.5 * (lo + hi)
+            m2 = mid[:, None]
+            up = np.einsum('ni,ni->n', ev(ck, m2)[:, 0], ev(dck, m2)[:, 0]) > 0.0
+            lo = np.where(up, mid, lo)
+            hi = np.where(up, hi, mid)
+        tau = 0.5 * (lo + hi)
+        for _ in range(_NEWTON_STEPS):   # quadratic convergence from inside the bracket
+            t2 = tau[:, None]
+            xm, dxm, ddxm = ev(ck, t2)[:, 0], ev(dck, t2)[:, 0], ev(ddck, t2)[:, 0]
+            g1 = np.einsum('ni,ni->n', xm, dxm)
+            g2 = np.einsum('ni,ni->n', dxm, dxm) + np.einsum('ni,ni->n', xm, ddxm)
+            with np.errstate(divide='ignore', invalid='ignore'):
+                tau = np.clip(np.where(g2 < 0.0, tau - g1 / g2, tau), lo, hi)
+        xm = ev(ck, tau[:, None])[:, 0]
+        np.maximum.at(best, k_idx, np.einsum('ni,ni->n', xm, xm))
+    return np.sqrt(np.maximum(best, 0.0))
 
 
 def _trapezoid_duration(distance: np.ndarray, v_max: float, a_max: float) -> np.ndarray:
@@ -548,17 +659,48 @@ def _trapezoid_duration(distance: np.ndarray, v_max: float, a_max: float) -> np.
                     2.0 * np.sqrt(distance / a_max))
 
 
+def neighbour_floor(durations: np.ndarray, ratio: float) -> np.ndarray:
+    """The smallest durations T'ₖ ≥ Tₖ with T'ₖ ≥ ratio·max(T'ₖ₋₁, T'ₖ₊₁), i.e.
+    T'ₖ = maxⱼ Tⱼ ratio^|k−j| (two sweeps of a running maximum in log space).
+
+    The time floor of :func:`allocate_times`: without it a short segment between long
+    ones gets a near-zero time, the minimum-snap solve crosses it at the speed of its
+    neighbours and swings far outside the waypoints (issue 13: 1 µm between two
+    waypoints of a 1 m move gave a 14 m excursion).
+    """
+    T = np.asarray(durations, dtype=float)
+    if T.size < 2 or ratio <= 0.0:
+        return T.copy()
+    lr = math.log(ratio)
+    k = np.arange(T.size)
+    logT = np.log(T)
+    fwd = np.maximum.accumulate(logT - k * lr) + k * lr             # max_{j ≤ k}
+    bwd = (np.maximum.accumulate((logT + k * lr)[::-1]))[::-1] - k * lr  # max_{j ≥ k}
+    return np.exp(np.maximum(fwd, bwd))
+
+
+def _parts(n: int, stops: tuple[int, ...]) -> list[tuple[int, int]]:
+    """Knot ranges [i, j] between consecutive rest knots: 0, the stops, n − 1."""
+    bounds = [0, *stops, n - 1]
+    return list(zip(bounds[:-1], bounds[1:]))
+
+
 def allocate_times(points, v_max: float, a_max: float, t0: float = 0.0, start_derivs=None,
-                   order: str = 'snap') -> np.ndarray:
+                   order: str = 'snap', stops=(), floor_ratio: float = 0.5) -> np.ndarray:
     """Knot times for :class:`WaypointTrajectory` from speed and acceleration limits.
 
     Initial segment durations come from a rest-to-rest trapezoidal speed profile over each
-    segment's length. The trajectory is then built and all durations are scaled by one
-    factor k: time scaling by k scales v by 1/k and a by 1/k², so with zero start
-    derivatives k = max(max|v|/v_max, sqrt(max|a|/a_max)) makes the binding limit exactly
-    active (k may be < 1 when the guess is conservative). With ``start_derivs`` the start
-    state does not scale, so k is found iteratively (fixed point, then bisection in log k
-    once bracketed) until the binding ratio lies in [1 − 1e-3, 1].
+    segment's length, raised by the time floor :func:`neighbour_floor` (no segment gets
+    less than ``floor_ratio`` of a neighbour's time). Each piece between ``stops`` is an
+    independent optimum, so its durations are scaled by their own factor k: time scaling
+    by k scales v by 1/k and a by 1/k², so with zero start derivatives
+    k = max(max|v|/v_max, sqrt(max|a|/a_max)) makes the binding limit exactly active
+    (k may be < 1 when the guess is conservative). With ``start_derivs`` the start state
+    of the first piece does not scale, so its k is found iteratively (fixed point, then
+    bisection in log k once bracketed) until the binding ratio lies in [1 − 1e-3, 1].
+    That search reuses one solve: the coefficients in normalised time are
+    X + Σ_d k^d Y_d (the matrix depends on duration ratios only), and only the first
+    segments, where the Y_d are not negligible, are re-examined for each k.
 
     Parameters
     ----------
@@ -569,35 +711,86 @@ def allocate_times(points, v_max: float, a_max: float, t0: float = 0.0, start_de
     start_derivs : (v0, a0[, j0]) as in :class:`WaypointTrajectory`; |v0| ≤ v_max and
         |a0| ≤ a_max are required.
     order : 'snap' or 'jerk'.
+    stops : interior knots where the trajectory comes to rest (:class:`WaypointTrajectory`).
+    floor_ratio : the time floor's ratio, in [0, 1).
 
     Returns
     -------
     (n,) strictly increasing knot times, s, starting at t0.
+
+    Raises
+    ------
+    ValueError naming the field; 'start_derivs: no time scaling ...' when no k ≤ 1e4
+    keeps the first piece within the limits from that start state.
     """
     r = _validate_order(order)
-    pts = _validate_points(points)
+    d0 = _validate_start_derivs('start_derivs', start_derivs, r, 3)
+    pts = _array('points', points, 2)
+    stops = _validate_stops(stops, pts.shape[0]) if pts.ndim == 2 else ()
+    rest = _at_rest(max(pts.shape[0], 1), stops, not np.any(d0))
+    pts = _validate_points(pts, held=rest[:-1] & rest[1:])
     v_max = _positive('v_max', v_max)
     a_max = _positive('a_max', a_max)
     t0 = _finite_scalar('t0', t0)
-    d0 = _validate_start_derivs('start_derivs', start_derivs, r, 3)
     v0, a0 = np.linalg.norm(d0[0]), np.linalg.norm(d0[1])
     if v0 > v_max:
         raise ValueError(f'start_derivs: start speed {v0:g} m/s exceeds v_max = {v_max:g}')
     if a0 > a_max:
         raise ValueError(f'start_derivs: start acceleration {a0:g} m/s² exceeds '
                          f'a_max = {a_max:g}')
-    base = _trapezoid_duration(np.linalg.norm(np.diff(pts, axis=0), axis=1), v_max, a_max)
+    length = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    durations = np.zeros(length.shape[0])
+    for p, (i, j) in enumerate(_parts(pts.shape[0], stops)):
+        seg = length[i:j]
+        moving = seg > 0.0
+        if not np.any(moving):   # a hold: any duration; the piece is constant
+            durations[i:j] = 1.0
+            continue
+        base = np.where(moving, _trapezoid_duration(seg, v_max, a_max), 0.0)
+        base = neighbour_floor(np.maximum(base, _DUPLICATE_DISTANCE * base.max()), floor_ratio)
+        if p == 0 and np.any(d0):
+            k = _scale_with_start(base, pts[i:j + 1], d0, r, v_max, a_max)
+        else:
+            H = _horner_tables(_solve_min_derivative(base, pts[i:j + 1], np.zeros((r - 1, 3)),
+                                                     r), base)
+            v = np.max(_segment_max_norms(H[:, :, 1, :3]))
+            a = np.max(_segment_max_norms(H[:, :, 2, :3]))
+            k = max(v / v_max, math.sqrt(a / a_max)) * (1.0 + _ALLOC_SAFETY)
+        durations[i:j] = k * base
+    return t0 + np.concatenate([[0.0], np.cumsum(durations)])
 
-    def times_for(k: float) -> np.ndarray:
-        return t0 + np.concatenate([[0.0], np.cumsum(k * base)])
+
+def _scale_with_start(base: np.ndarray, pts: np.ndarray, d0: np.ndarray, r: int,
+                      v_max: float, a_max: float) -> float:
+    """The time scale k of a piece with prescribed start derivatives (allocate_times)."""
+    M = base.shape[0]
+    C = 3 * r   # columns: positions, then one block of 3 per start derivative
+    values = np.zeros((M + 1, C))
+    values[:, :3] = pts
+    starts = np.zeros((r - 1, C))
+    for d in range(1, r):
+        starts[d - 1, 3 * d:3 * d + 3] = d0[d - 1]
+    sol = _solve_min_derivative(base, values, starts, r)          # (M, P, C) at k = 1
+    X = sol[:, :, :3]
+    Y = [sol[:, :, 3 * d:3 * d + 3] for d in range(1, r)]
+    # segments where the start state still matters; beyond them the coefficients are X's
+    # and the maxima scale exactly as k^-1 (speed) and k^-2 (acceleration)
+    scale = np.max(np.abs(X)) + 1e-300
+    reach = np.max(np.abs(np.stack(Y)), axis=(0, 2, 3))
+    near = np.flatnonzero(reach > 1e-13 * scale)
+    n_near = int(near[-1]) + 1 if near.size else 1
+    far_v = far_a = 0.0
+    if n_near < M:
+        Hf = _horner_tables(X[n_near:], base[n_near:])
+        far_v = float(np.max(_segment_max_norms(Hf[:, :, 1, :3])))
+        far_a = float(np.max(_segment_max_norms(Hf[:, :, 2, :3])))
 
     def ratio(k: float) -> float:
-        traj = WaypointTrajectory(times_for(k), pts, order=order, start_derivs=start_derivs)
-        v, a = traj.max_speed_accel()
+        coef = X[:n_near] + sum(k ** d * Y[d - 1][:n_near] for d in range(1, r))
+        H = _horner_tables(coef, k * base[:n_near])
+        v = max(float(np.max(_segment_max_norms(H[:, :, 1, :3]))), far_v / k)
+        a = max(float(np.max(_segment_max_norms(H[:, :, 2, :3]))), far_a / k ** 2)
         return max(v / v_max, math.sqrt(a / a_max))
-
-    if not np.any(d0):
-        return times_for(ratio(1.0) * (1.0 + _ALLOC_SAFETY))
 
     k, lo, hi = 1.0, None, None
     for _ in range(_ALLOC_MAX_ITER):
@@ -618,7 +811,7 @@ def allocate_times(points, v_max: float, a_max: float, t0: float = 0.0, start_de
         raise ValueError('start_derivs: no time scaling keeps the trajectory within '
                          f'v_max = {v_max:g} m/s and a_max = {a_max:g} m/s² from this '
                          'start state')
-    return times_for(hi)
+    return hi
 
 
 # ================================================================ analytic trajectories
