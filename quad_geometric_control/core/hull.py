@@ -28,7 +28,14 @@ _DEGENERATE = 1e-12
 
 
 def _dot(a, b):
-    return np.einsum('...i,...i->...', a, b)
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _cross(a, b):
+    """a × b over the last axis, written out: np.cross moves axes and costs ~5× more."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def segment_distance(x, a, b):
@@ -48,15 +55,15 @@ def triangle_distance(x, a, b, c):
     coordinates ≥ 0); otherwise, and for a degenerate triangle, the nearest edge.
     """
     ab, ac = b - a, c - a
-    n = np.cross(ab, ac)
+    n = _cross(ab, ac)
     n2 = _dot(n, n)
     edge2 = np.maximum(np.maximum(_dot(ab, ab), _dot(ac, ac)), _dot(c - b, c - b))
     flat = n2 <= _DEGENERATE * edge2 * edge2
     ax = x - a
     with np.errstate(divide='ignore', invalid='ignore'):
         # barycentric coordinates of the projection: x − a = u ab + v ac + w n
-        u = _dot(np.cross(ax, ac), n) / n2
-        v = _dot(np.cross(ab, ax), n) / n2
+        u = _dot(_cross(ax, ac), n) / n2
+        v = _dot(_cross(ab, ax), n) / n2
         inside = ~flat & (u >= 0.0) & (v >= 0.0) & (u + v <= 1.0)
         plane = np.abs(_dot(ax, n)) / np.sqrt(n2)
     edges = np.minimum(np.minimum(segment_distance(x, a, b), segment_distance(x, b, c)),
@@ -67,15 +74,15 @@ def triangle_distance(x, a, b, c):
 def _inside_tetrahedron(x, a, b, c, d):
     """True where x lies in the (non-degenerate) tetrahedron abcd (broadcast)."""
     e1, e2, e3 = b - a, c - a, d - a
-    det = _dot(e1, np.cross(e2, e3))
+    det = _dot(e1, _cross(e2, e3))
     scale = np.max(np.stack([_dot(e, e) for e in (e1, e2, e3, c - b, d - b, d - c)]),
                    axis=0) ** 1.5
     solid = np.abs(det) > _DEGENERATE * scale
     ax = x - a
     with np.errstate(divide='ignore', invalid='ignore'):
-        l1 = _dot(ax, np.cross(e2, e3)) / det
-        l2 = _dot(e1, np.cross(ax, e3)) / det
-        l3 = _dot(e1, np.cross(e2, ax)) / det
+        l1 = _dot(ax, _cross(e2, e3)) / det
+        l2 = _dot(e1, _cross(ax, e3)) / det
+        l3 = _dot(e1, _cross(e2, ax)) / det
         return solid & (l1 >= 0.0) & (l2 >= 0.0) & (l3 >= 0.0) & (l1 + l2 + l3 <= 1.0)
 
 
