@@ -21,13 +21,15 @@ the reason; it never returns a plan that breaks these rules:
 * **A bounded excursion.** Let the *start region* be the braking manoeuvre from the
   start state (below) and H the convex hull of the start region and the waypoints. No
   point of an accepted plan is farther than δ from H, with
-  δ = min(:data:`EXCURSION_MAX_M`, :data:`EXCURSION_FRACTION` × L), L the longest segment
-  of the polyline start → w₁ → … → wₙ (as given). A plan that
+  δ = min(:data:`EXCURSION_MAX_M`, :data:`EXCURSION_FRACTION` × L) (0.25 m, 10 %), L the
+  longest segment of the polyline start → w₁ → … → wₙ (as given), and never below
+  :data:`EXCURSION_MIN_M` (1 mm). A plan that
   would stray further is re-timed: it comes to rest at the waypoint next to the
   stray (a piece that starts and ends at rest on one segment is the straight line
   between its knots, so in the limit the plan is the polyline itself, always inside H).
   With given arrival times the stops keep the times; if the limits then fail, the Path
-  is rejected.
+  is rejected. A vehicle outside the geofence (it was enabled in flight) may be sent
+  back in: the way to the first waypoint is not fence-checked.
 * **Any start state.** When the vehicle moves, the start region is where it can stop:
   the minimum-snap segment from (b₀, v₀, a₀, j₀) to rest with a free end point (its
   optimum has b⁽⁷⁾ = 0 at the end, so it is of degree 6), timed as short as v_max and
@@ -63,14 +65,18 @@ from .types import FlatOutput
 __all__ = ['PlanRejected', 'Geofence', 'PlanLimits', 'Plan', 'plan_waypoints',
            'braking_manoeuvre', 'MERGE_DISTANCE_M', 'EXCURSION_FRACTION', 'EXCURSION_MAX_M',
            'MAX_DISTANCE_M', 'TIME_FLOOR_RATIO', 'MAX_POSES', 'BRAKING_DISTANCE_FACTOR',
+           'EXCURSION_MIN_M',
            'excursion_bound', 'Braking']
 
 #: Consecutive waypoints closer than this are one (m); the default of
 #: ``planning.merge_distance``.
 MERGE_DISTANCE_M = 0.01
-#: δ = min(EXCURSION_MAX_M, EXCURSION_FRACTION × longest segment).
+#: δ = max(EXCURSION_MIN_M, min(EXCURSION_MAX_M, EXCURSION_FRACTION × longest segment)).
 EXCURSION_FRACTION = 0.1
 EXCURSION_MAX_M = 0.25
+#: A millimetre: far below what the vehicle tracks, and a floor for paths of
+#: sub-millimetre segments (a moving vehicle sent back to where it is).
+EXCURSION_MIN_M = 1e-3
 #: No waypoint farther than this from the origin (m): ``planning.max_distance``.
 MAX_DISTANCE_M = 1000.0
 #: No allocated segment gets less than this fraction of a neighbour's time.
@@ -194,12 +200,12 @@ class Plan:
 
 
 def excursion_bound(start_b, waypoints) -> float:
-    """δ = min(EXCURSION_MAX_M, EXCURSION_FRACTION × L), m; L the longest segment of the
-    polyline start → waypoints (as given, before merging)."""
+    """δ = max(EXCURSION_MIN_M, min(EXCURSION_MAX_M, EXCURSION_FRACTION × L)), m; L the
+    longest segment of the polyline start → waypoints (as given, before merging)."""
     poly = np.vstack([np.asarray(start_b, dtype=float)[None, :],
                       np.asarray(waypoints, dtype=float)])
     longest = float(np.max(np.linalg.norm(np.diff(poly, axis=0), axis=1), initial=0.0))
-    return min(EXCURSION_MAX_M, EXCURSION_FRACTION * longest)
+    return max(EXCURSION_MIN_M, min(EXCURSION_MAX_M, EXCURSION_FRACTION * longest))
 
 
 # ============================================================================ the start
@@ -379,6 +385,17 @@ def _windows(knots: np.ndarray, k: np.ndarray) -> np.ndarray:
     return knots[idx]
 
 
+def _distinct(P: np.ndarray) -> np.ndarray:
+    """P (m, 3) without points that repeat an earlier one (to round-off): fewer triangles
+    and tetrahedra for :func:`hull_distance`."""
+    scale = 1e-12 * (1.0 + float(np.max(np.abs(P))))
+    keep = [0]
+    for i in range(1, P.shape[0]):
+        if np.min(np.max(np.abs(P[keep] - P[i]), axis=1)) > scale:
+            keep.append(i)
+    return P[keep]
+
+
 def _excursions(traj: WaypointTrajectory, knots: np.ndarray, region: np.ndarray,
                 segs: np.ndarray, skip_first: bool, bound: float, limits: PlanLimits):
     """For the segments ``segs``: (distance from the local hull + sampling margin, τ of
@@ -410,10 +427,9 @@ def _excursions(traj: WaypointTrajectory, knots: np.ndarray, region: np.ndarray,
     far_x, near_x = exact & ~near, exact & near
     if np.any(far_x):
         dist[far_x] = hull_distance(b[far_x][:, None, :], win[far_x])[:, 0]
-    if np.any(near_x):
-        w = np.concatenate([win[near_x], np.broadcast_to(region, (int(near_x.sum()),)
-                                                         + region.shape)], axis=1)
-        dist[near_x] = hull_distance(b[near_x][:, None, :], w)[:, 0]
+    for k in np.unique(seg[near_x]):          # segments 0 and 1: one point set each
+        rows = near_x & (seg == k)
+        dist[rows] = hull_distance(b[rows], _distinct(np.vstack([win[rows][0], region])))
     if skip_first:
         dist[seg == 0] = 0.0
     worst = np.full(segs.size, -1.0)
@@ -428,6 +444,9 @@ def _excursions(traj: WaypointTrajectory, knots: np.ndarray, region: np.ndarray,
     outside = np.linalg.norm(b, axis=1) > limits.max_distance_m
     if limits.geofence is not None:
         outside |= limits.geofence.outside(b)
+        if limits.geofence.outside(knots[0])[0]:
+            # a vehicle outside the fence may get in: its way to the first waypoint is free
+            outside &= seg >= (2 if skip_first else 1)
     fence = [None] * segs.size
     for i in np.flatnonzero(outside)[::-1]:
         fence[local[i]] = b[i]
@@ -596,6 +615,10 @@ def _checked(traj, knots, region, braked, bound, limits, stop_knots, cache):
     pieces = list(zip(bounds[:-1], bounds[1:]))
     for i, j in pieces:
         got = cache.get((i, j))
+        if got is None and j == i + 1 and (i > 0 or (not braked and traj.starts_at_rest)):
+            # at rest at both ends of one segment: the chord itself, inside the hull; only
+            # the fence is left to check (its ends are inside it, and it is convex)
+            got = (np.zeros(1), np.zeros(1), (None,))
         if got is None:
             todo.extend(range(i, j))
         else:

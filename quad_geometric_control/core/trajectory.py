@@ -70,8 +70,8 @@ _ALLOC_MAX_SCALE = 1e4
 # segment_max_norms: grid points per segment, then bisection and Newton steps in each cell
 # that holds a maximum.
 _MAX_SEARCH_GRID = 65
-_BISECTION_STEPS = 8
-_NEWTON_STEPS = 4
+_BISECTION_STEPS = 5
+_NEWTON_STEPS = 3
 
 
 # ============================================================================ validation
@@ -514,6 +514,11 @@ class WaypointTrajectory(Trajectory):
         return None if self._yaws is None else self._yaws.copy()
 
     @property
+    def starts_at_rest(self) -> bool:
+        """Whether the start derivatives are all zero."""
+        return not np.any(self._start_derivs)
+
+    @property
     def durations(self) -> np.ndarray:
         """(n−1,) segment durations, s."""
         return self._durations.copy()
@@ -645,7 +650,8 @@ def _segment_max_norms(c: np.ndarray) -> np.ndarray:
             g1 = np.einsum('ni,ni->n', xm, dxm)
             g2 = np.einsum('ni,ni->n', dxm, dxm) + np.einsum('ni,ni->n', xm, ddxm)
             with np.errstate(divide='ignore', invalid='ignore'):
-                tau = np.clip(np.where(g2 < 0.0, tau - g1 / g2, tau), lo, hi)
+                # (np.minimum/maximum: np.clip costs ~1 ms per call on small arrays here)
+                tau = np.minimum(np.maximum(np.where(g2 < 0.0, tau - g1 / g2, tau), lo), hi)
         xm = ev(ck, tau[:, None])[:, 0]
         np.maximum.at(best, k_idx, np.einsum('ni,ni->n', xm, xm))
     return np.sqrt(np.maximum(best, 0.0))
@@ -836,11 +842,10 @@ def _scale_with_start(base: np.ndarray, pts: np.ndarray, d0: np.ndarray, r: int,
     reach = np.max(np.abs(np.stack(Y)), axis=(0, 2, 3))
     near = np.flatnonzero(reach > 1e-13 * scale)
     n_near = int(near[-1]) + 1 if near.size else 1
-    far_v = far_a = 0.0
-    if n_near < M:
-        Hf = _horner_tables(X[n_near:], base[n_near:])
-        far_v = float(np.max(_segment_max_norms(Hf[:, :, 1, :3])))
-        far_a = float(np.max(_segment_max_norms(Hf[:, :, 2, :3])))
+    HX = _horner_tables(X, base)
+    vX, aX = _segment_max_norms(HX[:, :, 1, :3]), _segment_max_norms(HX[:, :, 2, :3])
+    far_v = float(np.max(vX[n_near:], initial=0.0))
+    far_a = float(np.max(aX[n_near:], initial=0.0))
 
     def ratio(k: float) -> float:
         coef = X[:n_near] + sum(k ** d * Y[d - 1][:n_near] for d in range(1, r))
@@ -849,7 +854,8 @@ def _scale_with_start(base: np.ndarray, pts: np.ndarray, d0: np.ndarray, r: int,
         a = max(float(np.max(_segment_max_norms(H[:, :, 2, :3]))), far_a / k ** 2)
         return max(v / v_max, math.sqrt(a / a_max))
 
-    k, lo, hi = 1.0, None, None
+    # start from the scale the plan would need from rest
+    k, lo, hi = max(float(vX.max()) / v_max, math.sqrt(float(aX.max()) / a_max), 1e-3), None, None
     for _ in range(_ALLOC_MAX_ITER):
         g = ratio(k)
         if g <= 1.0:
