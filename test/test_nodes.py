@@ -188,8 +188,10 @@ def test_guidance_node_equals_core_and_rejects_bad_path(ctx):
 
 def test_guidance_holds_waypoints_until_the_first_odometry_gives_the_time(ctx):
     """Guidance has no clock of its own (it does not read /clock): a Path before any
-    odometry is planned from the first odometry's stamp, so the plan starts there (in sim
-    time as on the wall clock), not at 0 or at the node's system time."""
+    odometry is planned from the first odometry's stamp, so the plan takes over one lead
+    later (``planning.lead_s``, in sim time as on the wall clock), not at 0 or at the
+    node's system time. Planning runs on the replanner's worker: the plan is in force
+    at the first odometry at or after its switch time."""
     from quad_geometric_control.ros.guidance_node import GuidanceNode
     sc = load_scenario(CONFIG / 'waypoint_flight.yaml')
     node = GuidanceNode(context=ctx, parameter_overrides=_overrides(sc, 'guidance'))
@@ -200,12 +202,20 @@ def test_guidance_holds_waypoints_until_the_first_odometry_gives_the_time(ctx):
         assert node.guidance.trajectory is hover          # held: no time to plan from
         p = h.pub('odom', Odometry)
         h.wait_matched([p])
-        start = RigidBodyState(R=np.eye(3), b=np.array([0.0, 0.0, -1.0]), v=np.zeros(3),
-                               Omega=np.zeros(3), t=42.0)
-        p.publish(cv.odom_from_state(start, 42_000_000_000))
+
+        def odom(t):
+            start = RigidBodyState(R=np.eye(3), b=np.array([0.0, 0.0, -1.0]),
+                                   v=np.zeros(3), Omega=np.zeros(3), t=t)
+            p.publish(cv.odom_from_state(start, int(round(t * 1e9))))
+        odom(42.0)
         h.spin_for_output()
+        assert node.guidance.trajectory is hover          # planning, not yet in force
+        assert spin_until(h.ex, lambda: node.replanner._ready is not None, 20.0)
+        lead = sc.guidance['planning.lead_s']
+        odom(42.0 + lead + 0.01)
+        h.spin_for_output(2)
         traj = node.guidance.trajectory
-        assert traj is not hover and traj.t_start == pytest.approx(42.0)
+        assert traj is not hover and traj.t_start == pytest.approx(42.0 + lead)
         np.testing.assert_allclose(traj.sample(traj.t_end).b, [1.0, 0.0, -1.0], atol=1e-9)
     finally:
         h.close()

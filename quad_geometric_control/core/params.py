@@ -30,11 +30,13 @@ import yaml
 
 from .attitude_control import AttitudeGains
 from .mixer import RotorParams
+from .planning import Geofence
 from .position_control import OMEGA_D_METHODS, S_D_METHODS, PositionGains
 
 __all__ = [
     'ParamSpec', 'SCHEMA', 'NODE_GROUPS', 'VehicleParams', 'SimParams', 'Scenario',
     'load_scenario', 'scenario_from_flat', 'flatten', 'read_param_file', 'ParameterError',
+    'geofence_from',
 ]
 
 
@@ -95,6 +97,23 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('a_max', 3.0, 'acceleration limit for time allocation and validation', 'm/s^2',
            min=1e-6),
         _S('default_yaw', 0.0, 'heading when the plan has none (NED)', 'rad'),
+        # Paths from the waypoints topic (core/planning.py, README "Waypoints")
+        _S('planning.max_poses', 1000.0, 'most poses a Path may have; more is rejected before '
+           'any planning (whole number)', '', min=1.0),
+        _S('planning.merge_distance', 0.01, 'consecutive waypoints closer than this are one '
+           '(without times merged, with times a hold)', 'm', min=1e-6),
+        _S('planning.max_distance', 1000.0, 'sanity bound: no waypoint farther than this from '
+           'the origin of map', 'm', min=1.0),
+        _S('planning.lead_s', 0.2, 'a new plan takes over at least this long after the latest '
+           'odometry stamp (longer when planning is predicted to take longer)', 's', min=0.0),
+        _S('planning.timeout_s', 5.0, 'give up planning one Path after this much wall time',
+           's', min=0.01),
+        _S('geofence.enabled', False, 'hold waypoints and the whole planned path inside the '
+           'fence below'),
+        _S('geofence.max_horizontal', 100.0, 'fence radius about the origin of map, horizontal',
+           'm', min=0.1),
+        _S('geofence.altitude_min', 0.0, 'lowest altitude (up positive: -z NED)', 'm'),
+        _S('geofence.altitude_max', 120.0, 'highest altitude (up positive)', 'm'),
     ),
     'position_control': (
         _S('P_diag', [38.0, 38.0, 38.0], 'diagonal of P (eq. 17)', 'N/m', min=0.0, length=3),
@@ -396,6 +415,12 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
                     v0=np.asarray(sm['initial.velocity_ned']),
                     quat0_wxyz=q0 / np.linalg.norm(q0),
                     Omega0=np.asarray(sm['initial.omega_frd']))
+    if float(gd['planning.max_poses']) != int(gd['planning.max_poses']):
+        raise ParameterError(f"planning.max_poses: must be a whole number, got "
+                             f"{gd['planning.max_poses']}")
+    if not gd['geofence.altitude_min'] < gd['geofence.altitude_max']:
+        raise ParameterError('geofence.altitude_min: must be below geofence.altitude_max, got '
+                             f"{gd['geofence.altitude_min']} and {gd['geofence.altitude_max']}")
     traj = trajectory_config(gd)
     return Scenario(name=name, vehicle=vehicle, position=position, attitude=attitude, sim=sim,
                     trajectory=traj, guidance=dict(gd), flat=groups)
@@ -435,3 +460,13 @@ def load_scenario(path) -> Scenario:
     """Read and validate a scenario (ROS 2 parameter file). Errors name the field."""
     groups = validated_groups(read_param_file(path))
     return scenario_from_flat(groups, name=Path(path).stem)
+
+
+def geofence_from(gd: dict[str, Any]):
+    """The guidance parameters' :class:`~.planning.Geofence`, or None when disabled."""
+    if not gd['geofence.enabled']:
+        return None
+    return Geofence(max_horizontal_m=gd['geofence.max_horizontal'],
+                    altitude_min_m=gd['geofence.altitude_min'],
+                    altitude_max_m=gd['geofence.altitude_max'])
+

@@ -318,7 +318,8 @@ def _validated(points, times, yaws, max_poses: int):
 
 
 def _check_positions(pts: np.ndarray, limits: PlanLimits) -> None:
-    dist = np.linalg.norm(pts, axis=1)
+    with np.errstate(over='ignore'):          # 1e300 is far, not an error
+        dist = np.linalg.norm(pts, axis=1)
     far = np.flatnonzero(dist > limits.max_distance_m)
     if far.size:
         i = int(far[0])

@@ -15,6 +15,14 @@ odometry's time — t_start (and a finite t_end) shifted by it — so that on th
 of a real vehicle (epoch seconds) the helix starts where it does at t = 0 in simulation,
 not ~1.7e9 s into it. The default ``zero`` keeps t = 0 of the graph's clock as the origin
 (a guidance node restarted mid-flight continues the same plan).
+
+Paths are planned off the odometry callback, on core.guidance.Replanner's worker thread
+(issue 13: a large Path planned in the callback stalled the chain): converting the Path,
+planning it and building ``planned_path`` and the markers all happen there, while the
+current plan keeps answering odometry. The new plan takes over at its switch time, from
+the reference state there; what happened to each Path (in force, rejected and why,
+superseded) is logged from the odometry callback. A Path with more than
+``planning.max_poses`` poses is rejected at once.
 """
 from __future__ import annotations
 
@@ -22,7 +30,8 @@ import numpy as np
 from nav_msgs.msg import Odometry, Path
 from visualization_msgs.msg import Marker, MarkerArray
 
-from ..core.guidance import Guidance, PlanRejected, hover_plan, vehicle_accel_limit
+from ..core.guidance import Guidance, Replanner, vehicle_accel_limit
+from ..core.params import geofence_from
 from ..core.trajectory import ANALYTIC_TYPES, trajectory_from_config
 from . import cdr
 from . import conversions as cv
@@ -37,6 +46,9 @@ class GuidanceNode(QgcNode):
     def __init__(self, **kwargs):
         super().__init__('guidance', 'guidance', reads_clock=False, **kwargs)
         self.guidance = self._make_guidance()
+        gd = self.scenario.guidance
+        self.replanner = Replanner(self.guidance, gd['planning.lead_s'], gd['planning.timeout_s'],
+                                   prepare=self._prepare_plan)
         self._cache = StampCache()
         self._last_odom_ns: int | None = None
         self._last_odom_wall: float | None = None
@@ -62,11 +74,22 @@ class GuidanceNode(QgcNode):
         sc = self.scenario
         a_vehicle = vehicle_accel_limit(sc.position.f_max, sc.vehicle.mass, sc.vehicle.g)
         return Guidance(traj, gd['v_max'], gd['a_max'], gd['default_yaw'],
-                        gd['trajectory.order'], a_vehicle=a_vehicle)
+                        gd['trajectory.order'], a_vehicle=a_vehicle,
+                        merge_m=gd['planning.merge_distance'],
+                        max_distance_m=gd['planning.max_distance'],
+                        max_poses=int(gd['planning.max_poses']), geofence=geofence_from(gd))
 
     def on_scenario_changed(self) -> None:
-        gd = self.scenario.guidance
-        self.guidance.v_max, self.guidance.a_max = gd['v_max'], gd['a_max']
+        gd, g = self.scenario.guidance, self.guidance
+        g.v_max, g.a_max = gd['v_max'], gd['a_max']
+        g.merge_m, g.max_distance_m = gd['planning.merge_distance'], gd['planning.max_distance']
+        g.max_poses, g.geofence = int(gd['planning.max_poses']), geofence_from(gd)
+        self.replanner.lead_s, self.replanner.timeout_s = (gd['planning.lead_s'],
+                                                           gd['planning.timeout_s'])
+
+    def destroy_node(self):
+        self.replanner.close()
+        return super().destroy_node()
 
     # -- callbacks ----------------------------------------------------------------------
     def _on_odom(self, raw: bytes) -> None:
@@ -81,15 +104,20 @@ class GuidanceNode(QgcNode):
                 and self.scenario.trajectory['type'] in ANALYTIC_TYPES:
             t0 = cv.ns_to_s(t_ns)
             self.guidance = self._make_guidance(t0)
+            self.replanner.guidance = self.guidance
             self.get_logger().info(f'{self.scenario.trajectory["type"]} plan starts at the '
                                    f'first odometry, t = {t0:.3f} s')
             self._publish_plan(t0=t0)
+        events = ()
         if cached is None:
             self._last_odom_ns = t_ns
+            events = self.replanner.step(cv.ns_to_s(t_ns))   # a new plan may take over
             ref = self.guidance.sample(cv.ns_to_s(t_ns))
             cached = cdr.reference(ref, t_ns)
             self._cache.store(t_ns, cached)
         self.pub_ref.publish(cached)
+        for event in events:                                  # after the reference is out
+            self._log_event(event)
         if self._pending_path is not None:
             msg, self._pending_path = self._pending_path, None
             self._on_waypoints(msg)
@@ -100,28 +128,55 @@ class GuidanceNode(QgcNode):
             self.get_logger().info(f'waypoints ({len(msg.poses)} poses) held until the '
                                    'first odometry gives the time to plan from')
             return
-        t_now = cv.ns_to_s(self._last_odom_ns)
-        try:
-            pts, times, yaws = cv.waypoints_from_path(msg)
-            traj = self.guidance.replan(pts, times, yaws, t_now)
-        except (cv.MessageError, PlanRejected) as exc:
-            self.get_logger().error(f'waypoints rejected, current plan keeps flying: {exc}')
+        n = len(msg.poses)
+        if n > self.guidance.max_poses:
+            self.get_logger().error(
+                f'waypoints rejected, current plan keeps flying: waypoints: {n} poses, more '
+                f'than planning.max_poses = {self.guidance.max_poses}; split the Path')
             return
-        self.get_logger().info(
-            f'new plan #{self.guidance.plans}: {len(pts)} waypoints, t = {traj.t_start:.2f} .. '
-            f'{traj.t_end:.2f} s' + (' (times allocated)' if times is None else ''))
+        rid, t_switch = self.replanner.submit(lambda: cv.waypoints_from_path(msg),
+                                              cv.ns_to_s(self._last_odom_ns), n)
+        self.get_logger().info(f'waypoints #{rid} ({n} poses): planning, to take over at '
+                               f't = {t_switch:.3f} s')
+
+    def _log_event(self, event) -> None:
+        log = self.get_logger()
+        if event.kind == 'rejected':
+            log.error(f'waypoints rejected, current plan keeps flying: {event.message}')
+            return
+        if event.kind == 'superseded':
+            log.info(f'waypoints #{event.request} {event.message}')
+            return
+        traj = event.plan.trajectory
+        log.info(f'new plan #{self.guidance.plans}: {len(event.plan.waypoints)} waypoints, '
+                 f't = {traj.t_start:.2f} .. {traj.t_end:.2f} s'
+                 + ('' if event.plan.timed else ' (times allocated)')
+                 + f', planned in {event.planning_s:.3f} s')
+        for note in event.plan.notes:
+            log.warning(f'plan adjusted: {note}')
         if self.guidance.retime_reason:
-            self.get_logger().warning(f'plan re-timed: {self.guidance.retime_reason}')
-        self._publish_plan(t0=t_now, waypoints=pts)
+            log.warning(f'plan re-timed: {self.guidance.retime_reason}')
+        path, markers = event.payload
+        self.pub_path.publish(path)
+        self.pub_markers.publish(markers)
+
+    def _prepare_plan(self, plan, points_ned):
+        """On the replanner's worker: the plan's planned_path and markers."""
+        return self._plan_messages(plan.trajectory, plan.trajectory.t_start, plan.waypoints)
 
     # -- visualisation ------------------------------------------------------------------
     def _publish_plan(self, t0: float, waypoints=None) -> None:
-        traj = self.guidance.trajectory
+        path, markers = self._plan_messages(self.guidance.trajectory, t0, waypoints)
+        self.pub_path.publish(path)
+        self.pub_markers.publish(markers)
+
+    def _plan_messages(self, traj, t0: float, waypoints=None):
+        """(planned_path, waypoint_markers) of a plan from t0 on."""
         t_end = traj.t_end if np.isfinite(traj.t_end) else t0 + ANALYTIC_PREVIEW_S
         ts = np.linspace(max(t0, traj.t_start), t_end, PLANNED_PATH_SAMPLES)
         s = traj.sample_many(ts)
         stamp = self._last_odom_ns or 0
-        self.pub_path.publish(cv.path_msg(s['b'], stamp_ns_=stamp))
+        path = cv.path_msg(s['b'], stamp_ns_=stamp)
         markers = MarkerArray()
         for i, p in enumerate([] if waypoints is None else waypoints):
             m = Marker()
@@ -133,7 +188,7 @@ class GuidanceNode(QgcNode):
             m.scale.x = m.scale.y = m.scale.z = 0.1
             m.color.g, m.color.a = 1.0, 1.0
             markers.markers.append(m)
-        self.pub_markers.publish(markers)
+        return path, markers
 
 
 def main(args=None):
