@@ -115,3 +115,63 @@ def test_frames_involutions():
     # a body vector mapped to the world agrees in both conventions
     np.testing.assert_allclose(R2 @ frames.flu_from_frd(v), frames.enu_from_ned(R @ v),
                                atol=1e-14)
+
+
+# -- issue 13 item 4: one quaternion rule for waypoints, odometry and attitude targets ----
+def _path_with_orientation(q_xyzw):
+    msg = cv.path_msg(np.array([[1.0, 0.0, -1.0], [2.0, 0.0, -1.0]]))
+    for ps in msg.poses:
+        ps.pose.orientation.x, ps.pose.orientation.y, ps.pose.orientation.z, \
+            ps.pose.orientation.w = q_xyzw
+    return msg
+
+
+def _odom_with_orientation(q_xyzw):
+    msg = cv.odom_from_state(_random_state(np.random.default_rng(7)), 0)
+    o = msg.pose.pose.orientation
+    o.x, o.y, o.z, o.w = q_xyzw
+    return msg
+
+
+def _target_with_orientation(q_xyzw):
+    tg = AttitudeTarget(R_d=np.eye(3), Omega_d=np.zeros(3), dOmega_d=np.zeros(3),
+                        phi_c=np.array([0.0, 0.0, 40.0]), f=40.0)
+    msg = cv.attitude_target_msg(tg, np.zeros(3), 4.34, 1)
+    r = msg.points[0].transforms[0].rotation
+    r.x, r.y, r.z, r.w = q_xyzw
+    return msg
+
+
+READERS = {
+    'waypoints': lambda q: cv.waypoints_from_path(_path_with_orientation(q)),
+    'odom': lambda q: cv.state_from_odom(_odom_with_orientation(q)),
+    'attitude_target': lambda q: cv.target_from_attitude_msg(_target_with_orientation(q), 4.34),
+}
+
+
+@pytest.mark.parametrize('reader', READERS)
+@pytest.mark.parametrize('q, match', [
+    ((0.0, 0.0, 0.1, 0.1), r'not a unit quaternion: norm 0\.141421'),   # issue 13: 89° off
+    ((0.0, 0.0, 0.0, 0.0), 'finite non-zero quaternion'),
+    ((math.nan, 0.0, 0.0, 1.0), 'finite non-zero quaternion'),
+    ((0.0, 0.0, 0.0, 1.02), 'not a unit quaternion'),
+])
+def test_every_input_rejects_the_same_quaternions(reader, q, match):
+    with pytest.raises(cv.MessageError, match=match):
+        READERS[reader](q)
+
+
+@pytest.mark.parametrize('reader', READERS)
+def test_every_input_normalises_the_same_nearly_unit_quaternions(reader):
+    """(0, 0, 0.38, 0.92) — typed with two digits, norm 0.995 — is a 45.8° turn about z
+    for every input."""
+    q = (0.0, 0.0, 0.38, 0.92)
+    angle_enu = 2.0 * math.atan2(0.38, 0.92)
+    got = READERS[reader](q)
+    if reader == 'waypoints':
+        _, _, yaws = got
+        np.testing.assert_allclose(yaws, frames.yaw_ned_from_yaw_enu(angle_enu), atol=1e-12)
+        return
+    R = got.R if reader == 'odom' else got.R_d
+    expect = frames.R_ned_frd_from_R_enu_flu(Rotation.from_rotvec([0, 0, angle_enu]).as_matrix())
+    np.testing.assert_allclose(R, expect, atol=1e-14)

@@ -120,7 +120,7 @@ def test_known_ned_frd_odometry_decodes_to_the_right_state():
 
 @pytest.mark.parametrize('change,match', [
     (dict(q=[float('nan'), 0, 0, 0]), 'ODOMETRY.q'),
-    (dict(q=[0.0, 0.0, 0.0, 0.0]), 'unit quaternion'),
+    (dict(q=[0.0, 0.0, 0.0, 0.0]), 'non-zero quaternion'),
     (dict(q=[2.0, 0.0, 0.0, 0.0]), 'unit quaternion'),
     (dict(frame=common2.MAV_FRAME_BODY_FRD), 'frame_id'),
     (dict(frame=4), 'frame_id'),                       # MAV_FRAME_LOCAL_ENU

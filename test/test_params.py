@@ -175,7 +175,7 @@ BAD = [
     ('attitude_control', 'P_diag', [1.0, 1.0, 1.0], r"P_diag: belongs to node 'position_control'"),
     ('simulator', 'integrator', 'rk4', r'integrator: must be one of'),
     ('simulator', 'duration', -1.0, r'duration: must be >= 0'),
-    ('simulator', 'initial.quat_wxyz', [0.0, 0.0, 0.0, 0.0], r'initial\.quat_wxyz: must be a non-zero'),
+    ('simulator', 'initial.quat_wxyz', [0.0, 0.0, 0.0, 0.0], r'initial\.quat_wxyz must be a finite non-zero quaternion'),
     ('simulator', 'initial.omega_frd', [0.0, 0.0], r'initial\.omega_frd: must have 3'),
     ('simulator', 'exit_at_end', 'yes', r'exit_at_end: must be true or false'),
     ('guidance', 'trajectory.type', 'spiral', r'trajectory\.type: must be one of'),

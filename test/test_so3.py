@@ -204,3 +204,14 @@ def test_is_rotation_and_projection():
     g = se3_matrix(R, [1.0, 2.0, 3.0])
     np.testing.assert_allclose(g @ [0.0, 0.0, 0.0, 1.0], [1.0, 2.0, 3.0, 1.0])
     np.testing.assert_allclose(g[:3, :3], R)
+
+
+def test_unit_quat_rule_normalises_within_tolerance_and_rejects_beyond():
+    from quad_geometric_control.core.so3 import QUAT_NORM_TOL, unit_quat_wxyz
+    q = np.array([0.3, -0.2, 0.5, 0.7])
+    q /= np.linalg.norm(q)
+    for scale in (1.0 - 0.99 * QUAT_NORM_TOL, 1.0, 1.0 + 0.99 * QUAT_NORM_TOL):
+        np.testing.assert_allclose(unit_quat_wxyz(*(scale * q)), q, atol=1e-15)
+    for scale in (1.0 - 1.01 * QUAT_NORM_TOL, 1.0 + 1.01 * QUAT_NORM_TOL, 0.0):
+        with pytest.raises(ValueError, match='my_field'):
+            unit_quat_wxyz(*(scale * q), name='my_field')

@@ -31,6 +31,7 @@ import yaml
 from .attitude_control import AttitudeGains
 from .mixer import RotorParams
 from .planning import Geofence
+from .so3 import unit_quat_wxyz
 from .position_control import OMEGA_D_METHODS, S_D_METHODS, PositionGains
 
 __all__ = [
@@ -407,9 +408,10 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
     for name in ('disturbance.seed', 'odom_noise.delay_steps'):
         if float(sm[name]) != int(sm[name]):
             raise ParameterError(f'{name}: must be a whole number, got {sm[name]}')
-    q0 = np.asarray(sm['initial.quat_wxyz'], dtype=float)
-    if not np.linalg.norm(q0) > 0.0:
-        raise ParameterError('initial.quat_wxyz: must be a non-zero quaternion')
+    try:
+        q0 = np.array(unit_quat_wxyz(*sm['initial.quat_wxyz'], name='initial.quat_wxyz'))
+    except ValueError as exc:
+        raise ParameterError(str(exc)) from None
     sim = SimParams(h=sh['h'], T=sm['duration'], integrator=sm['integrator'],
                     b0=np.asarray(sm['initial.position_ned']),
                     v0=np.asarray(sm['initial.velocity_ned']),

@@ -25,6 +25,7 @@ __all__ = [
     'quat_wxyz_from_matrix', 'quat_wxyz_from_elements', 'log_so3_elements',
     'matrix_from_quat_wxyz', 'quat_xyzw_from_matrix',
     'matrix_from_quat_xyzw', 'is_rotation', 'project_to_so3', 'se3_matrix',
+    'unit_quat_wxyz', 'QUAT_NORM_TOL',
 ]
 
 _SMALL = 1e-8  # below this rotation angle the series expansions are exact to round-off
@@ -148,6 +149,34 @@ def quat_wxyz_from_elements(r00, r01, r02, r10, r11, r12, r20, r21, r22) -> tupl
     if w < 0.0:
         w, x, y, z = -w, -x, -y, -z
     n = math.sqrt(w * w + x * x + y * y + z * z)
+    return (w / n, x / n, y / n, z / n)
+
+
+#: A quaternion from outside (a message, a parameter) whose norm is within this of 1 is
+#: normalised; farther off, it is rejected. 1 %: float32 round-off is ~1e-7 and a
+#: quaternion typed with two or three digits passes (|(0, 0, 0.38, 0.92)| = 0.995), while
+#: one that is 1 % off the unit sphere is not a rotation anybody meant (issue 13: a
+#: waypoint with (0, 0, 0.1, 0.1), norm 0.14, was read as a heading 89° off).
+QUAT_NORM_TOL = 1e-2
+
+
+def unit_quat_wxyz(w: float, x: float, y: float, z: float, name: str = 'quaternion',
+                   tol: float = QUAT_NORM_TOL) -> tuple:
+    """The one rule for quaternions that come from outside: (w, x, y, z) normalised.
+
+    Raises ValueError naming ``name`` when a component is not finite, the quaternion is
+    zero, or its norm differs from 1 by more than ``tol`` (:data:`QUAT_NORM_TOL`). Used by
+    every conversion of odometry, attitude targets and waypoints (ros/conversions.py), by
+    MAVLink telemetry (mavlink/setpoints.py) and by the initial attitude parameter.
+    """
+    n2 = w * w + x * x + y * y + z * z
+    if not (math.isfinite(n2) and n2 > 0.0):
+        raise ValueError(f'{name} must be a finite non-zero quaternion, got (w, x, y, z) = '
+                         f'({w}, {x}, {y}, {z})')
+    n = math.sqrt(n2)
+    if abs(n - 1.0) > tol:
+        raise ValueError(f'{name} is not a unit quaternion: norm {n:.6g} (within {tol:g} of 1 '
+                         f'it would be normalised), got (w, x, y, z) = ({w}, {x}, {y}, {z})')
     return (w / n, x / n, y / n, z / n)
 
 

@@ -26,7 +26,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..core.so3 import is_rotation, matrix_from_quat_wxyz, quat_wxyz_from_matrix
+from ..core.so3 import (QUAT_NORM_TOL, is_rotation, matrix_from_quat_wxyz,
+                        quat_wxyz_from_matrix, unit_quat_wxyz)
 from ..core.types import RigidBodyState
 from .messages import mavlink2
 
@@ -225,20 +226,20 @@ def _finite3(values, what: str) -> np.ndarray:
 
 
 def _rotation_from_quat(q, what: str, norm_tol: float) -> np.ndarray:
+    """The one quaternion rule (core.so3.unit_quat_wxyz), as a TelemetryError."""
     q = [float(x) for x in q]
-    if len(q) != 4 or not all(math.isfinite(x) for x in q):
+    if len(q) != 4:
         raise TelemetryError(f'{what} must be 4 finite numbers [w, x, y, z], got {q}')
-    n = math.sqrt(sum(x * x for x in q))
-    if abs(n - 1.0) > norm_tol:
-        raise TelemetryError(f'{what} must be a unit quaternion (|q| = 1 ± {norm_tol}), '
-                             f'got |q| = {n:.6g}: {q}')
-    return matrix_from_quat_wxyz(q)
+    try:
+        return matrix_from_quat_wxyz(unit_quat_wxyz(*q, name=what, tol=norm_tol))
+    except ValueError as exc:
+        raise TelemetryError(str(exc)) from None
 
 
 _LOCAL_FRAMES = (mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_FRD)
 
 
-def state_from_odometry(msg, *, t: float | None = None, norm_tol: float = 1e-2) -> RigidBodyState:
+def state_from_odometry(msg, *, t: float | None = None, norm_tol: float = QUAT_NORM_TOL) -> RigidBodyState:
     """Core state (NED/FRD) from an ODOMETRY message.
 
     * ``frame_id`` (pose frame) must be MAV_FRAME_LOCAL_NED, or MAV_FRAME_LOCAL_FRD (PX4's
@@ -284,7 +285,7 @@ def state_from_odometry(msg, *, t: float | None = None, norm_tol: float = 1e-2) 
 
 def state_from_local_position_attitude(lpos, attq, *, t: float | None = None,
                                        max_skew_s: float = 0.1,
-                                       norm_tol: float = 1e-2) -> RigidBodyState:
+                                       norm_tol: float = QUAT_NORM_TOL) -> RigidBodyState:
     """Core state from LOCAL_POSITION_NED (b, v in NED) + ATTITUDE_QUATERNION (R, Ω).
 
     ATTITUDE_QUATERNION's ``q1..q4`` are [w, x, y, z] of body FRD → NED and its rates are

@@ -34,7 +34,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
 
 from ..core import frames
-from ..core.so3 import quat_wxyz_from_elements
+from ..core.so3 import quat_wxyz_from_elements, unit_quat_wxyz
 from ..core.types import AttitudeTarget, FlatOutput, RigidBodyState
 
 WORLD_FRAME = 'map'
@@ -106,17 +106,23 @@ def _set_quat_from_R_ned_frd(msg_q, R_ned_frd) -> None:
     msg_q.x, msg_q.y, msg_q.z, msg_q.w = x, y, z, w
 
 
+def _unit_quat(q, name: str) -> tuple:
+    """(w, x, y, z) of a geometry_msgs Quaternion by the one rule (so3.unit_quat_wxyz:
+    normalised within 1 % of unit norm; zero, NaN or farther off: MessageError)."""
+    try:
+        return unit_quat_wxyz(q.w, q.x, q.y, q.z, name)
+    except ValueError as exc:
+        raise MessageError(str(exc)) from None
+
+
 def _R_ned_frd_from_quat_msg(q, name: str) -> list:
-    """R_ned_frd (rows, floats) of a geometry_msgs ENU/FLU quaternion: so3's
-    matrix_from_quat_xyzw (normalising), then ``A R B``. Zero/NaN/non-unit rejected."""
+    """R_ned_frd (rows, floats) of a geometry_msgs ENU/FLU quaternion: the one rule
+    (:func:`_unit_quat`), so3's matrix_from_quat_wxyz, then ``A R B``."""
+    _unit_quat(q, name)
+    # from the components as sent, s = 2/|q|² (the normalisation): bit for bit so3's
+    # matrix_from_quat_xyzw (test_conversions_fast.py)
     x, y, z, w = q.x, q.y, q.z, q.w
-    n2 = w * w + x * x + y * y + z * z
-    if not (math.isfinite(n2) and n2 >= 1e-12):
-        raise MessageError(f'{name} must be a finite non-zero quaternion, got {[x, y, z, w]}')
-    n = math.sqrt(n2)
-    if abs(n - 1.0) > 1e-3:
-        raise MessageError(f'{name} is not a unit quaternion (norm {n:.6f})')
-    s = 2.0 / n2
+    s = 2.0 / (w * w + x * x + y * y + z * z)
     # R_enu_flu, row by row (so3.matrix_from_quat_wxyz) ...
     e00, e01, e02 = 1.0 - s * (y * y + z * z), s * (x * y - w * z), s * (x * z + w * y)
     e10, e11, e12 = s * (x * y + w * z), 1.0 - s * (x * x + z * z), s * (y * z - w * x)
@@ -355,8 +361,10 @@ def waypoints_from_path(msg: Path, frame_id: str = WORLD_FRAME):
     """(points_ned (n,3), times_s (n,) or None, yaws_ned (n,) or None) from a Path.
 
     All-zero stamps mean "allocate times". A pose with identity orientation everywhere
-    means "no heading". Structural problems raise MessageError naming the pose; the
-    trajectory builder checks ordering and duplicates.
+    means "no heading". Orientations follow the one quaternion rule (:func:`_unit_quat`:
+    within 1 % of unit norm they are normalised, otherwise — zero included — the pose is
+    rejected). Structural problems raise MessageError naming the pose; the planner checks
+    ordering, duplicates and bounds.
     """
     check_frame(msg.header, frame_id, 'waypoints')
     if len(msg.poses) == 0:
@@ -371,16 +379,12 @@ def waypoints_from_path(msg: Path, frame_id: str = WORLD_FRAME):
         e = np.array([p.x, p.y, p.z], dtype=float)
         if not np.all(np.isfinite(e)):
             raise MessageError(f'waypoints.poses[{i}].position must be finite, got {e.tolist()}')
-        q = ps.pose.orientation
-        qa = np.array([q.x, q.y, q.z, q.w], dtype=float)
-        if not np.all(np.isfinite(qa)):
-            raise MessageError(f'waypoints.poses[{i}].orientation must be finite')
-        if np.linalg.norm(qa) < 1e-6:
-            qa = np.array([0.0, 0.0, 0.0, 1.0])  # all-zero quaternion: "no orientation"
-        if not np.allclose(qa, [0.0, 0.0, 0.0, 1.0]):
+        w, x, y, z = _unit_quat(ps.pose.orientation, f'waypoints.poses[{i}].orientation')
+        if not np.allclose([x, y, z, w], [0.0, 0.0, 0.0, 1.0]):
             all_identity = False
         pts.append(frames.ned_from_enu(e))
         ts.append(stamp_ns(ps.header.stamp))
-        yaws.append(frames.yaw_ned_from_yaw_enu(yaw_from_quat_enu(q)))
+        yaw_enu = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        yaws.append(frames.yaw_ned_from_yaw_enu(yaw_enu))
     times = None if all(t == 0 for t in ts) else np.array([ns_to_s(t) for t in ts])
     return np.array(pts), times, (None if all_identity else np.unwrap(np.array(yaws)))
