@@ -68,6 +68,33 @@ def test_odometry_decodes_like_rclpy(stamp, frame, child, pose, twist):
 
 
 @SETTINGS
+@given(STAMP, NAME, st.lists(st.tuples(STAMP, NAME, st.lists(F, min_size=7, max_size=7)),
+                             max_size=4))
+def test_path_decodes_like_rclpy(stamp, frame, poses):
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Path
+    m = Path()
+    _header(m, stamp, frame)
+    for st_, fr, v in poses:
+        ps = PoseStamped()
+        _header(ps, st_, fr)
+        p, q = ps.pose.position, ps.pose.orientation
+        p.x, p.y, p.z, q.x, q.y, q.z, q.w = v
+        m.poses.append(ps)
+    raw = serialize_message(m)
+    assert cdr.path_pose_count(raw) == len(poses)
+    view = cdr.path(raw)
+    assert (view.header.stamp.sec, view.header.stamp.nanosec) == stamp
+    assert view.header.frame_id == frame and len(view.poses) == len(poses)
+    for pv, pm in zip(view.poses, m.poses):
+        assert (pv.header.stamp.sec, pv.header.stamp.nanosec) == (pm.header.stamp.sec,
+                                                                  pm.header.stamp.nanosec)
+        assert pv.header.frame_id == pm.header.frame_id
+        assert _vec_eq(pv.pose.position, pm.pose.position)
+        assert _vec_eq(pv.pose.orientation, pm.pose.orientation, 'xyzw')
+
+
+@SETTINGS
 @given(STAMP, NAME, st.lists(NAME, max_size=3),
        st.lists(st.tuples(st.lists(st.lists(F, min_size=7, max_size=7), max_size=3),
                           st.lists(st.lists(F, min_size=6, max_size=6), max_size=3),

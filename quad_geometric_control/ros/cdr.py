@@ -181,6 +181,31 @@ def joint_state(r: _Reader):
                effort=_doubles(r))
 
 
+@_decoder('waypoints')
+def path(r: _Reader):
+    """nav_msgs/Path view: header, poses (each header, pose.position, pose.orientation).
+
+    Guidance decodes a Path here on its planning worker rather than through rclpy's
+    message classes: rclpy builds the Python objects in C with the interpreter locked
+    (~0.65 s for 10,000 poses, measured), which would stall the thread answering
+    odometry; this loop lets the interpreter switch threads."""
+    header = r.header()
+    poses = []
+    for _ in range(r.count(72)):
+        h = r.header()
+        v = r.unpack(_d7, 8)
+        poses.append(_NS(header=h, pose=_NS(position=_vec(v[0], v[1], v[2]),
+                                            orientation=_NS(x=v[3], y=v[4], z=v[5], w=v[6]))))
+    return _NS(header=header, poses=poses)
+
+
+@_decoder('waypoints')
+def path_pose_count(r: _Reader) -> int:
+    """The number of poses of a nav_msgs/Path, read without decoding them."""
+    r.header()
+    return r.u32()
+
+
 def _decoders():
     from geometry_msgs.msg import WrenchStamped
     from nav_msgs.msg import Odometry

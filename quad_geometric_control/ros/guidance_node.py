@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 from nav_msgs.msg import Odometry, Path
+from rclpy.serialization import serialize_message
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core.guidance import Guidance, Replanner, vehicle_accel_limit
@@ -52,13 +53,14 @@ class GuidanceNode(QgcNode):
         self._cache = StampCache()
         self._last_odom_ns: int | None = None
         self._last_odom_wall: float | None = None
-        self._pending_path: Path | None = None   # waypoints that came before any odom
+        self._pending_path: bytes | None = None  # waypoints that came before any odom
         self.pub_ref = self.create_publisher(cv.MultiDOFJointTrajectory, 'reference', qos.STATE)
         self.pub_path = self.create_publisher(Path, 'planned_path', qos.LATCHED)
         self.pub_markers = self.create_publisher(MarkerArray, 'waypoint_markers', qos.LATCHED)
         self.create_subscription(Odometry, 'odom', self._on_odom, qos.STATE,
                                  raw=True)   # CDR in and out: ros/cdr.py
-        self.create_subscription(Path, 'waypoints', self._on_waypoints, qos.LATCHED)
+        self.create_subscription(Path, 'waypoints', self._on_waypoints, qos.LATCHED,
+                                 raw=True)   # decoded on the planning worker (cdr.path)
         self.start_watchdog(2.0, lambda: self._last_odom_wall, 'odom')
         self._publish_plan(t0=0.0)
         self.get_logger().info(f'guidance ready: plan {self.scenario.trajectory["type"]}')
@@ -122,19 +124,27 @@ class GuidanceNode(QgcNode):
             msg, self._pending_path = self._pending_path, None
             self._on_waypoints(msg)
 
-    def _on_waypoints(self, msg: Path) -> None:
-        if self._last_odom_ns is None:
-            self._pending_path = msg
-            self.get_logger().info(f'waypoints ({len(msg.poses)} poses) held until the '
-                                   'first odometry gives the time to plan from')
+    def _on_waypoints(self, raw) -> None:
+        """A Path as CDR bytes (or a Path message): its pose count read at once, the rest
+        decoded, converted and planned on the replanner's worker."""
+        if not isinstance(raw, (bytes, bytearray, memoryview)):
+            raw = serialize_message(raw)
+        try:
+            n = cdr.path_pose_count(raw)
+        except cv.MessageError as exc:
+            self.get_logger().error(f'waypoints rejected, current plan keeps flying: {exc}')
             return
-        n = len(msg.poses)
+        if self._last_odom_ns is None:
+            self._pending_path = raw
+            self.get_logger().info(f'waypoints ({n} poses) held until the first odometry '
+                                   'gives the time to plan from')
+            return
         if n > self.guidance.max_poses:
             self.get_logger().error(
                 f'waypoints rejected, current plan keeps flying: waypoints: {n} poses, more '
                 f'than planning.max_poses = {self.guidance.max_poses}; split the Path')
             return
-        rid, t_switch = self.replanner.submit(lambda: cv.waypoints_from_path(msg),
+        rid, t_switch = self.replanner.submit(lambda: cv.waypoints_from_path(cdr.path(raw)),
                                               cv.ns_to_s(self._last_odom_ns), n)
         self.get_logger().info(f'waypoints #{rid} ({n} poses): planning, to take over at '
                                f't = {t_switch:.3f} s')
