@@ -82,31 +82,56 @@ def test_the_caller_steps_on_while_planning_runs_and_the_switch_is_continuous():
         rp.close()
 
 
-def test_a_plan_not_ready_before_its_switch_time_is_rejected_and_the_plan_kept():
-    g = flying_guidance()
-    old = g.trajectory
-    rp = Replanner(g, lead_s=0.05)
-    gate, entered = threading.Event(), threading.Event()
+def test_a_plan_late_for_its_switch_time_is_planned_again_then_rejected():
+    """Late once: planned again for a later switch time (and in force then); late twice:
+    rejected, the current plan kept."""
+    for late_twice in (False, True):
+        g = flying_guidance()
+        old = g.trajectory
+        rp = Replanner(g, lead_s=0.05)
+        gates = [threading.Event(), threading.Event()]
+        calls = []
 
-    def read():
-        entered.set()
-        assert gate.wait(WAIT_S)
-        return np.array([HOVER + [3.0, 3.0, -1.0]]), None, None
-    try:
-        t = 1.0
-        _, t_switch = rp.submit(read, t, n_poses=1)
-        wait_for(entered.is_set, 'the worker never started')
-        while t <= t_switch + 2 * H:     # the stamps pass the switch time
-            t += H
-            rp.step(t)
-        gate.set()
-        events = []
-        wait_for(lambda: events.extend(rp.step(t)) or events, 'no event')
-        assert events[0].kind == 'rejected' and 'missed its deadline' in events[0].message
-        assert g.trajectory is old and rp.idle()
-    finally:
-        gate.set()
-        rp.close()
+        def read():
+            calls.append(1)
+            assert gates[len(calls) - 1].wait(WAIT_S)
+            return np.array([HOVER + [3.0, 3.0, -1.0]]), None, None
+        try:
+            t = 1.0
+            _, t_switch = rp.submit(read, t, n_poses=1)
+            wait_for(lambda: len(calls) == 1, 'the worker never started')
+            while t <= t_switch + 2 * H:     # the stamps pass the switch time
+                t += H
+                rp.step(t)
+            gates[0].set()
+            events = []
+            wait_for(lambda: events.extend(rp.step(t)) or events, 'no event')
+            assert events[0].kind == 'retrying' and 'missed its switch time' in events[0].message
+            t_switch2 = events[0].t_switch
+            assert t_switch2 > t
+            wait_for(lambda: len(calls) == 2, 'not planned again')
+            if late_twice:
+                while t <= t_switch2 + 2 * H:
+                    t += H
+                    rp.step(t)
+            gates[1].set()
+            if late_twice:
+                events = []
+                wait_for(lambda: events.extend(rp.step(t)) or events, 'no event')
+                assert events[0].kind == 'rejected' and 'missed its deadline' in events[0].message
+                assert g.trajectory is old and rp.idle()
+            else:
+                wait_for(lambda: rp._ready is not None, 'the retry never became ready')
+                events = []
+                while t < t_switch2 + H:
+                    t += H
+                    events += rp.step(t)
+                assert [e.kind for e in events] == ['installed']
+                assert g.trajectory.t_start == pytest.approx(t_switch2)
+        finally:
+            for gate in gates:
+                gate.set()
+            rp.close()
 
 
 def test_a_newer_path_supersedes_the_pending_one():
@@ -158,13 +183,23 @@ def test_a_bad_path_is_rejected_on_the_worker_with_its_reason():
 
 
 def test_the_lead_grows_with_the_pose_count_and_the_measured_rate():
+    from quad_geometric_control.core.guidance import LEAD_SAFETY
     g = flying_guidance()
-    rp = Replanner(g, lead_s=0.2)
+    rp = Replanner(g, lead_s=0.01)
     try:
-        small, big = rp.lead(1), rp.lead(1000)
-        assert small == pytest.approx(0.2) and big > small
+        predicted = lambda n: rp._wall_fixed + rp._wall_per_pose * n   # noqa: E731
+        assert rp.lead(1) == pytest.approx(LEAD_SAFETY * predicted(1))
+        assert rp.lead(1000) > rp.lead(1)
         rp._rate = 6.0             # plan time runs 6x faster than the wall clock
-        assert rp.lead(1000) == pytest.approx(6.0 * big)
+        assert rp.lead(1000) == pytest.approx(6.0 * LEAD_SAFETY * predicted(1000))
+        rp.lead_s = 100.0
+        assert rp.lead(1000) == 100.0
+        # a slow plan raises the model at once, a fast one lowers it slowly
+        before = predicted(200)
+        rp._learn(200, 5.0 * before)
+        assert predicted(200) == pytest.approx(5.0 * before)
+        rp._learn(200, 0.0)
+        assert 0.5 * 5.0 * before < predicted(200) < 5.0 * before
     finally:
         rp.close()
 

@@ -158,8 +158,11 @@ def hover_plan(point_ned, yaw=None) -> HoverTrajectory:
 #: The switch time is at least this many predicted planning times ahead (in plan time).
 LEAD_SAFETY = 3.0
 #: Starting estimates of the planning time: fixed part and per pose (wall s); each plan
-#: measured updates them.
-_WALL_FIXED_S, _WALL_PER_POSE_S = 0.02, 1e-3
+#: measured updates them (a moving start costs a braking search and a direct attempt
+#: whatever the pose count: ~0.1–0.5 s on the 2-core test machine under load).
+_WALL_FIXED_S, _WALL_PER_POSE_S = 0.1, 1e-3
+#: Paths of at least this many poses teach the per-pose planning time.
+_LEARN_PER_POSE_FROM = 50
 #: The sim-time rate (plan seconds per wall second) is measured over this much wall time.
 _RATE_WINDOW_S = 0.5
 
@@ -176,6 +179,7 @@ class _Request:
     t_switch: float
     n_poses: int
     cancelled: bool = False
+    retried: bool = False
 
 
 @dataclass(frozen=True)
@@ -183,8 +187,9 @@ class PlanEvent:
     """What happened to a Path, for the caller to log (on its own thread).
 
     kind : 'installed' (the plan is in force from ``t_switch``), 'rejected' (the reason
-        is ``message``; the current plan keeps flying) or 'superseded' (a newer Path came
-        before this one was in force).
+        is ``message``; the current plan keeps flying), 'superseded' (a newer Path came
+        before this one was in force) or 'retrying' (it missed its switch time and is
+        planned once more, for the new ``t_switch``).
     """
 
     kind: str
@@ -207,9 +212,10 @@ class Replanner:
     * :meth:`step` (caller's thread, at every stamp t, before ``guidance.sample(t)``):
       installs a finished plan once t ≥ t_s, and returns the events to log. The plan
       starts from the reference at t_s, so the reference is continuous at the switch.
-    * The worker rejects a plan whose switch time the stamps have passed before it was
-      ready (it would not be continuous), and one that takes longer than ``timeout_s``
-      of wall time; it checks between the planner's steps, so it stops early.
+    * A plan whose switch time the stamps pass before it is ready would not be
+      continuous: the worker stops it (it checks between the planner's steps) and plans
+      it once more with the lead its measured time calls for; if that one misses too, or
+      planning takes longer than ``timeout_s`` of wall time, the Path is rejected.
 
     ``prepare(plan, points_ned)`` (optional) runs on the worker after planning, for
     whatever the caller wants built off its thread (the node: the planned_path and marker
@@ -348,6 +354,20 @@ class Replanner:
                 pass
             except _Missed as exc:
                 result = ('missed', exc.t_seen, exc.wall_s)
+                if not req.retried:
+                    with self._cv:
+                        self._learn(req.n_poses, exc.wall_s)
+                        self._running = None
+                        if not req.cancelled and self._request is None and not self._closed:
+                            t_switch = self._t_last + self.lead(req.n_poses)
+                            self._request = _Request(req.id, req.read, self._t_last, t_switch,
+                                                     req.n_poses, retried=True)
+                            self._events.append(PlanEvent(
+                                'retrying', req.id, f'missed its switch time t = '
+                                f'{req.t_switch:.3f} s after {exc.wall_s:.3f} s of planning; '
+                                f'planning again to take over at t = {t_switch:.3f} s',
+                                t_switch, planning_s=exc.wall_s, n_poses=req.n_poses))
+                    continue
             except ValueError as exc:          # PlanRejected, MessageError
                 result = ('rejected', str(exc))
             except Exception as exc:  # noqa: BLE001 - the worker must outlive any bug
@@ -367,13 +387,17 @@ class Replanner:
                                                   planning_s=wall_s, n_poses=req.n_poses))
 
     def _learn(self, n_poses: int, wall_s: float) -> None:
-        """Update the planning-time model from one measured plan (upward at once,
-        downward slowly: a lead too short rejects a plan, one too long only delays it)."""
-        per_pose = max(wall_s - self._wall_fixed, 0.0) / max(n_poses, 1)
-        if per_pose > self._wall_per_pose:
-            self._wall_per_pose = per_pose
-        else:
-            self._wall_per_pose = 0.8 * self._wall_per_pose + 0.2 * per_pose
+        """Update the planning-time model fixed + per_pose × n from one measured plan
+        (upward at once, downward slowly: a lead too short costs a retry, one too long
+        only delays the switch). Small Paths teach the fixed part, large ones the rest."""
+        n = max(int(n_poses), 1)
+        if n >= _LEARN_PER_POSE_FROM:
+            per_pose = max(wall_s - self._wall_fixed, 0.0) / n
+            self._wall_per_pose = per_pose if per_pose > self._wall_per_pose else \
+                0.8 * self._wall_per_pose + 0.2 * per_pose
+        fixed = max(wall_s - self._wall_per_pose * n, 0.01)
+        self._wall_fixed = fixed if fixed > self._wall_fixed else \
+            0.8 * self._wall_fixed + 0.2 * fixed
 
 
 class _Missed(Exception):

@@ -154,6 +154,9 @@ class GuidanceNode(QgcNode):
         if event.kind == 'rejected':
             log.error(f'waypoints rejected, current plan keeps flying: {event.message}')
             return
+        if event.kind == 'retrying':
+            log.warning(f'waypoints #{event.request} {event.message}')
+            return
         if event.kind == 'superseded':
             log.info(f'waypoints #{event.request} {event.message}')
             return
