@@ -80,7 +80,7 @@ def test_hostile_paths_are_rejected_or_flown_within_the_bound(tmp_path, domain):
         dup = [far, far + [1e-6, 0.0, 0.0]]
         probe.pub_wp.publish(_path(dup))
         assert probe.spin_until(lambda: len(_plans(log())) >= 1, 20.0), log()
-        assert 'merged' in log()
+        assert probe.spin_until(lambda: 'merged' in log(), 10.0), log()
         # item 2: at speed, "go home"
         assert probe.spin_until(lambda: probe.ref and np.linalg.norm(
             probe.ref[max(probe.ref)].v) > 0.6, 30.0), log()
@@ -99,7 +99,10 @@ def test_hostile_paths_are_rejected_or_flown_within_the_bound(tmp_path, domain):
     r = refs[before]
     start2 = FlatOutput(t=t2, b=r.b, v=r.v, a=r.a, j=r.j, s=r.s, yaw=0.0)
     brake = braking_manoeuvre(start2, 1.5, 2.0).trajectory
-    region = brake.sample_many(np.linspace(brake.t_start, brake.t_end, 200))['b']
+    # 9 samples span it (core/hull.py is for small point sets); the curve bulges out of
+    # their hull by its sagitta between samples, ≪ TRACK_M for a braking of ~0.5 m
+    region = start2.b[None, :] if brake is None else brake.sample_many(
+        np.linspace(brake.t_start, brake.t_end, 9))['b']
     # the step between the sampled reference and the switch time moves it ≤ v_max h
     slack = 1.5 * 0.01
     phases = [

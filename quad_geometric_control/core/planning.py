@@ -96,8 +96,10 @@ SAMPLE_MARGIN = 0.1
 _MIN_SAMPLES, _MAX_SAMPLES = 16, 2048
 #: Samples of the braking manoeuvre that span the start region in the check.
 REGION_SAMPLES = 5
-#: A start derivative below this (SI) counts as zero: the vehicle is at rest.
+#: A start derivative below this (SI) counts as zero: the vehicle is at rest; so does a
+#: start state whose braking manoeuvre ends within _STOP_MIN_M of where it begins.
 _AT_REST = 1e-9
+_STOP_MIN_M = 1e-6
 _ORDER_R = {'snap': 4, 'jerk': 3}
 
 
@@ -211,9 +213,10 @@ def excursion_bound(start_b, waypoints) -> float:
 # ============================================================================ the start
 @dataclass(frozen=True)
 class Braking:
-    """The braking manoeuvre: a trajectory to rest, its end point and heading."""
+    """The braking manoeuvre: a trajectory to rest (None when it would end within a
+    micrometre of its start: at rest for planning), its end point and heading."""
 
-    trajectory: WaypointTrajectory
+    trajectory: WaypointTrajectory | None
     b_stop: np.ndarray
     yaw_stop: float | None
     ratio: float   # max(max|v|/V, sqrt(max|a|/A)) of the chosen timing; ≤ 1 when it fits
@@ -285,9 +288,12 @@ def braking_manoeuvre(start: FlatOutput, v_lim: float, a_lim: float, order: str 
         yc = _free_end_coefs(np.array([start.yaw]), yd0[:, None], np.array([T]), r)[0]
         yaw_stop = float(yc.sum())
         kw = dict(yaws=[start.yaw, yaw_stop], start_yaw_derivs=yd0)
+    ratio = float(ratios(np.array([T]))[0])
+    if np.linalg.norm(b_stop - b0) < _STOP_MIN_M:
+        return Braking(None, b_stop, yaw_stop, ratio)
     traj = WaypointTrajectory([start.t, start.t + T], [b0, b_stop], order=order,
                               start_derivs=d0, **kw)
-    return Braking(traj, b_stop, yaw_stop, float(ratios(np.array([T]))[0]))
+    return Braking(traj, b_stop, yaw_stop, ratio)
 
 
 # ============================================================================ the inputs
@@ -486,16 +492,7 @@ def plan_waypoints(start: FlatOutput, points, times, yaws, limits: PlanLimits,
             raise PlanRejected(f'waypoints: times must increase; poses[{i}] at {ts[i]:.3f} s '
                                f'is not after poses[{i - 1}] at {ts[i - 1]:.3f} s')
     d0 = np.array([start.v, start.a, start.j][:r - 1], dtype=float)
-    moving = bool(np.max(np.abs(d0)) > _AT_REST)
-    idx, wps, wts, wys, holds, notes = _merge(b0, pts, ts, ys, limits.merge_m, not moving)
-    if idx.size == 0:
-        raise PlanRejected('waypoints: every waypoint is within planning.merge_distance = '
-                           f'{limits.merge_m:g} m of where the plan starts')
-    with_yaw = wys is not None
-    yaw_knots = None
-    if with_yaw:
-        yaw_knots = np.unwrap(np.concatenate([[start.yaw], wys]))
-    yd0 = np.array([start.yaw_rate, start.yaw_acc, 0.0][:r - 1]) if with_yaw else None
+    with_yaw = ys is not None
     a_lim = limits.a_limit
     if not a_lim > 0.0:
         raise PlanRejected('waypoints: the vehicle has no thrust to spare for acceleration '
@@ -503,12 +500,25 @@ def plan_waypoints(start: FlatOutput, points, times, yaws, limits: PlanLimits,
     speed0, accel0 = float(np.linalg.norm(d0[0])), float(np.linalg.norm(d0[1]))
     beyond = speed0 > limits.v_max or accel0 > a_lim
     braking = None
-    if moving:
+    if np.max(np.abs(d0)) > _AT_REST:
         braking = braking_manoeuvre(start, max(limits.v_max, speed0), max(a_lim, accel0),
                                     order, with_yaw)
-        if braking.ratio > 1.0 + 1e-9:
-            notes.append(f'stopping from the current state needs {braking.ratio ** 2:.2f}x '
-                         'the acceleration limit while braking')
+        if braking.trajectory is None:      # it would stop within a micrometre: at rest
+            braking = None
+        elif braking.ratio > 1.0 + 1e-9:
+            notes_start = [f'stopping from the current state needs {braking.ratio ** 2:.2f}x '
+                           'the acceleration limit while braking']
+    moving = braking is not None
+    idx, wps, wts, wys, holds, notes = _merge(b0, pts, ts, ys, limits.merge_m, not moving)
+    if moving and braking.ratio > 1.0 + 1e-9:
+        notes = notes_start + notes
+    if idx.size == 0:
+        raise PlanRejected('waypoints: every waypoint is within planning.merge_distance = '
+                           f'{limits.merge_m:g} m of where the plan starts')
+    yaw_knots = None
+    if with_yaw:
+        yaw_knots = np.unwrap(np.concatenate([[start.yaw], wys]))
+    yd0 = np.array([start.yaw_rate, start.yaw_acc, 0.0][:r - 1]) if with_yaw else None
     region = b0[None, :] if braking is None else braking.trajectory.sample_many(
         np.linspace(start.t, braking.trajectory.t_end, REGION_SAMPLES))['b']
     brake_len = 0.0 if braking is None else float(np.linalg.norm(braking.b_stop - b0))

@@ -65,7 +65,6 @@ _ALLOC_SAFETY = 1e-9
 # allocate_times with prescribed start derivatives (no exact scaling law): iterate until
 # the binding limit ratio lies in [1 − tol, 1].
 _ALLOC_TOL = 1e-3
-_ALLOC_MAX_ITER = 60
 _ALLOC_MAX_SCALE = 1e4
 # segment_max_norms: grid points per segment, then bisection and Newton steps in each cell
 # that holds a maximum.
@@ -745,11 +744,11 @@ def allocate_times(points, v_max: float, a_max: float, t0: float = 0.0, start_de
     by k scales v by 1/k and a by 1/k², so with zero start derivatives
     k = max(max|v|/v_max, sqrt(max|a|/a_max)) makes the binding limit exactly active
     (k may be < 1 when the guess is conservative). With ``start_derivs`` the start state
-    of the first piece does not scale, so its k is found iteratively (fixed point, then
-    bisection in log k once bracketed) until the binding ratio lies in [1 − 1e-3, 1].
-    That search reuses one solve: the coefficients in normalised time are
-    X + Σ_d k^d Y_d (the matrix depends on duration ratios only), and only the first
-    segments, where the Y_d are not negligible, are re-examined for each k.
+    of the first piece does not scale, so its k is searched (the smallest k that fits, on
+    a log grid, refined until the binding ratio lies in [1 − 1e-3, 1]). The search
+    reuses one solve: the coefficients in normalised time are X + Σ_d k^d Y_d (the
+    matrix depends on duration ratios only), and only the first segments, where the Y_d
+    are not negligible, are re-examined for each k, all candidate k at once.
 
     Parameters
     ----------
@@ -847,34 +846,43 @@ def _scale_with_start(base: np.ndarray, pts: np.ndarray, d0: np.ndarray, r: int,
     far_v = float(np.max(vX[n_near:], initial=0.0))
     far_a = float(np.max(aX[n_near:], initial=0.0))
 
-    def ratio(k: float) -> float:
-        coef = X[:n_near] + sum(k ** d * Y[d - 1][:n_near] for d in range(1, r))
-        H = _horner_tables(coef, k * base[:n_near])
-        v = max(float(np.max(_segment_max_norms(H[:, :, 1, :3]))), far_v / k)
-        a = max(float(np.max(_segment_max_norms(H[:, :, 2, :3]))), far_a / k ** 2)
-        return max(v / v_max, math.sqrt(a / a_max))
+    P = X.shape[1]
 
-    # start from the scale the plan would need from rest
-    k, lo, hi = max(float(vX.max()) / v_max, math.sqrt(float(aX.max()) / a_max), 1e-3), None, None
-    for _ in range(_ALLOC_MAX_ITER):
-        g = ratio(k)
-        if g <= 1.0:
-            hi = k
-            if g >= 1.0 - _ALLOC_TOL:
-                break
-        else:
-            lo = k
-        k_next = k * g
-        if lo is not None and hi is not None and not lo < k_next < hi:
-            k_next = math.sqrt(lo * hi)
-        if k_next > _ALLOC_MAX_SCALE:
-            break
-        k = k_next
-    if hi is None:
+    def ratios(ks: np.ndarray) -> np.ndarray:
+        """max(v/v_max, sqrt(a/a_max)) at each scale in ks (K,): one vectorised pass."""
+        coef = X[None, :n_near] + sum(ks[:, None, None, None] ** d * Y[d - 1][None, :n_near]
+                                      for d in range(1, r))
+        K = ks.shape[0]
+        H = _horner_tables(coef.reshape(K * n_near, P, 3),
+                           (ks[:, None] * base[None, :n_near]).reshape(-1))
+        v = _segment_max_norms(H[:, :, 1, :3]).reshape(K, n_near).max(axis=1)
+        a = _segment_max_norms(H[:, :, 2, :3]).reshape(K, n_near).max(axis=1)
+        v = np.maximum(v, far_v / ks)
+        a = np.maximum(a, far_a / ks ** 2)
+        return np.maximum(v / v_max, np.sqrt(a / a_max))
+
+    # the smallest scale that fits, on a log grid from well below the scale the plan
+    # would need from rest up to _ALLOC_MAX_SCALE, then refined in rounds of 9 points
+    k0 = max(float(vX.max()) / v_max, math.sqrt(float(aX.max()) / a_max), 1e-3)
+    ks = np.geomspace(k0 / 8.0, max(_ALLOC_MAX_SCALE, 16.0 * k0), 33)
+    g = ratios(ks)
+    fit = np.flatnonzero(g <= 1.0)
+    if not fit.size:
         raise ValueError('start_derivs: no time scaling keeps the trajectory within '
                          f'v_max = {v_max:g} m/s and a_max = {a_max:g} m/s² from this '
                          'start state')
-    return hi
+    i = int(fit[0])
+    if i == 0:
+        return float(ks[0])
+    lo, hi, g_hi = ks[i - 1], ks[i], g[i]
+    while g_hi < 1.0 - _ALLOC_TOL and hi / lo > 1.0 + 1e-9:
+        grid = np.geomspace(lo, hi, 9)
+        gg = ratios(grid[1:-1])
+        inner = np.flatnonzero(gg <= 1.0)
+        j = int(inner[0]) + 1 if inner.size else 8
+        lo, hi = grid[j - 1], grid[j]
+        g_hi = gg[j - 1] if j < 8 else g_hi
+    return float(hi)
 
 
 # ================================================================ analytic trajectories
