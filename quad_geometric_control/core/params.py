@@ -31,11 +31,13 @@ from .laws.attitude import AttitudeGains
 from .param_yaml import ParamFileError, read_ros_param_file
 from .laws.mixer import RotorParams
 from .laws.position import OMEGA_D_METHODS, S_D_METHODS, PositionGains
+from .planning import Geofence
+from .so3 import unit_quat_wxyz
 
 __all__ = [
     'ParamSpec', 'SCHEMA', 'NODE_GROUPS', 'VehicleParams', 'SimParams', 'Scenario',
     'load_scenario', 'scenario_from_flat', 'flatten', 'read_param_file', 'check_ros_types',
-    'ParameterError',
+    'ParameterError', 'geofence_from',
 ]
 
 
@@ -96,6 +98,23 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('a_max', 3.0, 'acceleration limit for time allocation and validation', 'm/s^2',
            min=1e-6),
         _S('default_yaw', 0.0, 'heading when the plan has none (NED)', 'rad'),
+        # Paths from the waypoints topic (core/planning.py, README "Waypoints")
+        _S('planning.max_poses', 1000.0, 'most poses a Path may have; more is rejected before '
+           'any planning (whole number)', '', min=1.0),
+        _S('planning.merge_distance', 0.01, 'consecutive waypoints closer than this are one '
+           '(without times merged, with times a hold)', 'm', min=1e-6),
+        _S('planning.max_distance', 1000.0, 'sanity bound: no waypoint farther than this from '
+           'the origin of map', 'm', min=1.0),
+        _S('planning.lead_s', 0.2, 'a new plan takes over at least this long after the latest '
+           'odometry stamp (longer when planning is predicted to take longer)', 's', min=0.0),
+        _S('planning.timeout_s', 5.0, 'give up planning one Path after this much wall time',
+           's', min=0.01),
+        _S('geofence.enabled', False, 'hold waypoints and the whole planned path inside the '
+           'fence below'),
+        _S('geofence.max_horizontal', 100.0, 'fence radius about the origin of map, horizontal',
+           'm', min=0.1),
+        _S('geofence.altitude_min', 0.0, 'lowest altitude (up positive: -z NED)', 'm'),
+        _S('geofence.altitude_max', 120.0, 'highest altitude (up positive)', 'm'),
     ),
     'position_control': (
         _S('P_diag', [38.0, 38.0, 38.0], 'diagonal of P (eq. 17)', 'N/m', min=0.0, length=3),
@@ -410,17 +429,24 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
                              k_p=ac['k_p'], kappa=ac['kappa'], p=ac['p'], eps=ac['eps'])
     if attitude.kappa <= 0.0 or attitude.k_p <= 0.0:
         raise ParameterError('kappa, k_p: must be positive')
-    for key in ('disturbance.seed', 'odom_noise.delay_steps'):
-        if float(sm[key]) != int(sm[key]):
-            raise ParameterError(f'{key}: must be a whole number, got {sm[key]}')
-    q0 = np.asarray(sm['initial.quat_wxyz'], dtype=float)
-    if not np.linalg.norm(q0) > 0.0:
-        raise ParameterError('initial.quat_wxyz: must be a non-zero quaternion')
+    for name in ('disturbance.seed', 'odom_noise.delay_steps'):
+        if float(sm[name]) != int(sm[name]):
+            raise ParameterError(f'{name}: must be a whole number, got {sm[name]}')
+    try:
+        q0 = np.array(unit_quat_wxyz(*sm['initial.quat_wxyz'], name='initial.quat_wxyz'))
+    except ValueError as exc:
+        raise ParameterError(str(exc)) from None
     sim = SimParams(h=sh['h'], T=sm['duration'], integrator=sm['integrator'],
                     b0=np.asarray(sm['initial.position_ned']),
                     v0=np.asarray(sm['initial.velocity_ned']),
                     quat0_wxyz=q0 / np.linalg.norm(q0),
                     Omega0=np.asarray(sm['initial.omega_frd']))
+    if float(gd['planning.max_poses']) != int(gd['planning.max_poses']):
+        raise ParameterError(f"planning.max_poses: must be a whole number, got "
+                             f"{gd['planning.max_poses']}")
+    if not gd['geofence.altitude_min'] < gd['geofence.altitude_max']:
+        raise ParameterError('geofence.altitude_min: must be below geofence.altitude_max, got '
+                             f"{gd['geofence.altitude_min']} and {gd['geofence.altitude_max']}")
     traj = trajectory_config(gd)
     return Scenario(name=name, vehicle=vehicle, position=position, attitude=attitude, sim=sim,
                     trajectory=traj, guidance=dict(gd), flat=groups)
@@ -462,3 +488,13 @@ def load_scenario(path) -> Scenario:
     check_ros_types(raw, str(path))
     groups = validated_groups(raw)
     return scenario_from_flat(groups, name=Path(path).stem)
+
+
+def geofence_from(gd: dict[str, Any]):
+    """The guidance parameters' :class:`~.planning.Geofence`, or None when disabled."""
+    if not gd['geofence.enabled']:
+        return None
+    return Geofence(max_horizontal_m=gd['geofence.max_horizontal'],
+                    altitude_min_m=gd['geofence.altitude_min'],
+                    altitude_max_m=gd['geofence.altitude_max'])
+
