@@ -108,10 +108,12 @@ def test_command_ack_matching():
     h = link.arm()
     assert ap.received('COMMAND_LONG')[0].command == 400
     Autopilot(ap.far, sysid=7).ack(400, 0)          # from another system: ignored
+    Autopilot(ap.far, compid=191).ack(400, 0)       # another component of system 1
+    #                                                 (a MAVROS, a camera): ignored
     ap.ack(176, 0)                                  # another command: ignored
     ap.ack(400, 0, target=42)                       # for another commander: ignored
     link.poll(0.1)
-    assert not h.done
+    assert not h.done and link.receive_counters()['foreign'] == 2
     ap.ack(400, common2.MAV_RESULT_TEMPORARILY_REJECTED)
     link.poll(0.2)
     assert h.result == CommandResult.TEMPORARILY_REJECTED and not h.accepted

@@ -221,11 +221,64 @@ def test_malformed_bytes_and_foreign_systems_are_ignored(rig_factory):
     finally:
         raw.close()
     r.run(1.0)
-    assert r.link.stats.rx_bad > 100 and r.link.stats.rx_foreign >= 12
+    # the companion's link is locked to the vehicle's address: everything from the raw
+    # socket (600 junk datagrams, 12 foreign heartbeats) is dropped unread
+    rx = r.link.receive_counters()
+    assert rx['foreign_address'] == 612 and rx['malformed'] == 0 and rx['foreign'] == 0
     assert r.veh.stats.rx_bad > 100 and r.veh.stats.setpoints_ignored >= 12
     assert r.link.target_system == 1 and r.link.vehicle.in_offboard
     assert r.ctl.state == OffboardState.ACTIVE and r.veh.armed
     assert abs(r.veh.state.b[2] - Z_D) < HOLD_TOL_M
+
+
+def test_flood_from_other_ports_is_dropped_and_never_answered(rig_factory):
+    """Issue 13 item 6, replayed: 5,000 one-byte datagrams from distinct source ports in
+    flight, then 300 listening sockets that each sent one datagram. pymavlink's udpin
+    took every sender as a client (the bridge then reported link loss, the vehicle failed
+    safe, and the 300 sockets got 60,272 datagrams in 3 s); the link locked to its vehicle
+    drops them all unread and sends nothing to any of them."""
+    r = rig_factory()
+    r.fly_to_active()
+    r.run(2.0)
+    sent_before = r.link.stats.tx_messages
+    for k in range(5000):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(('127.0.0.1', 0))                        # a fresh source port each time
+        s.sendto(b'\x00', ('127.0.0.1', r.port))
+        s.close()
+        if k % 25 == 0:
+            r.tick()
+    listeners = []
+    try:
+        for _ in range(300):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(('127.0.0.1', 0))
+            s.setblocking(False)
+            s.sendto(b'\xfd', ('127.0.0.1', r.port))
+            listeners.append(s)
+        r.run(3.0)
+        got = 0
+        for s in listeners:
+            while True:
+                try:
+                    s.recv(4096)
+                except BlockingIOError:
+                    break
+                got += 1
+    finally:
+        for s in listeners:
+            s.close()
+    rx = r.link.receive_counters()
+    assert got == 0
+    # (the kernel may drop part of the 5,000-datagram burst when the socket buffer is
+    # full between two reads; whatever arrived is counted, none parsed)
+    assert 300 + 4500 <= rx['foreign_address'] <= 5300 and rx['malformed'] == 0
+    # the flight went on: no link loss, the vehicle never failed safe, no traffic blow-up
+    # (3+ s at 50 Hz of setpoints plus heartbeats/timesync: ~10 % slack over 50 Hz)
+    assert r.ctl.state == OffboardState.ACTIVE and r.veh.mode == px4.OFFBOARD and r.veh.armed
+    assert not r.veh.failsafe and abs(r.veh.state.b[2] - Z_D) < HOLD_TOL_M
+    flown_s = 3.0 + 5000 / 25 / r.veh.config.rate_hz
+    assert r.link.stats.tx_messages - sent_before < 1.1 * (50 + 12) * flown_s
 
 
 def test_signing_wrong_key_rejected_right_key_works(rig_factory):

@@ -20,7 +20,16 @@ Design
 Vehicle discovery: the first HEARTBEAT that comes from an autopilot (``autopilot !=
 MAV_AUTOPILOT_INVALID``, not a GCS or companion) fixes the target system/component —
 or, if ``target_system`` is configured, only that system is accepted. Messages from any
-other system are counted as foreign and dropped.
+other system are counted as foreign and dropped; so are COMMAND_ACKs from another
+component of the vehicle's system (a MAVROS or a camera cannot resolve our commands).
+
+Partner lock: on a ``udpin`` URL the transport is a
+:class:`~.transport.UdpPartnerServer`. It sends nothing before discovery; from the
+discovering HEARTBEAT on it sends to that datagram's source address only and drops
+datagrams from any other address unread (``receive_counters()['foreign_address']``),
+for the link's lifetime. So no other local sender receives the setpoint stream, and N
+senders never multiply our traffic (pymavlink's ``udpin`` sends every packet to every
+address it ever heard from).
 
 Commands (COMMAND_LONG): one command per command id is in flight at a time (the MAVLink
 command protocol matches COMMAND_ACK by command id only); further commands with the
@@ -147,6 +156,7 @@ class LinkStats:
 
     rx_bytes: int = 0
     rx_messages: int = 0           # well-formed messages parsed (any system)
+    rx_accepted: int = 0           # messages of the target vehicle, dispatched
     rx_bad: int = 0                # malformed bytes / CRC errors (BAD_DATA)
     rx_signature_rejected: int = 0  # unsigned or wrongly signed packets (signing on)
     rx_unknown: int = 0            # valid frames of message ids outside the dialect
@@ -290,6 +300,9 @@ class MavlinkLink(TransportOwner):
         self.vehicle_connected = False
 
         self._mav = None
+        self._rx_address = None
+        #: the vehicle's (host, port), once the link is locked to it (UDP server links)
+        self.partner_address: tuple | None = None
         self._opened_at: float | None = None
         self._now = 0.0
         self._next_heartbeat = -math.inf
@@ -354,6 +367,21 @@ class MavlinkLink(TransportOwner):
         target vehicle; ``'*'`` for all of them."""
         self._listeners.setdefault(msg_type.upper(), []).append(cb)
 
+    def receive_counters(self) -> dict:
+        """What the link received, by verdict: ``accepted`` (the vehicle's messages),
+        ``malformed`` (CRC, framing, truncation), ``foreign`` (well-formed, from another
+        system, or a component of the vehicle that is not the autopilot answering our
+        commands), ``foreign_address`` (datagrams from another address than the
+        vehicle's, dropped unread once the link is locked), ``signature_rejected``
+        (unsigned or wrongly signed, signing on), ``unknown`` (ids outside the dialect),
+        ``non_vehicle_heartbeats`` (GCSs, companions)."""
+        st = self.stats
+        return {'accepted': st.rx_accepted, 'malformed': st.rx_bad, 'foreign': st.rx_foreign,
+                'foreign_address': int(getattr(self._conn, 'foreign_datagrams', 0) or 0),
+                'signature_rejected': st.rx_signature_rejected, 'unknown': st.rx_unknown,
+                'non_vehicle_heartbeats': st.rx_non_vehicle_heartbeats,
+                'unaddressed_writes': int(getattr(self._conn, 'unaddressed_writes', 0) or 0)}
+
     # ------------------------------------------------------------------ time
     def now(self) -> float:
         """The time of the last poll (or open)."""
@@ -381,9 +409,13 @@ class MavlinkLink(TransportOwner):
             raise RuntimeError('MavlinkLink.poll() before open()')
         self._now = self._clock() if now is None else float(now)
         n = 0
+        recv_from = getattr(self._conn, 'recv_from', None)
         for _ in range(max_reads):
             try:
-                data = self._conn.recv()
+                if recv_from is not None:
+                    data, self._rx_address = recv_from()
+                else:
+                    data = self._conn.recv()
             except OSError as exc:
                 self._log.debug('transport recv error: %s', exc)
                 break
@@ -392,6 +424,7 @@ class MavlinkLink(TransportOwner):
             if isinstance(data, str):
                 data = data.encode('latin-1')
             n += self.feed(data)
+        self._rx_address = None
         self._periodic()
         return n
 
@@ -423,6 +456,7 @@ class MavlinkLink(TransportOwner):
             self.stats.rx_messages += 1
             if self._dispatch(msg, mtype):
                 n += 1
+        self.stats.rx_accepted += n
         return n
 
     # ------------------------------------------------------------------ dispatch
@@ -436,6 +470,9 @@ class MavlinkLink(TransportOwner):
         now = self._now
         self.last_vehicle_message_time = now
         if mtype == 'COMMAND_ACK':
+            if comp != self.target_component:   # another component of the system (MAVROS,
+                self.stats.rx_foreign += 1       # a camera) cannot resolve our commands
+                return False
             self._on_command_ack(msg)
         elif mtype == 'TIMESYNC':
             reply = self.timesync.handle(msg.tc1, msg.ts1, self._now_ns())
@@ -472,6 +509,7 @@ class MavlinkLink(TransportOwner):
                 self.stats.rx_foreign += 1
                 return False
             self.target_system, self.target_component = src, comp
+            self._lock_partner()
             self._log.info('vehicle discovered: system %d component %d (autopilot %d, type %d), '
                            'mode %s, %s', src, comp, hb.autopilot, hb.vehicle_type, hb.mode.name,
                            'armed' if hb.armed else 'disarmed')
@@ -498,6 +536,15 @@ class MavlinkLink(TransportOwner):
         for cb in self._listeners.get('HEARTBEAT', []) + self._listeners.get('*', []):
             cb(msg)
         return True
+
+    def _lock_partner(self) -> None:
+        """Talk only to the address the vehicle's HEARTBEAT came from (transports that
+        know addresses: :class:`~.transport.UdpPartnerServer`)."""
+        lock = getattr(self._conn, 'lock', None)
+        if lock is not None and self._rx_address is not None:
+            lock(self._rx_address)
+            self.partner_address = tuple(self._rx_address)
+            self._log.info('link locked to the vehicle at %s:%d', *self.partner_address)
 
     def _on_discovered(self) -> None:
         for name, rate in self.stream_rates_hz.items():
