@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as common2
 
+from quad_geometric_control.mavlink import messages as M
 from quad_geometric_control.mavlink import px4
 from quad_geometric_control.mavlink.connection import CommandResult, MavlinkLink, NoVehicleError
 from quad_geometric_control.mavlink.testing import memory_pipe
@@ -150,18 +151,21 @@ def test_in_progress_extends_deadline():
 
 
 def test_default_streams_requested_on_discovery_one_at_a_time():
-    link, ap = make(stream_rates_hz=None)           # defaults: three streams at 50 Hz
+    link, ap = make(stream_rates_hz=None)           # defaults: ODOMETRY 50 Hz, the rest off
     ap.heartbeat()
     link.poll(0.0)
     got = []
-    for k in range(4):
+    for k in range(40):
         sent = ap.received('COMMAND_LONG')
         assert len(sent) <= 1                       # same command id: never interleaved
         got += [(m.command, m.param1, m.param2) for m in sent]
         for m in sent:
             ap.ack(511, 0)
         link.poll(0.1 * (k + 1))
-    assert got == [(511, 331.0, 20000.0), (511, 31.0, 20000.0), (511, 32.0, 20000.0)]
+    assert got[0] == (511, 331.0, 20000.0)          # ODOMETRY every 20 ms
+    stopped = {int(p1) for c, p1, p2 in got[1:] if c == 511 and p2 == -1.0}
+    assert stopped == {M.message_id(n) for n in px4.UNUSED_ONBOARD_STREAMS}
+    assert len(got) == 1 + len(px4.UNUSED_ONBOARD_STREAMS)
 
 
 def test_random_bytes_do_not_break_the_link():

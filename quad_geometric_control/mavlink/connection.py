@@ -63,9 +63,19 @@ _log = logging.getLogger(__name__)
 #: Companion side of PX4 SITL's offboard link (PX4 sends from UDP 14580 to 14540).
 DEFAULT_URL = 'udpin:127.0.0.1:14540'
 
-#: Streams requested on discovery (Hz): full state at the control rate.
-DEFAULT_STREAM_RATES_HZ = {'ODOMETRY': 50.0, 'ATTITUDE_QUATERNION': 50.0,
-                           'LOCAL_POSITION_NED': 50.0}
+#: Telemetry rate requested on discovery, Hz (PX4's onboard default is 30 Hz).
+TELEMETRY_RATE_HZ = 50.0
+
+
+def default_stream_rates(telemetry_source: str = 'odometry') -> dict:
+    """Streams requested on discovery: the telemetry the link reads at
+    :data:`TELEMETRY_RATE_HZ`, every other high-rate onboard stream stopped (rate 0)."""
+    wanted = {'odometry': ('ODOMETRY',),
+              'local_position_attitude': ('LOCAL_POSITION_NED', 'ATTITUDE_QUATERNION'),
+              'any': ('ODOMETRY', 'LOCAL_POSITION_NED', 'ATTITUDE_QUATERNION')}[telemetry_source]
+    rates = {name: TELEMETRY_RATE_HZ for name in wanted}
+    rates.update({name: 0.0 for name in px4.UNUSED_ONBOARD_STREAMS if name not in wanted})
+    return rates
 
 _NON_VEHICLE_TYPES = frozenset({
     mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_TYPE_GIMBAL,
@@ -200,8 +210,9 @@ class MavlinkLink(TransportOwner):
     vehicle_timeout_s : the vehicle counts as lost after this long without its HEARTBEAT
         (PX4 uses 3 s for its own link-connected check).
     stream_rates_hz : message name → rate (Hz) requested with MAV_CMD_SET_MESSAGE_INTERVAL
-        when the vehicle is discovered. None (default): ODOMETRY, ATTITUDE_QUATERNION and
-        LOCAL_POSITION_NED at 50 Hz; ``{}``: request nothing (keep PX4's onboard rates).
+        when the vehicle is discovered (0 stops a stream). None (default):
+        :func:`default_stream_rates` — the telemetry of ``telemetry_source`` at 50 Hz,
+        PX4's other high-rate onboard streams stopped; ``{}``: request nothing.
     telemetry_source : ``'odometry'``, ``'local_position_attitude'`` or ``'any'``: which
         messages produce :class:`TelemetrySample` s.
     signing_key, signing_key_file : a 32-byte MAVLink 2 signing key (or a file holding
@@ -253,7 +264,7 @@ class MavlinkLink(TransportOwner):
         if signing_key is not None and signing_key_file is not None:
             raise ValueError('give signing_key or signing_key_file, not both')
         if stream_rates_hz is None:
-            stream_rates_hz = DEFAULT_STREAM_RATES_HZ
+            stream_rates_hz = default_stream_rates(telemetry_source)
         else:
             for name, rate in stream_rates_hz.items():
                 messages.message_id(name)  # raises on an unknown name

@@ -26,7 +26,12 @@ each group so that a reader can check it again.
   (``MAVLINK_MODE_ONBOARD``, the mode of the SITL offboard link on UDP 14580 → 14540):
   TIMESYNC 10 Hz, LOCAL_POSITION_NED 30 Hz, ATTITUDE 100 Hz, ODOMETRY 30 Hz,
   ATTITUDE_QUATERNION 50 Hz, ATTITUDE_TARGET 10 Hz; HEARTBEAT is a constant 1 Hz stream
-  (``streams/HEARTBEAT.hpp``).
+  (``streams/HEARTBEAT.hpp``). Measured on PX4 SITL (SIH, release/1.14): about 380
+  messages/s on that link, one message per datagram; the companion needs ODOMETRY, the
+  health reports (SYS_STATUS, ESTIMATOR_STATUS, EXTENDED_SYS_STATE), HEARTBEAT and
+  TIMESYNC, so :data:`UNUSED_ONBOARD_STREAMS` are stopped (MAV_CMD_SET_MESSAGE_INTERVAL
+  −1): each costs our parser 0.1–0.3 ms of Python per message, in the thread that
+  answers the telemetry.
 """
 from __future__ import annotations
 
@@ -78,7 +83,21 @@ ONBOARD_STREAM_RATES_HZ = {
     'ODOMETRY': 30.0,
     'ATTITUDE_QUATERNION': 50.0,
     'ATTITUDE_TARGET': 10.0,
+    'HIGHRES_IMU': 50.0,
+    'GLOBAL_POSITION_INT': 50.0,
+    'SYS_STATUS': 5.0,
+    'EXTENDED_SYS_STATE': 5.0,
+    'ESTIMATOR_STATUS': 1.0,
 }
+
+#: Streams of PX4's onboard mode (rates above 0.4 Hz, as measured on SITL) that an
+#: offboard companion flying on ODOMETRY does not read.
+UNUSED_ONBOARD_STREAMS = (
+    'ATTITUDE', 'HIGHRES_IMU', 'ATTITUDE_QUATERNION', 'GLOBAL_POSITION_INT',
+    'LOCAL_POSITION_NED', 'ALTITUDE', 'DISTANCE_SENSOR', 'ATTITUDE_TARGET',
+    'POSITION_TARGET_LOCAL_NED', 'SERVO_OUTPUT_RAW', 'VFR_HUD', 'GPS_RAW_INT',
+    'UTM_GLOBAL_POSITION', 'OPEN_DRONE_ID_LOCATION', 'OPEN_DRONE_ID_SYSTEM',
+    'SCALED_PRESSURE', 'SYSTEM_TIME', 'PING', 'VIBRATION', 'BATTERY_STATUS')
 
 
 def pack_custom_mode(main_mode: int, sub_mode: int = 0) -> int:

@@ -613,8 +613,11 @@ class VehicleEndpoint(TransportOwner):
         msg_id = int(round(params[0]))
         interval_us = float(params[1])
         name = next((n for n in DEFAULT_STREAMS_HZ if message_id(n) == msg_id), None)
-        if name is None or not math.isfinite(interval_us):
+        if not math.isfinite(interval_us):
             return mavlink2.MAV_RESULT_FAILED
+        if name is None:           # a stream this vehicle never sends: stopping it is a no-op
+            return (mavlink2.MAV_RESULT_ACCEPTED if interval_us < 0 and msg_id in mavlink2.mavlink_map
+                    else mavlink2.MAV_RESULT_FAILED)
         if interval_us < 0:
             rate = 0.0
         elif interval_us == 0:
