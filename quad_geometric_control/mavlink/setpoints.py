@@ -27,11 +27,12 @@ from typing import NamedTuple
 import numpy as np
 
 from ..core.so3 import is_rotation, matrix_from_quat_wxyz, quat_wxyz_from_matrix
+from ..core.thrust import LINEAR, ThrustCurve
 from ..core.types import RigidBodyState
 from .messages import mavlink2
 
 __all__ = [
-    'ThrustModel', 'NormalisedThrust', 'AttitudeTargetSetpoint', 'TelemetryError',
+    'ThrustModel', 'ThrustCurve', 'NormalisedThrust', 'AttitudeTargetSetpoint', 'TelemetryError',
     'TYPE_MASK_ATTITUDE_THRUST', 'TYPE_MASK_BODY_RATES_THRUST',
     'attitude_thrust_setpoint', 'body_rates_thrust_setpoint',
     'state_from_odometry', 'state_from_local_position_attitude',
@@ -58,30 +59,31 @@ class NormalisedThrust(NamedTuple):
 class ThrustModel:
     """Map between collective thrust f (N, along −b3) and PX4's normalised thrust u ∈ [0, 1].
 
-    Both supported models are linear, ``u = f / f_max``, clamped to [0, 1]:
+    f(u) = f_max · c(u), with c the airframe's thrust curve (:class:`~..core.thrust.ThrustCurve`:
+    linear, PX4's quadratic THR_MDL_FAC model, or rotor speed linear in u with thrust
+    ∝ ω²); u = c⁻¹(f / f_max), clamped to [0, 1].
 
     * ``ThrustModel.linear(f_max)`` — u = f / f_max, with f_max the thrust at full
       throttle (N). This is PX4 SIH's rotor model (thrust linear in the normalised motor
-      command, ``SIH_T_MAX`` per rotor) and what a vehicle with THR_MDL_FAC = 0 and
-      linear ESCs does.
-    * ``ThrustModel.from_hover_thrust(hover_thrust, mass, g)`` — u = hover_thrust · f /
-      (m g): calibrated from the normalised thrust that hovers the vehicle (PX4's
-      ``MPC_THR_HOVER``, or the hover thrust estimator's value). Identical to the linear
-      model with f_max = m g / hover_thrust.
-
-    A real vehicle's thrust curve is not linear (propeller thrust ∝ ω², ESC curve); the
-    hover calibration makes the map exact at hover, where it matters most.
+      command, ``SIH_T_MAX`` per rotor) and what a vehicle whose THR_MDL_FAC matches its
+      motors does.
+    * ``ThrustModel.from_hover_thrust(hover_thrust, mass, g, curve)`` — calibrated from the
+      normalised thrust that hovers the vehicle (PX4's ``MPC_THR_HOVER``, or the hover
+      thrust estimator's value): f_max = m g / c(hover_thrust). With the linear curve
+      u = hover_thrust · f / (m g).
 
     Attributes
     ----------
     f_max : thrust at u = 1, N (> 0).
-    kind : ``'linear'`` or ``'hover'`` (how it was specified; the map is the same form).
+    kind : ``'linear'`` or ``'hover'`` (how it was specified).
     hover_thrust : normalised hover thrust for ``'hover'`` (∈ (0, 1)), else ``None``.
+    curve : the thrust curve c(u) (default linear).
     """
 
     f_max: float
     kind: str = 'linear'
     hover_thrust: float | None = None
+    curve: ThrustCurve = LINEAR
 
     def __post_init__(self):
         f_max = float(self.f_max)
@@ -89,16 +91,19 @@ class ThrustModel:
             raise ValueError(f'ThrustModel.f_max must be finite and > 0 (N), got {self.f_max!r}')
         if self.kind not in ('linear', 'hover'):
             raise ValueError(f"ThrustModel.kind must be 'linear' or 'hover', got {self.kind!r}")
+        if not isinstance(self.curve, ThrustCurve):
+            raise ValueError(f'ThrustModel.curve must be a ThrustCurve, got {self.curve!r}')
         object.__setattr__(self, 'f_max', f_max)
 
     @classmethod
-    def linear(cls, f_max: float) -> 'ThrustModel':
-        """u = f / f_max (f_max in N)."""
-        return cls(f_max=f_max, kind='linear')
+    def linear(cls, f_max: float, curve: ThrustCurve = LINEAR) -> 'ThrustModel':
+        """f = f_max c(u) (f_max in N; c linear by default)."""
+        return cls(f_max=f_max, kind='linear', curve=curve)
 
     @classmethod
-    def from_hover_thrust(cls, hover_thrust: float, mass: float, g: float = 9.81) -> 'ThrustModel':
-        """u = hover_thrust · f / (m g); hover_thrust ∈ (0, 1), mass in kg, g in m/s²."""
+    def from_hover_thrust(cls, hover_thrust: float, mass: float, g: float = 9.81,
+                          curve: ThrustCurve = LINEAR) -> 'ThrustModel':
+        """f = m g c(u) / c(hover_thrust); hover_thrust ∈ (0, 1), mass in kg, g in m/s²."""
         ht, m, g = float(hover_thrust), float(mass), float(g)
         if not (0.0 < ht < 1.0):
             raise ValueError(f'hover_thrust must lie in (0, 1), got {hover_thrust!r}')
@@ -106,26 +111,30 @@ class ThrustModel:
             raise ValueError(f'mass must be finite and > 0 (kg), got {mass!r}')
         if not math.isfinite(g) or g <= 0.0:
             raise ValueError(f'g must be finite and > 0 (m/s^2), got {g!r}')
-        return cls(f_max=m * g / ht, kind='hover', hover_thrust=ht)
+        return cls(f_max=m * g / curve.c(ht), kind='hover', hover_thrust=ht, curve=curve)
+
+    def with_hover_thrust(self, hover_thrust: float, mass: float, g: float = 9.81) -> 'ThrustModel':
+        """The same curve recalibrated to a new hover thrust (e.g. an online estimate)."""
+        return ThrustModel.from_hover_thrust(hover_thrust, mass, g, self.curve)
 
     def normalise(self, f: float) -> NormalisedThrust:
         """Normalised thrust of f (N), clamped to [0, 1]; ``saturated`` if clamped."""
         f = float(f)
         if not math.isfinite(f):
             raise ValueError(f'thrust f must be finite (N), got {f}')
-        u = f / self.f_max
-        if u < 0.0:
-            return NormalisedThrust(0.0, True)
-        if u > 1.0:
+        c = f / self.f_max
+        if c > 1.0:
             return NormalisedThrust(1.0, True)
-        return NormalisedThrust(u, False)
+        if c < self.curve.c(0.0):           # less than u = 0 gives (linear: f < 0)
+            return NormalisedThrust(0.0, True)
+        return NormalisedThrust(self.curve.inverse(c), False)
 
     def force(self, u: float) -> float:
         """Thrust (N) of a normalised command u, clamped to [0, 1] first (NaN → 0)."""
         u = float(u)
         if not (u > 0.0):          # also catches NaN
-            return 0.0
-        return self.f_max * min(u, 1.0)
+            return self.f_max * self.curve.c(0.0)
+        return self.f_max * self.curve.c(min(u, 1.0))
 
 
 @dataclass(frozen=True)
