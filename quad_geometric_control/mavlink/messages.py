@@ -65,7 +65,9 @@ def arm_disarm(target_system: int, target_component: int, arm: bool, force: bool
                confirmation: int = 0):
     """MAV_CMD_COMPONENT_ARM_DISARM: param1 = 1 arm / 0 disarm; param2 = 21196 forces.
 
-    Forcing skips PX4's arming checks (and allows disarming in flight): never the default.
+    Forcing allows disarming in flight. It does not skip PX4's arming checks for a command
+    that comes over MAVLink (``Commander.cpp``: ``arm(reason, cmd.from_external ||
+    !forced)`` runs the pre-flight checks for every external command). Never the default.
     """
     return command_long(target_system, target_component,
                         mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,

@@ -3,16 +3,19 @@
 What PX4 requires (``docs/en/flight_modes/offboard.md``, ``mavlink_receiver.cpp``,
 ``Commander.cpp``, ``offboardCheck.cpp``):
 
-* a setpoint stream faster than 2 Hz must already be flowing before OFFBOARD is
-  requested or the vehicle is armed in OFFBOARD, and must keep flowing: after
-  ``COM_OF_LOSS_T`` (1 s) without one, PX4 leaves OFFBOARD (failsafe ``COM_OBL_RC_ACT``);
+* a setpoint younger than ``COM_OF_LOSS_T`` (1 s) must exist before OFFBOARD is
+  requested or the vehicle is armed in OFFBOARD (``offboardCheck.cpp``: one is enough;
+  the offboard docs ask for a stream faster than 2 Hz), and the stream must keep
+  flowing: after ``COM_OF_LOSS_T`` without one, PX4 leaves OFFBOARD (failsafe
+  ``COM_OBL_RC_ACT``). ``prestream_s`` streams a little first anyway, so that the
+  chain upstream is known to deliver before the vehicle depends on it;
 * OFFBOARD is MAV_CMD_DO_SET_MODE(param1 = CUSTOM_MODE_ENABLED, param2 = 6); arming is
   MAV_CMD_COMPONENT_ARM_DISARM(1); PX4 accepts either order;
 * setpoints are applied only while the vehicle is in OFFBOARD.
 
 The controller does exactly this and no more::
 
-    IDLE --start()--> WAITING_FOR_VEHICLE --heartbeat + fresh setpoint--> PRESTREAM
+    IDLE --start()--> WAITING_FOR_VEHICLE --heartbeat + healthy + fresh setpoint--> PRESTREAM
       --prestream_s of streaming--> REQUESTING_OFFBOARD / ARMING (configurable order)
       --each confirmed by the vehicle's HEARTBEAT--> ACTIVE
 
@@ -166,16 +169,26 @@ class OffboardController:
         with its interface: ``vehicle``, ``vehicle_connected``, ``target_system``,
         ``target_component``, ``time_boot_ms(now)``, ``seconds_since_vehicle_message(now)``,
         ``send_setpoint(sp)``, ``set_mode_offboard(callback)``, ``arm(callback)``).
-    thrust_model : newtons → PX4 normalised thrust.
+    thrust_model : newtons → PX4 normalised thrust (an attribute: the owner may replace it,
+        e.g. with an online hover-thrust estimate).
     config : :class:`OffboardConfig`.
     logger : ``logging.Logger`` (default: this module's).
     on_state_change : optional ``cb(old, new, reason)``.
+    health : optional readiness gate (:class:`~.health.VehicleHealth`): the stream starts
+        only once it reports ready — pre-arm checks passed, an estimator solution, and (for
+        a disarmed vehicle) an estimate that sits still; until then ``reason`` and the log
+        say what it waits for.
     """
 
     def __init__(self, link, thrust_model: ThrustModel, config: OffboardConfig | None = None,
                  logger: logging.Logger | None = None,
-                 on_state_change: Callable[[OffboardState, OffboardState, str], None] | None = None):
+                 on_state_change: Callable[[OffboardState, OffboardState, str], None] | None = None,
+                 health=None):
         self.link = link
+        #: readiness gate (:class:`~.health.VehicleHealth`, or anything with
+        #: ``ready(now, still_expected) -> bool`` and ``reason``); None: no gate
+        self.health = health
+        self._health_logged = None
         self.thrust_model = thrust_model
         self.config = config or OffboardConfig()
         self._log = logger or _log
@@ -290,7 +303,16 @@ class OffboardController:
             return self.state
 
         if st == OffboardState.WAITING_FOR_VEHICLE:
-            if link_ok and link.vehicle_connected and self._fresh(now):
+            healthy = True
+            if link_ok and link.vehicle_connected and self.health is not None:
+                healthy = self.health.ready(now, still_expected=not link.vehicle.armed)
+                if not healthy and (self.health.reason != self._health_logged
+                                    or now - self._wait_logged >= 5.0):
+                    self._health_logged = self.health.reason
+                    self._wait_logged = now
+                    self.reason = self.health.reason
+                    self._log.info('offboard: %s', self.health.reason)
+            if link_ok and link.vehicle_connected and healthy and self._fresh(now):
                 self._transition(OffboardState.PRESTREAM,
                                  f'vehicle {link.target_system}/{link.target_component} in '
                                  f'{link.vehicle.mode.name}; streaming setpoints for '
@@ -298,7 +320,7 @@ class OffboardController:
                                  logging.INFO)
                 self._stream_started = None
                 self._next_send = -math.inf
-            elif now - self._wait_logged >= 5.0:
+            elif healthy and now - self._wait_logged >= 5.0:
                 self._wait_logged = now
                 why = ('no vehicle heartbeat' if not (link_ok and link.vehicle_connected)
                        else 'no fresh setpoint')

@@ -13,15 +13,18 @@ each group so that a reader can check it again.
   main mode is a small integer in param2, *not* the packed heartbeat word (the packed
   word 0x00060000 casts to 0, matches no mode and is still ACKed ACCEPTED: a silent
   no-op). A refused transition is acked ``MAV_RESULT_TEMPORARILY_REJECTED``; so is a
-  refused arm/disarm (MAV_CMD_COMPONENT_ARM_DISARM, param2 = 21196 forces).
+  refused arm/disarm (MAV_CMD_COMPONENT_ARM_DISARM; param2 = 21196 forces a disarm in
+  flight, but an arm over MAVLink still runs the pre-flight checks:
+  ``arm(reason, cmd.from_external || !forced)``).
 * Offboard loss — ``commander_params.c``: ``COM_OF_LOSS_T`` default 1.0 s;
   ``HealthAndArmingChecks/checks/offboardCheck.cpp``: the offboard signal is available
   while the last ``offboard_control_mode`` (published by the MAVLink receiver for every
-  accepted setpoint message) is younger than ``COM_OF_LOSS_T``; OFFBOARD can be neither
+  accepted setpoint message) is younger than ``COM_OF_LOSS_T`` — one fresh setpoint is
+  enough, there is no minimum streaming time; OFFBOARD can be neither
   entered nor armed in without it (``docs/en/flight_modes/offboard.md``: "mode
   requirements ... to arm in this mode, or to switch to this mode"). On loss the
   failsafe ``commander/failsafe/failsafe.cpp`` applies ``COM_OBL_RC_ACT`` (default 0,
-  Position mode; 5 = Hold).
+  Position mode; 1 = Altitude, 4 = Land, 5 = Hold, 7 = Disarm).
 * Onboard MAVLink stream rates — ``src/modules/mavlink/mavlink_main.cpp``
   (``MAVLINK_MODE_ONBOARD``, the mode of the SITL offboard link on UDP 14580 → 14540):
   TIMESYNC 10 Hz, LOCAL_POSITION_NED 30 Hz, ATTITUDE 100 Hz, ODOMETRY 30 Hz,
@@ -66,7 +69,8 @@ _AUTO_SUB_NAMES = {
 }
 
 # --- Commander.cpp -------------------------------------------------------------------
-#: MAV_CMD_COMPONENT_ARM_DISARM param2 value that skips the arming checks.
+#: MAV_CMD_COMPONENT_ARM_DISARM param2 value that forces the transition (a disarm in
+#: flight; an arm over MAVLink still runs the pre-flight checks).
 FORCE_ARM_DISARM_MAGIC = 21196.0
 
 # --- commander_params.c ----------------------------------------------------------------

@@ -1,0 +1,189 @@
+"""Is the vehicle ready to fly? PX4's estimator and pre-arm health, and a settled estimate.
+
+A flight started on an estimate that is still converging follows the estimate's drift:
+on PX4 SITL (SIH), flown ~5 s after boot, EKF2's position was 0.5 m off the truth
+horizontally and up to 0.9 m vertically and its velocity read 0.3–0.7 m/s while the
+vehicle sat still. :class:`VehicleHealth` reads what PX4 reports and says *what* it is
+still waiting for:
+
+1. **Pre-arm checks** — SYS_STATUS ``onboard_control_sensors_health`` bit
+   ``MAV_SYS_STATUS_PREARM_CHECK`` (PX4 sets it when its health and arming checks pass;
+   on SIH ~9–11 s after boot).
+2. **Estimator solution** — ESTIMATOR_STATUS ``flags`` hold attitude, horizontal and
+   vertical velocity, relative and absolute horizontal position and absolute vertical
+   position (``REQUIRED_FLAGS``), and none of constant-position mode, GPS glitch,
+   accelerometer error (``FORBIDDEN_FLAGS``). PX4 1.14 SIH: 0x00a4 at ~2 s, 0x033f at ~7 s.
+3. **A settled estimate** — while the vehicle sits still (disarmed on the ground), the
+   estimate sits still too: for ``settle_s`` the estimated speed stays below
+   ``settle_speed`` and the estimated position within ``settle_position`` of where it
+   was (an estimate still converging drifts while nothing moves).
+
+Time is the caller's clock (s), the same as the link's ``poll(now)``. Pure bookkeeping on
+the link's messages: register with :meth:`attach` (or feed the ``on_*`` methods).
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .messages import mavlink2
+
+__all__ = ['HealthConfig', 'VehicleHealth', 'REQUIRED_FLAGS', 'FORBIDDEN_FLAGS', 'flag_names']
+
+REQUIRED_FLAGS = (mavlink2.ESTIMATOR_ATTITUDE | mavlink2.ESTIMATOR_VELOCITY_HORIZ
+                  | mavlink2.ESTIMATOR_VELOCITY_VERT | mavlink2.ESTIMATOR_POS_HORIZ_REL
+                  | mavlink2.ESTIMATOR_POS_HORIZ_ABS | mavlink2.ESTIMATOR_POS_VERT_ABS)
+FORBIDDEN_FLAGS = (mavlink2.ESTIMATOR_CONST_POS_MODE | mavlink2.ESTIMATOR_GPS_GLITCH
+                   | mavlink2.ESTIMATOR_ACCEL_ERROR)
+PREARM_CHECK = mavlink2.MAV_SYS_STATUS_PREARM_CHECK
+
+_FLAG_NAMES = {mavlink2.ESTIMATOR_ATTITUDE: 'ATTITUDE',
+               mavlink2.ESTIMATOR_VELOCITY_HORIZ: 'VELOCITY_HORIZ',
+               mavlink2.ESTIMATOR_VELOCITY_VERT: 'VELOCITY_VERT',
+               mavlink2.ESTIMATOR_POS_HORIZ_REL: 'POS_HORIZ_REL',
+               mavlink2.ESTIMATOR_POS_HORIZ_ABS: 'POS_HORIZ_ABS',
+               mavlink2.ESTIMATOR_POS_VERT_ABS: 'POS_VERT_ABS',
+               mavlink2.ESTIMATOR_CONST_POS_MODE: 'CONST_POS_MODE',
+               mavlink2.ESTIMATOR_GPS_GLITCH: 'GPS_GLITCH',
+               mavlink2.ESTIMATOR_ACCEL_ERROR: 'ACCEL_ERROR'}
+
+
+def flag_names(bits: int) -> str:
+    """Names of the ESTIMATOR_STATUS flags in ``bits``, e.g. ``'POS_HORIZ_ABS, ATTITUDE'``."""
+    return ', '.join(n for b, n in _FLAG_NAMES.items() if bits & b) or 'none'
+
+
+@dataclass(frozen=True)
+class HealthConfig:
+    """What :class:`VehicleHealth` requires.
+
+    require_prearm : wait for SYS_STATUS's PREARM_CHECK health bit.
+    require_estimator : wait for ESTIMATOR_STATUS with REQUIRED_FLAGS and no FORBIDDEN_FLAGS.
+    settle_s : the estimate must be still for this long while the vehicle is (0: skip), s.
+    settle_speed : largest estimated speed while still, m/s.
+    settle_position : largest excursion of the estimated position while still, m.
+    report_timeout_s : a SYS_STATUS / ESTIMATOR_STATUS older than this is not trusted, s
+        (PX4 sends them at 5 Hz / 1 Hz).
+    """
+
+    require_prearm: bool = True
+    require_estimator: bool = True
+    settle_s: float = 3.0
+    settle_speed: float = 0.1
+    settle_position: float = 0.1
+    report_timeout_s: float = 3.0
+
+    def __post_init__(self):
+        for name in ('settle_s', 'settle_speed', 'settle_position', 'report_timeout_s'):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f'HealthConfig.{name} must be finite and >= 0, got {v!r}')
+
+
+class VehicleHealth:
+    """Readiness of the vehicle from its reports (see the module docstring).
+
+    ``ready(now)`` → bool; ``reason`` says what is missing (or ``'ready'``).
+    """
+
+    def __init__(self, config: HealthConfig | None = None):
+        self.config = config or HealthConfig()
+        self.sys_health: int | None = None
+        self.estimator_flags: int | None = None
+        self.landed_state: int | None = None
+        self._sys_t = -math.inf
+        self._est_t = -math.inf
+        self._still: deque = deque()          # (t, b (3,), |v|) of the recent samples
+        self._still_since: float | None = None
+        self.reason = 'no report from the vehicle yet'
+        self._now = 0.0
+
+    def attach(self, link) -> 'VehicleHealth':
+        """Listen to ``link``'s SYS_STATUS, ESTIMATOR_STATUS, EXTENDED_SYS_STATE and
+        telemetry."""
+        link.add_message_listener('SYS_STATUS', lambda m: self.on_sys_status(m, link.now()))
+        link.add_message_listener('ESTIMATOR_STATUS',
+                                  lambda m: self.on_estimator_status(m, link.now()))
+        link.add_message_listener('EXTENDED_SYS_STATE', self.on_extended_sys_state)
+        link.add_state_listener(lambda s: self.on_state(s.state, s.t_received))
+        return self
+
+    # ------------------------------------------------------------------ inputs
+    def on_sys_status(self, msg, now: float) -> None:
+        self.sys_health = int(msg.onboard_control_sensors_health)
+        self._sys_t = float(now)
+
+    def on_estimator_status(self, msg, now: float) -> None:
+        self.estimator_flags = int(msg.flags)
+        self._est_t = float(now)
+
+    def on_extended_sys_state(self, msg) -> None:
+        self.landed_state = int(msg.landed_state)
+
+    def on_state(self, state, now: float) -> None:
+        """A telemetry state (core frame) received at ``now``."""
+        now = float(now)
+        speed = float(np.linalg.norm(state.v))
+        b = np.asarray(state.b, dtype=float)
+        self._still.append((now, b, speed))
+        while self._still and self._still[0][0] < now - self.config.settle_s - 1.0:
+            self._still.popleft()
+
+    # ------------------------------------------------------------------ verdict
+    def settled_for(self, now: float) -> float:
+        """How long (s) the estimate has been still, up to now: the longest recent span in
+        which every speed stays below ``settle_speed`` and every position within
+        ``settle_position`` of the span's newest one."""
+        cfg = self.config
+        if not self._still:
+            return 0.0
+        t_new, b_new, _ = self._still[-1]
+        start = t_new
+        for t, b, speed in reversed(self._still):
+            if speed > cfg.settle_speed or np.linalg.norm(b - b_new) > cfg.settle_position:
+                break
+            start = t
+        return max(0.0, min(t_new, now) - start)
+
+    def ready(self, now: float, still_expected: bool = True) -> bool:
+        """True when every required check passes at ``now``; ``reason`` names the first
+        missing one. ``still_expected``: the vehicle should be sitting still (disarmed
+        on the ground), so the settling check applies; an airborne vehicle skips it."""
+        cfg = self.config
+        self._now = now = float(now)
+        why = None
+        if cfg.require_prearm:
+            if self.sys_health is None or now - self._sys_t > cfg.report_timeout_s:
+                why = 'waiting for SYS_STATUS (pre-arm check state)'
+            elif not self.sys_health & PREARM_CHECK:
+                why = ("waiting for the vehicle's pre-arm checks (SYS_STATUS health has no "
+                       'PREARM_CHECK)')
+        if why is None and cfg.require_estimator:
+            flags = self.estimator_flags
+            if flags is None or now - self._est_t > cfg.report_timeout_s:
+                why = 'waiting for ESTIMATOR_STATUS'
+            elif (flags & REQUIRED_FLAGS) != REQUIRED_FLAGS:
+                why = (f'waiting for the estimator: no {flag_names(REQUIRED_FLAGS & ~flags)} '
+                       f'yet (flags 0x{flags:04x})')
+            elif flags & FORBIDDEN_FLAGS:
+                why = f'waiting for the estimator: {flag_names(flags & FORBIDDEN_FLAGS)}'
+        if why is None and still_expected and cfg.settle_s > 0.0:
+            held = self.settled_for(now)
+            if held < cfg.settle_s:
+                last = self._still[-1] if self._still else None
+                why = (f'waiting for the estimate to settle: still for {held:.1f} of '
+                       f'{cfg.settle_s:g} s (estimated speed '
+                       f'{last[2]:.2f} m/s, needs < {cfg.settle_speed:g} and position within '
+                       f'{cfg.settle_position:g} m, while the vehicle sits still)'
+                       if last is not None else 'waiting for the estimate to settle: no telemetry')
+        self.reason = 'ready' if why is None else why
+        return why is None
+
+    def summary(self) -> dict:
+        """The last reports, for statistics."""
+        return {'sys_health': self.sys_health, 'estimator_flags': self.estimator_flags,
+                'landed_state': self.landed_state,
+                'settled_s': round(self.settled_for(self._now), 3), 'reason': self.reason}
