@@ -42,6 +42,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import struct
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -76,6 +77,10 @@ def default_stream_rates(telemetry_source: str = 'odometry') -> dict:
     rates = {name: TELEMETRY_RATE_HZ for name in wanted}
     rates.update({name: 0.0 for name in px4.UNUSED_ONBOARD_STREAMS if name not in wanted})
     return rates
+
+_INT_PARAM_TYPES = frozenset({mavlink2.MAV_PARAM_TYPE_UINT8, mavlink2.MAV_PARAM_TYPE_INT8,
+                              mavlink2.MAV_PARAM_TYPE_UINT16, mavlink2.MAV_PARAM_TYPE_INT16,
+                              mavlink2.MAV_PARAM_TYPE_UINT32, mavlink2.MAV_PARAM_TYPE_INT32})
 
 _NON_VEHICLE_TYPES = frozenset({
     mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_TYPE_GIMBAL,
@@ -324,6 +329,9 @@ class MavlinkLink(TransportOwner):
         self._state_listeners: list[Callable[[TelemetrySample], None]] = []
         self._heartbeat_listeners: list[Callable[[px4.VehicleHeartbeat], None]] = []
         self._telemetry_warned = 0.0
+        #: vehicle parameters read so far (name → value)
+        self.params: dict[str, float] = {}
+        self._param_requests: dict[str, list] = {}
 
     # ------------------------------------------------------------------ life cycle
     @property
@@ -499,6 +507,8 @@ class MavlinkLink(TransportOwner):
                 lpos = self._lpos
                 self._emit(lambda: state_from_local_position_attitude(lpos, msg),
                            'LOCAL_POSITION_NED+ATTITUDE_QUATERNION')
+        elif mtype == 'PARAM_VALUE':
+            self._on_param_value(msg)
         elif mtype == 'STATUSTEXT':
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode('utf-8', 'replace')
             level = logging.WARNING if msg.severity <= mavlink2.MAV_SEVERITY_WARNING else logging.INFO
@@ -598,6 +608,8 @@ class MavlinkLink(TransportOwner):
                     self._log.warning('%s: no COMMAND_ACK after %d transmissions', h.name,
                                       h.attempts)
                     self._resolve(h, CommandResult.TIMEOUT)
+        if self._param_requests and self.target_system is not None:
+            self._param_periodic()
         if self.vehicle_connected and self.last_heartbeat_time is not None \
                 and now - self.last_heartbeat_time > self.vehicle_timeout_s:
             self.vehicle_connected = False
@@ -729,6 +741,47 @@ class MavlinkLink(TransportOwner):
         return self.send_command(m.command, _params(m),
                                  name=f'SET_MESSAGE_INTERVAL {label} {rate_hz} Hz',
                                  callback=callback)
+
+    # ------------------------------------------------------------------ parameters
+    def request_param(self, name: str, callback: Callable[[str, float | None], None],
+                      attempts: int = 3, timeout_s: float = 1.0) -> None:
+        """Read one vehicle parameter (PARAM_REQUEST_READ by name); ``callback(name,
+        value)`` once, with None if the vehicle never answers within ``attempts`` ×
+        ``timeout_s``. PX4 sends integer parameters bytewise (the int's bytes in the
+        float field): they are decoded back to ints."""
+        name = str(name)
+        if not 0 < len(name) <= 16:
+            raise ValueError(f'parameter name must have 1..16 characters, got {name!r}')
+        self._require_target()
+        self._param_requests[name] = [callback, attempts, -math.inf, float(timeout_s)]
+        self._param_periodic()
+
+    def _param_periodic(self) -> None:
+        now = self._now
+        for name, req in list(self._param_requests.items()):
+            cb, left, deadline, timeout = req
+            if now < deadline:
+                continue
+            if left <= 0:
+                del self._param_requests[name]
+                self._log.warning('parameter %s: no PARAM_VALUE from the vehicle', name)
+                cb(name, None)
+                continue
+            ts, tc = self._require_target()
+            self.send(mavlink2.MAVLink_param_request_read_message(ts, tc, name.encode(), -1))
+            req[1], req[2] = left - 1, now + timeout
+
+    def _on_param_value(self, msg) -> None:
+        pid = msg.param_id
+        name = (pid.decode('ascii', 'replace') if isinstance(pid, bytes) else str(pid)).rstrip('\x00')
+        value = float(msg.param_value)
+        if msg.param_type in _INT_PARAM_TYPES:           # PX4: the int's bytes, bytewise
+            value = float(struct.unpack('<i', struct.pack('<f', value))[0])
+        self.params[name] = value
+        req = self._param_requests.pop(name, None)
+        if req is not None:
+            self._log.info('vehicle parameter %s = %g', name, value)
+            req[0](name, value)
 
     # ------------------------------------------------------------------ scripting helper
     def spin_until(self, predicate: Callable[[], bool], timeout_s: float,

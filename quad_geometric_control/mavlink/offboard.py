@@ -214,6 +214,8 @@ class OffboardController:
         self.setpoints_sent = 0
         self.thrust_saturations = 0
         self._send_times: deque[float] = deque(maxlen=256)
+        #: (time sent, normalised thrust) of the recent setpoints
+        self.thrust_sent: deque[tuple] = deque(maxlen=256)
 
     # ------------------------------------------------------------------ setpoints
     def set_attitude(self, R_d, f: float, now: float) -> None:
@@ -485,6 +487,7 @@ class OffboardController:
         link.send_setpoint(sp)
         self.setpoints_sent += 1
         self._send_times.append(now)
+        self.thrust_sent.append((now, sp.thrust))
         self._last_sent = now
         if self._stream_started is None:
             self._stream_started = now

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections import deque
 
-__all__ = ['TimesyncEstimator']
+__all__ = ['TimesyncEstimator', 'VehicleClock']
 
 
 class TimesyncEstimator:
@@ -100,3 +100,47 @@ class TimesyncEstimator:
         if self.offset_ns is None:
             return None
         return float(t_remote_s) + self.offset_ns * 1e-9
+
+
+class VehicleClock:
+    """Stamps on the vehicle's own clock, placed near the local epoch.
+
+    A telemetry sample carries the vehicle's time (PX4: ``time_usec`` since boot; in SITL
+    the *simulated* time, which runs slower than the wall clock when the machine is loaded
+    and at ``PX4_SIM_SPEED_FACTOR``). Stamping odometry with it, ``stamp = t_vehicle +
+    offset`` with the offset fixed at the first sample (local epoch − t_vehicle), keeps
+    every plan sampled at an odometry stamp (guidance) on the clock the vehicle's physics
+    runs on: a plan then asks the vehicle for the accelerations it was designed with,
+    whatever the simulation's speed. On a real vehicle the two clocks agree to ppm.
+
+    A vehicle time that goes back by more than ``reboot_s`` (a reboot) or jumps ahead by
+    more than ``jump_s`` re-anchors the offset (``anchors`` counts them); a small
+    backwards step (reordered datagrams) is stamped as is and reported by :meth:`stamp`'s
+    caller seeing a non-increasing stamp.
+    """
+
+    def __init__(self, reboot_s: float = 1.0, jump_s: float = 10.0):
+        self.reboot_s = float(reboot_s)
+        self.jump_s = float(jump_s)
+        self.offset_s: float | None = None
+        self.anchors = 0
+        self._last_vehicle: float | None = None
+
+    def stamp(self, t_vehicle_s: float, local_epoch_s: float) -> float:
+        """The stamp (s, local epoch) of a sample taken at vehicle time ``t_vehicle_s``,
+        received at local epoch time ``local_epoch_s``."""
+        t = float(t_vehicle_s)
+        last = self._last_vehicle
+        if self.offset_s is None or (last is not None and (t < last - self.reboot_s
+                                                           or t > last + self.jump_s)):
+            self.offset_s = float(local_epoch_s) - t
+            self.anchors += 1
+        self._last_vehicle = t if last is None else max(t, last)
+        return t + self.offset_s
+
+    def vehicle_now(self, t_vehicle_latest_s: float, seconds_since_latest: float) -> float:
+        """The stamp that "now" has on this clock: the newest sample's stamp plus the
+        time since it arrived (s)."""
+        if self.offset_s is None:
+            raise RuntimeError('VehicleClock.vehicle_now() before the first stamp()')
+        return float(t_vehicle_latest_s) + self.offset_s + float(seconds_since_latest)

@@ -85,7 +85,14 @@ DEFAULT_STREAMS_HZ = {
     'ATTITUDE': px4.ONBOARD_STREAM_RATES_HZ['ATTITUDE'],
     'LOCAL_POSITION_NED': px4.ONBOARD_STREAM_RATES_HZ['LOCAL_POSITION_NED'],
     'ODOMETRY': px4.ONBOARD_STREAM_RATES_HZ['ODOMETRY'],
+    'SYS_STATUS': px4.ONBOARD_STREAM_RATES_HZ['SYS_STATUS'],
+    'ESTIMATOR_STATUS': px4.ONBOARD_STREAM_RATES_HZ['ESTIMATOR_STATUS'],
+    'EXTENDED_SYS_STATE': px4.ONBOARD_STREAM_RATES_HZ['EXTENDED_SYS_STATE'],
 }
+#: What PX4 1.14 SIH reports (measured): SYS_STATUS health before / after its pre-arm
+#: checks pass, ESTIMATOR_STATUS flags before GPS / settled.
+_SYS_HEALTH_EARLY, _SYS_HEALTH_READY = 0x2220803F, 0x3220803F
+_EST_FLAGS_EARLY, _EST_FLAGS_READY = 0x00A4, 0x033F
 
 _MANUAL_MODES = frozenset({px4.MAIN_MODE_MANUAL, px4.MAIN_MODE_ALTCTL, px4.MAIN_MODE_POSCTL,
                            px4.MAIN_MODE_STABILIZED, px4.MAIN_MODE_ACRO,
@@ -193,6 +200,8 @@ class VehicleConfig:
     disarm_land_s : auto-disarm after touchdown in LAND (COM_DISARM_LAND), s.
     land_speed : LAND descent rate, m/s (MPC_LAND_SPEED).
     gains : :class:`InnerLoopGains`.
+    estimator_ready_s : simulation time after which SYS_STATUS reports the pre-arm checks
+        passed and ESTIMATOR_STATUS a full position solution (before: PX4's early flags), s.
     """
 
     url: str = DEFAULT_VEHICLE_URL
@@ -218,6 +227,7 @@ class VehicleConfig:
     disarm_land_s: float = 2.0
     land_speed: float = 0.7
     gains: InnerLoopGains = field(default_factory=InnerLoopGains)
+    estimator_ready_s: float = 0.0
 
     def __post_init__(self):
         for name in ('rate_hz', 'mass', 'g', 'of_loss_timeout_s', 'land_speed'):
@@ -774,6 +784,20 @@ class VehicleEndpoint(TransportOwner):
             return self._heartbeat()
         if name == 'TIMESYNC':
             return mavlink2.MAVLink_timesync_message(0, self._time_ns())
+        ready = s.t >= self.config.estimator_ready_s
+        if name == 'SYS_STATUS':
+            health = _SYS_HEALTH_READY if ready else _SYS_HEALTH_EARLY
+            return mavlink2.MAVLink_sys_status_message(
+                0x220002D, 0x221002D, health, 0, 16000, -1, -1, 0, 0, 0, 0, 0, 0)
+        if name == 'ESTIMATOR_STATUS':
+            return mavlink2.MAVLink_estimator_status_message(
+                self._time_usec(), _EST_FLAGS_READY if ready else _EST_FLAGS_EARLY,
+                0.0, 0.01, 0.01, 0.0, 0.0, 0.0, 0.3, 0.04)
+        if name == 'EXTENDED_SYS_STATE':
+            landed = (mavlink2.MAV_LANDED_STATE_ON_GROUND if self.landed
+                      else mavlink2.MAV_LANDED_STATE_IN_AIR)
+            return mavlink2.MAVLink_extended_sys_state_message(
+                mavlink2.MAV_VTOL_STATE_UNDEFINED, landed)
         q = quat_wxyz_from_matrix(s.R)
         w = s.Omega
         if name == 'ATTITUDE_QUATERNION':

@@ -58,7 +58,11 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory
 from ..core.attitude_control import AttitudeGains, kinematic_rate_command
 from ..core.position_control import thrust_magnitude
 from ..mavlink import px4
+from ..core.thrust import ThrustCurve
 from ..mavlink.connection import MavlinkLink, TelemetrySample
+from ..mavlink.health import HealthConfig, VehicleHealth
+from ..mavlink.thrust_calibration import ThrustCalibration
+from ..mavlink.timesync import VehicleClock
 from ..mavlink.offboard import OffboardConfig, OffboardController, OffboardState
 from ..mavlink.setpoints import ThrustModel
 from . import conversions as cv
@@ -96,6 +100,22 @@ PARAMETERS = (
      'latency (empty: none)'),
     ('start_timeout_s', 60.0, _DBL, 'with duration > 0: end the run (status 3) if not ACTIVE '
      'in OFFBOARD this long after the link opened (0: wait forever) [s]'),
+    ('thrust_curve', 'linear', _STR, "the airframe's thrust curve c(u): 'linear', "
+     "'quadratic' (PX4 THR_MDL_FAC = thrust_curve_k) or 'rotor_speed' (omega linear in u, "
+     'thrust ~ omega^2)'),
+    ('thrust_curve_k', 0.0, _DBL, "'quadratic' curve: c(u) = (1 - k) u + k u^2"),
+    ('thrust_curve_omega', [0.0, 1.0], _DARR, "'rotor_speed' curve: rotor speed at u = 0 and "
+     'u = 1 [rad/s]'),
+    ('hover_thrust_from_vehicle', False, _BOOL, "thrust_model 'hover': start from the "
+     "vehicle's MPC_THR_HOVER (PARAM_REQUEST_READ) instead of hover_thrust"),
+    ('hover_thrust_estimate', True, _BOOL, "thrust_model 'hover': estimate the hover thrust "
+     'online from the vertical dynamics (as PX4 mc_hover_thrust_estimator)'),
+    ('wait_for_health', True, _BOOL, "start only when the vehicle's pre-arm checks pass, its "
+     'estimator reports a position solution and the estimate sits still (settle_s)'),
+    ('settle_s', 3.0, _DBL, 'wait_for_health: the estimate must be still this long while the '
+     'vehicle sits still [s]'),
+    ('odom_clock', 'vehicle', _STR, "odom stamps: 'vehicle' (the vehicle's telemetry time "
+     "placed at the local epoch: plans run on the vehicle's clock) or 'wall' (receipt time)"),
 )
 END_CONFIRM_S = 3.0         # wait for the HEARTBEAT confirming end_action
 EXIT_LINK = 2               # the link could not be opened
@@ -127,11 +147,19 @@ class MavlinkBridgeNode(Node):
         self.mass = float(gp('vehicle.mass'))
         self.g = float(gp('vehicle.gravity'))
         kind = gp('thrust_model')
+        curve_kind = gp('thrust_curve')
+        omega = [float(x) for x in gp('thrust_curve_omega')]
+        if curve_kind not in ('linear', 'quadratic', 'rotor_speed') or len(omega) != 2:
+            raise ValueError("thrust_curve must be 'linear', 'quadratic' or 'rotor_speed' "
+                             f'(thrust_curve_omega two speeds), got {curve_kind!r}, {omega}')
+        curve = ThrustCurve(curve_kind, k=float(gp('thrust_curve_k')), omega_min=omega[0],
+                            omega_max=omega[1])
+        self.thrust_kind = kind
         if kind == 'linear':
-            self.thrust_model = ThrustModel.linear(float(gp('thrust_max_N')))
+            self.thrust_model = ThrustModel.linear(float(gp('thrust_max_N')), curve)
         elif kind == 'hover':
             self.thrust_model = ThrustModel.from_hover_thrust(float(gp('hover_thrust')),
-                                                              self.mass, self.g)
+                                                              self.mass, self.g, curve)
         else:
             raise ValueError(f"thrust_model must be 'linear' or 'hover', got {kind!r}")
         self.f_max = self.thrust_model.f_max
@@ -156,10 +184,23 @@ class MavlinkBridgeNode(Node):
 
         self.link = MavlinkLink(gp('url'), signing_key_file=key_file,
                                 clock=time.monotonic)
+        self.health = (VehicleHealth(HealthConfig(settle_s=float(gp('settle_s')))).attach(self.link)
+                       if gp('wait_for_health') else None)
         self.ctl = OffboardController(self.link, self.thrust_model,
                                       OffboardConfig(setpoint_rate_hz=rate,
                                                      send_on_update=self.send_on_update),
-                                      on_state_change=self._on_state_change)
+                                      on_state_change=self._on_state_change,
+                                      health=self.health)
+        self.thrust_cal = None
+        if kind == 'hover':
+            self.thrust_cal = ThrustCalibration(
+                self.ctl, self.link, self.mass, self.g, float(gp('hover_thrust')), curve,
+                read_vehicle_param=bool(gp('hover_thrust_from_vehicle')),
+                estimate=bool(gp('hover_thrust_estimate')))
+        if gp('odom_clock') not in ('vehicle', 'wall'):
+            raise ValueError(f"odom_clock must be 'vehicle' or 'wall', got {gp('odom_clock')!r}")
+        self.vclock = VehicleClock() if gp('odom_clock') == 'vehicle' else None
+        self._latest_odom: tuple | None = None     # (stamp ns, monotonic when published)
         # a target older than the controller streams a setpoint is not taken at all
         self.max_target_age_s = self.ctl.config.setpoint_max_age_s or math.inf
         self.link.add_state_listener(self._on_telemetry)
@@ -370,7 +411,14 @@ class MavlinkBridgeNode(Node):
                'telemetry_samples': self.telemetry_samples,
                'targets_received': self.targets_received,
                'targets_rejected': self.targets_rejected,
-               'latency_samples': int(lat.size), 'send_on_update': self.send_on_update}
+               'latency_samples': int(lat.size), 'send_on_update': self.send_on_update,
+               'link_rx': self.link.receive_counters()}
+        if self.health is not None:
+            out['health'] = self.health.summary()
+        if self.thrust_cal is not None:
+            out['thrust'] = self.thrust_cal.summary()
+        if self.vclock is not None:
+            out['odom_clock_anchors'] = self.vclock.anchors
         if lat.size:
             out.update({f'latency_{k}_ms': round(float(v), 3) for k, v in (
                 ('median', np.median(lat)), ('p99', np.percentile(lat, 99)),
@@ -437,9 +485,12 @@ class MavlinkBridgeNode(Node):
 
     def _on_telemetry(self, sample: TelemetrySample) -> None:
         stamp = self.get_clock().now().nanoseconds
+        if self.vclock is not None:
+            stamp = int(round(self.vclock.stamp(sample.state.t, stamp * 1e-9) * 1e9))
         self.telemetry_samples += 1
         self.pub_odom.publish(cv.odom_from_state(sample.state, stamp))
         self._rx_of_stamp[stamp] = (sample.t_received, time.monotonic())
+        self._latest_odom = (stamp, time.monotonic())
         if len(self._rx_of_stamp) > STAMPS_KEPT:
             self._rx_of_stamp.popitem(last=False)
 
@@ -457,7 +508,11 @@ class MavlinkBridgeNode(Node):
                                       throttle_duration_sec=2.0)
             return
         stamp = cv.stamp_ns(msg.header.stamp)
-        age = (self.get_clock().now().nanoseconds - stamp) * 1e-9
+        # the age on the odom clock: "now" is the newest odom's stamp plus the time since
+        # it went out (the vehicle's clock may run at another rate than ours)
+        now_ns = (self._latest_odom[0] + int((time.monotonic() - self._latest_odom[1]) * 1e9)
+                  if self._latest_odom is not None else self.get_clock().now().nanoseconds)
+        age = (now_ns - stamp) * 1e-9
         if not -self.max_target_age_s <= age <= self.max_target_age_s:
             self.targets_rejected += 1
             self.get_logger().warning(
