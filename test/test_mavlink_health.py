@@ -46,24 +46,25 @@ def test_each_missing_check_is_named():
     assert 'SYS_STATUS' in h.reason
 
 
-def test_a_drifting_estimate_is_not_settled():
-    h = VehicleHealth(HealthConfig(settle_s=3.0, settle_speed=0.1, settle_position=0.1))
+def test_a_drifting_estimate_is_not_settled_a_jittering_one_is():
+    rng = np.random.default_rng(1)
+    h = VehicleHealth(HealthConfig(settle_s=3.0, settle_speed=0.2, settle_position=0.25))
     t = 0.0
-    for k in range(300):                               # velocity reads 0.3 m/s at rest
+    for k in range(300):                               # reads 0.3 m/s while at rest
         t = 0.02 * k
         reports(h, t)
         h.on_state(state(b=(0.3 * t, 0.0, 0.0), v=(0.3, 0.0, 0.0)), t)
-    assert not h.ready(t) and 'speed 0.30' in h.reason
-    for k in range(300):                               # slow drift: 0.05 m/s, 0.3 m in 6 s
+    assert not h.ready(t) and 'velocity is 0.30' in h.reason
+    for k in range(300):                               # slow drift: 0.12 m/s, 0.27 m in 3 s
         t = 6.0 + 0.02 * k
         reports(h, t)
-        h.on_state(state(b=(0.05 * t, 0.0, 0.0), v=(0.05, 0.0, 0.0)), t)
-    assert not h.ready(t) and h.settled_for(t) == pytest.approx(2.0, abs=0.05)
-    for k in range(160):                               # still for 3.2 s
+        h.on_state(state(b=(0.12 * t, 0.0, 0.0), v=(0.0, 0.0, 0.0)), t)
+    assert not h.ready(t) and 'drifted 0.27' in h.reason
+    for k in range(160):                  # jitter as SIH's settled EKF2: 0.15 m/s, 5 cm
         t += 0.02
         reports(h, t)
-        h.on_state(state(b=(0.6, 0.0, 0.0)), t)
-    assert h.ready(t)
+        h.on_state(state(b=0.05 * rng.standard_normal(3), v=0.15 * rng.standard_normal(3)), t)
+    assert h.ready(t), h.reason
 
 
 def test_airborne_vehicle_skips_the_settling_check():
@@ -98,6 +99,6 @@ def test_controller_streams_only_once_healthy_and_logs_why(caplog):
         ctl.update(t)
         if link.setpoints:
             break
-    assert link.setpoints and link.setpoints[0][0] >= 3.0 - 1e-9   # 1 s still, then stream
+    assert link.setpoints and link.setpoints[0][0] >= 2.0 + 0.95 - 1e-9  # ~1 s still, then stream
     run(ctl, link, t, t + 5.0)
     assert ctl.state == OffboardState.ACTIVE

@@ -14,9 +14,14 @@ still waiting for:
    position (``REQUIRED_FLAGS``), and none of constant-position mode, GPS glitch,
    accelerometer error (``FORBIDDEN_FLAGS``). PX4 1.14 SIH: 0x00a4 at ~2 s, 0x033f at ~7 s.
 3. **A settled estimate** — while the vehicle sits still (disarmed on the ground), the
-   estimate sits still too: for ``settle_s`` the estimated speed stays below
-   ``settle_speed`` and the estimated position within ``settle_position`` of where it
-   was (an estimate still converging drifts while nothing moves).
+   estimate sits still too: over the last ``settle_s`` the *mean* estimated velocity is
+   below ``settle_speed`` and the estimated position moved less than ``settle_position``
+   (mean of the window's last quarter against its first quarter). An estimate still
+   converging drifts while nothing moves (0.3–0.7 m/s on SIH ~5 s after boot); a settled
+   one only jitters: on SIH with the EKF2 settings of docs/mavlink.md, at rest a minute
+   after boot, single samples read up to 0.3 m/s, 3 s means 0.09 m/s (median, 0.16 at
+   the 95th percentile) and the 3 s drift 0.10 m (0.16): GPS noise (0.2 m per fix in SIH)
+   that EKF2 follows.
 
 Time is the caller's clock (s), the same as the link's ``poll(now)``. Pure bookkeeping on
 the link's messages: register with :meth:`attach` (or feed the ``on_*`` methods).
@@ -62,9 +67,10 @@ class HealthConfig:
 
     require_prearm : wait for SYS_STATUS's PREARM_CHECK health bit.
     require_estimator : wait for ESTIMATOR_STATUS with REQUIRED_FLAGS and no FORBIDDEN_FLAGS.
-    settle_s : the estimate must be still for this long while the vehicle is (0: skip), s.
-    settle_speed : largest estimated speed while still, m/s.
-    settle_position : largest excursion of the estimated position while still, m.
+    settle_s : the window over which the estimate must be still while the vehicle is
+        (0: skip), s.
+    settle_speed : largest mean estimated speed over the window, m/s.
+    settle_position : largest drift of the estimated position over the window, m.
     report_timeout_s : a SYS_STATUS / ESTIMATOR_STATUS older than this is not trusted, s
         (PX4 sends them at 5 Hz / 1 Hz).
     """
@@ -72,8 +78,8 @@ class HealthConfig:
     require_prearm: bool = True
     require_estimator: bool = True
     settle_s: float = 3.0
-    settle_speed: float = 0.1
-    settle_position: float = 0.1
+    settle_speed: float = 0.2
+    settle_position: float = 0.25
     report_timeout_s: float = 3.0
 
     def __post_init__(self):
@@ -126,27 +132,25 @@ class VehicleHealth:
     def on_state(self, state, now: float) -> None:
         """A telemetry state (core frame) received at ``now``."""
         now = float(now)
-        speed = float(np.linalg.norm(state.v))
-        b = np.asarray(state.b, dtype=float)
-        self._still.append((now, b, speed))
+        self._still.append((now, np.asarray(state.b, dtype=float), 0.0,
+                            np.asarray(state.v, dtype=float)))
         while self._still and self._still[0][0] < now - self.config.settle_s - 1.0:
             self._still.popleft()
 
     # ------------------------------------------------------------------ verdict
-    def settled_for(self, now: float) -> float:
-        """How long (s) the estimate has been still, up to now: the longest recent span in
-        which every speed stays below ``settle_speed`` and every position within
-        ``settle_position`` of the span's newest one."""
-        cfg = self.config
+    def stillness(self) -> tuple[float, float, float] | None:
+        """(span s, |mean velocity| m/s, drift m) of the telemetry of the last
+        ``settle_s``, or None without telemetry."""
         if not self._still:
-            return 0.0
-        t_new, b_new, _ = self._still[-1]
-        start = t_new
-        for t, b, speed in reversed(self._still):
-            if speed > cfg.settle_speed or np.linalg.norm(b - b_new) > cfg.settle_position:
-                break
-            start = t
-        return max(0.0, min(t_new, now) - start)
+            return None
+        t_new = self._still[-1][0]
+        window = [x for x in self._still if x[0] >= t_new - self.config.settle_s]
+        span = t_new - window[0][0]
+        v = np.mean([x[3] for x in window], axis=0)
+        k = max(1, len(window) // 4)
+        drift = np.linalg.norm(np.mean([x[1] for x in window[-k:]], axis=0)
+                               - np.mean([x[1] for x in window[:k]], axis=0))
+        return span, float(np.linalg.norm(v)), float(drift)
 
     def ready(self, now: float, still_expected: bool = True) -> bool:
         """True when every required check passes at ``now``; ``reason`` names the first
@@ -171,14 +175,15 @@ class VehicleHealth:
             elif flags & FORBIDDEN_FLAGS:
                 why = f'waiting for the estimator: {flag_names(flags & FORBIDDEN_FLAGS)}'
         if why is None and still_expected and cfg.settle_s > 0.0:
-            held = self.settled_for(now)
-            if held < cfg.settle_s:
-                last = self._still[-1] if self._still else None
-                why = (f'waiting for the estimate to settle: still for {held:.1f} of '
-                       f'{cfg.settle_s:g} s (estimated speed '
-                       f'{last[2]:.2f} m/s, needs < {cfg.settle_speed:g} and position within '
-                       f'{cfg.settle_position:g} m, while the vehicle sits still)'
-                       if last is not None else 'waiting for the estimate to settle: no telemetry')
+            st = self.stillness()
+            if st is None:
+                why = 'waiting for the estimate to settle: no telemetry'
+            elif st[0] < 0.95 * cfg.settle_s or st[1] >= cfg.settle_speed \
+                    or st[2] >= cfg.settle_position:
+                why = (f'waiting for the estimate to settle while the vehicle sits still: '
+                       f'over {st[0]:.1f} s (needs {cfg.settle_s:g}) the mean estimated '
+                       f'velocity is {st[1]:.2f} m/s (needs < {cfg.settle_speed:g}) and the '
+                       f'position drifted {st[2]:.2f} m (needs < {cfg.settle_position:g})')
         self.reason = 'ready' if why is None else why
         return why is None
 
@@ -186,4 +191,5 @@ class VehicleHealth:
         """The last reports, for statistics."""
         return {'sys_health': self.sys_health, 'estimator_flags': self.estimator_flags,
                 'landed_state': self.landed_state,
-                'settled_s': round(self.settled_for(self._now), 3), 'reason': self.reason}
+                'stillness': None if self.stillness() is None else
+                [round(x, 3) for x in self.stillness()], 'reason': self.reason}
