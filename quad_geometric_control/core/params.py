@@ -89,8 +89,20 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('trajectory.yaws', [0.0] * 0, 'waypoint headings NED (empty: none)', 'rad'),
         _S('trajectory.order', 'snap', 'minimum snap or jerk', choices=('snap', 'jerk')),
         _S('trajectory.start', 'zero', "analytic plans: time origin at t = 0 of the graph's "
-           "clock ('zero': simulation) or at the first odometry ('first_odometry': a vehicle "
-           'on the wall clock, e.g. PX4)', choices=('zero', 'first_odometry')),
+           "clock ('zero': simulation), at the first odometry ('first_odometry'), or "
+           "'takeoff': hold where the vehicle is, climb to the plan's start once the bridge "
+           "reports it active, start the plan's clock when the vehicle is there and join "
+           'the plan (core/takeoff.py; a vehicle on the ground, e.g. PX4)',
+           choices=('zero', 'first_odometry', 'takeoff')),
+        _S('trajectory.duration', 0.0, 'helix/circle/lemniscate: end after this long and '
+           'hold the end point (0: endless)', 's', min=0.0),
+        _S('takeoff.min_height', 1.0, "trajectory.start takeoff: the plan's lowest point "
+           'stays this far above the ground point (else the plan is shifted up)', 'm',
+           min=0.0),
+        _S('takeoff.horizon_s', 30.0, 'trajectory.start takeoff: how much of an endless plan '
+           'is checked for ground clearance', 's', min=1e-3),
+        _S('takeoff.join_s', 3.0, 'trajectory.start takeoff: duration of the segment that '
+           'joins the plan from rest at its start', 's', min=1e-3),
         _S('v_max', 2.0, 'speed limit for time allocation and Path validation', 'm/s', min=1e-6),
         _S('a_max', 3.0, 'acceleration limit for time allocation and validation', 'm/s^2',
            min=1e-6),
@@ -404,16 +416,17 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
 def trajectory_config(gd: dict[str, Any]) -> dict:
     """Guidance parameters → the dict that ``trajectory.trajectory_from_config`` takes."""
     typ = gd['trajectory.type']
+    end = {'t_end': gd['trajectory.duration']} if gd.get('trajectory.duration', 0.0) > 0 else {}
     if typ == 'helix':
         return {'type': 'helix', 'radius_x': gd['trajectory.radius_x'],
                 'radius_y': gd['trajectory.radius_y'], 'omega': gd['trajectory.omega'],
-                'climb_rate': gd['trajectory.climb_rate']}
+                'climb_rate': gd['trajectory.climb_rate'], **end}
     if typ == 'circle':
         return {'type': 'circle', 'center': gd['trajectory.center_ned'],
-                'radius': gd['trajectory.radius'], 'omega': gd['trajectory.omega']}
+                'radius': gd['trajectory.radius'], 'omega': gd['trajectory.omega'], **end}
     if typ == 'lemniscate':
         return {'type': 'lemniscate', 'center': gd['trajectory.center_ned'],
-                'a': gd['trajectory.radius'], 'omega': gd['trajectory.omega']}
+                'a': gd['trajectory.radius'], 'omega': gd['trajectory.omega'], **end}
     if typ == 'hover':
         return {'type': 'hover', 'point': gd['trajectory.center_ned']}
     pts = gd['trajectory.points_ned']

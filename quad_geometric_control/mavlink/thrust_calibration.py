@@ -9,11 +9,14 @@ altitude. :class:`ThrustCalibration`
 * reads ``MPC_THR_HOVER`` from the vehicle (PARAM_REQUEST_READ) when it is discovered,
   if asked to (``read_vehicle_param``), as the starting u_h;
 * estimates u_h online from the vertical dynamics (:class:`~..core.thrust.
-  HoverThrustEstimator`, PX4's hover-thrust EKF): the vertical acceleration from
-  consecutive telemetry velocities (vehicle timestamps), the thrust command that was
-  acting (the mean of the setpoints sent over the same interval, ``command_delay_s``
-  earlier: PX4's pipeline and the motors' lag), the tilt from the attitude; only while
-  ACTIVE, airborne and below the estimator's speed limits;
+  HoverThrustEstimator`, PX4's hover-thrust EKF): once per ``window_s`` the mean vertical
+  acceleration over the window from the telemetry velocities (vehicle timestamps), the
+  thrust command that was acting (the mean of the setpoints sent over the same
+  interval, ``command_delay_s`` earlier: PX4's pipeline and the motors' lag), the tilt
+  from the attitude; only while ACTIVE, airborne, below the estimator's speed limits and
+  when the commands over the window were nearly constant (spread < ``max_command_spread``:
+  a quickly changing thrust cannot be matched to its acceleration through the
+  telemetry's timing jitter);
 * replaces the offboard controller's thrust model after every fused measurement.
 """
 from __future__ import annotations
@@ -53,7 +56,8 @@ class ThrustCalibration:
     def __init__(self, ctl, link, mass: float, g: float, hover_thrust: float,
                  curve: ThrustCurve = LINEAR, read_vehicle_param: bool = False,
                  estimate: bool = True, command_delay_s: float = 0.06,
-                 min_height_m: float = 0.3, config: HoverThrustConfig | None = None,
+                 min_height_m: float = 0.3, window_s: float = 0.2,
+                 max_command_spread: float = 0.05, config: HoverThrustConfig | None = None,
                  logger: logging.Logger | None = None):
         self.ctl, self.link = ctl, link
         self.mass, self.g = float(mass), float(g)
@@ -61,13 +65,17 @@ class ThrustCalibration:
         self.estimate = bool(estimate)
         self.command_delay_s = float(command_delay_s)
         self.min_height_m = float(min_height_m)
+        self.window_s = float(window_s)
+        self.max_command_spread = float(max_command_spread)
+        if config is None:              # PX4's 0.1: a hover thrust known to ±0.05 here
+            config = HoverThrustConfig(initial_std=0.05)
         self._cfg = config
         self._log = logger or _log
         self.source = 'parameter'
         self.hte = HoverThrustEstimator(hover_thrust, g, curve, config)
         self._apply(hover_thrust)
         self._read = bool(read_vehicle_param)
-        self._prev = None               # (t_vehicle, t_received, v_z)
+        self._start = None              # window start: (t_vehicle, t_received, v_z)
         self._ground_z: float | None = None
         self._in_air_reported = False
         link.add_state_listener(self.on_sample)
@@ -113,21 +121,31 @@ class ThrustCalibration:
         return self._in_air_reported or self._ground_z - z > self.min_height_m
 
     def _command_over(self, t0: float, t1: float) -> float | None:
+        """Mean command acting over [t0, t1] (receipt times), None if none was sent or
+        they spread more than ``max_command_spread``."""
         d = self.command_delay_s
         sent = [u for t, u in self.ctl.thrust_sent if t0 - d <= t < t1 - d]
-        if sent:
-            return float(np.mean(sent))
-        before = [u for t, u in self.ctl.thrust_sent if t < t1 - d]
-        return before[-1] if before else None
+        if not sent or max(sent) - min(sent) > self.max_command_spread:
+            return None
+        return float(np.mean(sent))
 
     def on_sample(self, sample) -> None:
         """A telemetry sample (``TelemetrySample``): fuse the vertical acceleration."""
         st = sample.state
-        prev, self._prev = self._prev, (st.t, sample.t_received, float(st.v[2]))
-        if not self.estimate or prev is None or self.ctl.state != OffboardState.ACTIVE:
+        now = (st.t, sample.t_received, float(st.v[2]))
+        if not self.estimate or self.ctl.state != OffboardState.ACTIVE \
+                or not self._airborne(float(st.b[2])):
+            self._start = None
             return
+        if self._start is None or st.t < self._start[0]:
+            self._start = now
+            return
+        prev = self._start
         dt = st.t - prev[0]
-        if not 0.005 <= dt <= 0.2 or not self._airborne(float(st.b[2])):
+        if dt < self.window_s:
+            return
+        self._start = now
+        if dt > 3.0 * self.window_s:    # a gap in the telemetry
             return
         cfg = self.hte.cfg
         if abs(st.v[2]) > cfg.max_speed_z or math.hypot(st.v[0], st.v[1]) > cfg.max_speed_xy:

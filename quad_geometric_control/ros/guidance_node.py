@@ -20,9 +20,11 @@ from __future__ import annotations
 
 import numpy as np
 from nav_msgs.msg import Odometry, Path
+from std_msgs.msg import String
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core.guidance import Guidance, PlanRejected, hover_plan, vehicle_accel_limit
+from ..core.takeoff import TakeoffJoin
 from ..core.trajectory import ANALYTIC_TYPES, trajectory_from_config
 from . import cdr
 from . import conversions as cv
@@ -47,6 +49,14 @@ class GuidanceNode(QgcNode):
         self.create_subscription(Odometry, 'odom', self._on_odom, qos.STATE,
                                  raw=True)   # CDR in and out: ros/cdr.py
         self.create_subscription(Path, 'waypoints', self._on_waypoints, qos.LATCHED)
+        # trajectory.start takeoff: the bridge's state ('active' = the vehicle follows us)
+        self.takeoff: TakeoffJoin | None = None
+        self._vehicle_active = False
+        self._events_logged = 0
+        self._shift_logged = False
+        if self.scenario.guidance['trajectory.start'] == 'takeoff':
+            self.create_subscription(String, 'offboard_state', self._on_offboard_state,
+                                     qos.LATCHED)
         self.start_watchdog(2.0, lambda: self._last_odom_wall, 'odom')
         self._publish_plan(t0=0.0)
         self.get_logger().info(f'guidance ready: plan {self.scenario.trajectory["type"]}')
@@ -69,11 +79,40 @@ class GuidanceNode(QgcNode):
         self.guidance.v_max, self.guidance.a_max = gd['v_max'], gd['a_max']
 
     # -- callbacks ----------------------------------------------------------------------
+    def _on_offboard_state(self, msg: String) -> None:
+        active = msg.data == 'active'
+        if active != self._vehicle_active:
+            self.get_logger().info(f'vehicle {"follows" if active else "does not follow"} '
+                                   f'our setpoints (bridge: {msg.data})')
+        self._vehicle_active = active
+
+    def _start_takeoff(self) -> None:
+        sc = self.scenario
+        gd = sc.guidance
+        self.takeoff = TakeoffJoin(trajectory_from_config(dict(sc.trajectory)), gd['v_max'],
+                                   self.guidance.a_limit, min_height=gd['takeoff.min_height'],
+                                   horizon_s=gd['takeoff.horizon_s'], join_s=gd['takeoff.join_s'])
+        self.guidance.trajectory = self.takeoff
+
     def _on_odom(self, raw: bytes) -> None:
-        got = self.take(raw, cdr.odometry, lambda m: None, 'odom')  # the plan is open loop:
-        if got is None:                                             # only the stamp counts
+        # the plan is open loop (only the stamp counts), except for the takeoff
+        convert = (lambda m: None) if self.takeoff is None and \
+            self.scenario.guidance['trajectory.start'] != 'takeoff' else cv.state_from_odom
+        got = self.take(raw, cdr.odometry, convert, 'odom')
+        if got is None:
             return
         t_ns = got[0]
+        if self.scenario.guidance['trajectory.start'] == 'takeoff' and got[1] is not None:
+            if self.takeoff is None and self.guidance.plans == 1:
+                self._start_takeoff()
+            if self.guidance.trajectory is self.takeoff:
+                self.takeoff.update(cv.ns_to_s(t_ns), got[1].b, got[1].v, self._vehicle_active)
+                if self.takeoff.shift_reason and not self._shift_logged:
+                    self.get_logger().warning(f'takeoff: {self.takeoff.shift_reason}')
+                    self._shift_logged = True
+                for _, what in self.takeoff.events[self._events_logged:]:
+                    self.get_logger().info(f'takeoff: {what}')
+                self._events_logged = len(self.takeoff.events)
         self._last_odom_wall = self.wall_now()
         cached = self._cache.hit(t_ns)
         if self._last_odom_ns is None and self.guidance.plans == 1 \
@@ -90,15 +129,20 @@ class GuidanceNode(QgcNode):
             cached = cdr.reference(ref, t_ns)
             self._cache.store(t_ns, cached)
         self.pub_ref.publish(cached)
-        if self._pending_path is not None:
+        if self._pending_path is not None and not self._taking_off():
             msg, self._pending_path = self._pending_path, None
             self._on_waypoints(msg)
 
+    def _taking_off(self) -> bool:
+        return (self.takeoff is not None and self.guidance.trajectory is self.takeoff
+                and self.takeoff.phase != 'plan')
+
     def _on_waypoints(self, msg: Path) -> None:
-        if self._last_odom_ns is None:
+        if self._last_odom_ns is None or self._taking_off():
             self._pending_path = msg
             self.get_logger().info(f'waypoints ({len(msg.poses)} poses) held until the '
-                                   'first odometry gives the time to plan from')
+                                   + ('first odometry gives the time to plan from'
+                                      if self._last_odom_ns is None else 'takeoff is done'))
             return
         t_now = cv.ns_to_s(self._last_odom_ns)
         try:

@@ -52,6 +52,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from nav_msgs.msg import Odometry
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
@@ -206,6 +207,9 @@ class MavlinkBridgeNode(Node):
         self.link.add_state_listener(self._on_telemetry)
 
         self.pub_odom = self.create_publisher(Odometry, 'odom', qos.STATE)
+        # the offboard state, latched: guidance's takeoff waits for 'active'
+        self.pub_state = self.create_publisher(String, 'offboard_state', qos.LATCHED)
+        self.pub_state.publish(String(data=self.ctl.state.value))
         self.create_subscription(MultiDOFJointTrajectory, 'attitude_target', self._on_target,
                                  qos.STATE)
         self.targets_rejected = 0
@@ -473,6 +477,7 @@ class MavlinkBridgeNode(Node):
             return
         self.get_logger().info(f'offboard: {old.value} -> {new.value} ({reason})')
         self._count_active(old, new)
+        self.pub_state.publish(String(data=new.value))
 
     def _count_active(self, old, new) -> None:
         now = time.monotonic()

@@ -299,8 +299,8 @@ def main(argv=None) -> int:
             params = {'output_dir': str(bag_dir.resolve()), 'storage': args.storage}
         if args.plant == 'mavlink':
             params['use_sim_time'] = False     # no /clock: PX4 runs in real time
-            if n == 'guidance':                # an analytic plan starts at the first odom
-                params['trajectory.start'] = 'first_odometry'
+            if n == 'guidance':      # take off from where the vehicle is, join the plan
+                params['trajectory.start'] = 'takeoff'
         if n == 'mavlink_bridge':
             params.update(mavlink_bridge_params(args, sc, out))
         procs.append(Proc(n, node_command(n, args.scenario, args.namespace, params,
