@@ -114,7 +114,8 @@ class VehicleHealth:
         link.add_message_listener('ESTIMATOR_STATUS',
                                   lambda m: self.on_estimator_status(m, link.now()))
         link.add_message_listener('EXTENDED_SYS_STATE', self.on_extended_sys_state)
-        link.add_state_listener(lambda s: self.on_state(s.state, s.t_received))
+        # the window runs on the samples' own (vehicle) time: receipt times jitter
+        link.add_state_listener(lambda s: self.on_state(s.state, s.state.t))
         return self
 
     # ------------------------------------------------------------------ inputs
@@ -130,7 +131,8 @@ class VehicleHealth:
         self.landed_state = int(msg.landed_state)
 
     def on_state(self, state, now: float) -> None:
-        """A telemetry state (core frame) received at ``now``."""
+        """A telemetry state (core frame) of time ``now`` (s, any clock that increases
+        with the samples; :meth:`attach` uses the vehicle's)."""
         now = float(now)
         self._still.append((now, np.asarray(state.b, dtype=float), 0.0,
                             np.asarray(state.v, dtype=float)))

@@ -308,9 +308,10 @@ class OffboardController:
             healthy = True
             if link_ok and link.vehicle_connected and self.health is not None:
                 healthy = self.health.ready(now, still_expected=not link.vehicle.armed)
-                if not healthy and (self.health.reason != self._health_logged
+                kind = self.health.reason.split(':')[0]     # the check, not its numbers
+                if not healthy and (kind != self._health_logged
                                     or now - self._wait_logged >= 5.0):
-                    self._health_logged = self.health.reason
+                    self._health_logged = kind
                     self._wait_logged = now
                     self.reason = self.health.reason
                     self._log.info('offboard: %s', self.health.reason)

@@ -109,13 +109,13 @@ PARAMETERS = (
      'u = 1 [rad/s]'),
     ('hover_thrust_from_vehicle', False, _BOOL, "thrust_model 'hover': start from the "
      "vehicle's MPC_THR_HOVER (PARAM_REQUEST_READ) instead of hover_thrust"),
-    ('hover_thrust_estimate', True, _BOOL, "thrust_model 'hover': estimate the hover thrust "
+    ('hover_thrust_estimate', False, _BOOL, "thrust_model 'hover': estimate the hover thrust "
      'online from the vertical dynamics (as PX4 mc_hover_thrust_estimator)'),
     ('wait_for_health', True, _BOOL, "start only when the vehicle's pre-arm checks pass, its "
      'estimator reports a position solution and the estimate sits still (settle_s)'),
     ('settle_s', 3.0, _DBL, 'wait_for_health: the estimate must be still this long while the '
      'vehicle sits still [s]'),
-    ('odom_clock', 'vehicle', _STR, "odom stamps: 'vehicle' (the vehicle's telemetry time "
+    ('odom_clock', 'wall', _STR, "odom stamps: 'vehicle' (the vehicle's telemetry time "
      "placed at the local epoch: plans run on the vehicle's clock) or 'wall' (receipt time)"),
 )
 END_CONFIRM_S = 3.0         # wait for the HEARTBEAT confirming end_action
@@ -125,6 +125,36 @@ EXIT_END_UNCONFIRMED = 4    # flown, but end_action not confirmed by the vehicle
 END_ACTIONS = {'hold': px4.HOLD, 'land': px4.LAND, 'none': None}
 LATENCY_SAMPLES = 100_000   # latencies kept for the statistics (~30 min at 50 Hz)
 STAMPS_KEPT = 256           # odom stamps remembered for matching targets to telemetry
+
+
+class _RosLogger:
+    """``logging.Logger``-like front of an rclpy logger, so that what the ROS-free layer
+    logs (the link, the offboard controller: e.g. what the start waits for) is in the
+    node's log."""
+
+    def __init__(self, ros_logger):
+        self._ros = ros_logger
+
+    def log(self, level: int, msg: str, *args) -> None:
+        text = msg % args if args else msg
+        if level >= 40:
+            self._ros.error(text)
+        elif level >= 30:
+            self._ros.warning(text)
+        elif level >= 20:
+            self._ros.info(text)
+
+    def debug(self, msg, *args):
+        pass
+
+    def info(self, msg, *args):
+        self.log(20, msg, *args)
+
+    def warning(self, msg, *args):
+        self.log(30, msg, *args)
+
+    def error(self, msg, *args):
+        self.log(40, msg, *args)
 
 
 class MavlinkBridgeNode(Node):
@@ -183,21 +213,22 @@ class MavlinkBridgeNode(Node):
         #: the process's exit status (see the module docstring)
         self.exit_status = 0
 
+        ros_log = _RosLogger(self.get_logger())
         self.link = MavlinkLink(gp('url'), signing_key_file=key_file,
-                                clock=time.monotonic)
+                                clock=time.monotonic, logger=ros_log)
         self.health = (VehicleHealth(HealthConfig(settle_s=float(gp('settle_s')))).attach(self.link)
                        if gp('wait_for_health') else None)
         self.ctl = OffboardController(self.link, self.thrust_model,
                                       OffboardConfig(setpoint_rate_hz=rate,
                                                      send_on_update=self.send_on_update),
                                       on_state_change=self._on_state_change,
-                                      health=self.health)
+                                      health=self.health, logger=ros_log)
         self.thrust_cal = None
         if kind == 'hover':
             self.thrust_cal = ThrustCalibration(
                 self.ctl, self.link, self.mass, self.g, float(gp('hover_thrust')), curve,
                 read_vehicle_param=bool(gp('hover_thrust_from_vehicle')),
-                estimate=bool(gp('hover_thrust_estimate')))
+                estimate=bool(gp('hover_thrust_estimate')), logger=ros_log)
         if gp('odom_clock') not in ('vehicle', 'wall'):
             raise ValueError(f"odom_clock must be 'vehicle' or 'wall', got {gp('odom_clock')!r}")
         self.vclock = VehicleClock() if gp('odom_clock') == 'vehicle' else None

@@ -205,6 +205,8 @@ def graph_env(domain_id: int | None = None) -> dict:
 def mavlink_bridge_params(args, sc, out: Path) -> dict:
     """The bridge's overrides for a bring-up: link, flight duration, stats file."""
     params = {'url': f'udpin:127.0.0.1:{args.mavlink_port}',
+              # a flight: the plan on the vehicle's clock, the hover thrust estimated
+              'odom_clock': 'vehicle', 'hover_thrust_estimate': True,
               'duration': float(args.duration if args.duration is not None else sc.sim.T),
               'stats_file': str((out / 'bridge_stats.json').resolve()),
               'vehicle.mass': float(sc.vehicle.mass), 'vehicle.gravity': float(sc.vehicle.g)}
