@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as common2
 
+from quad_geometric_control.mavlink import messages as M
 from quad_geometric_control.mavlink import px4
 from quad_geometric_control.mavlink.connection import CommandResult, MavlinkLink, NoVehicleError
 from quad_geometric_control.mavlink.testing import memory_pipe
@@ -108,10 +109,12 @@ def test_command_ack_matching():
     h = link.arm()
     assert ap.received('COMMAND_LONG')[0].command == 400
     Autopilot(ap.far, sysid=7).ack(400, 0)          # from another system: ignored
+    Autopilot(ap.far, compid=191).ack(400, 0)       # another component of system 1
+    #                                                 (a MAVROS, a camera): ignored
     ap.ack(176, 0)                                  # another command: ignored
     ap.ack(400, 0, target=42)                       # for another commander: ignored
     link.poll(0.1)
-    assert not h.done
+    assert not h.done and link.receive_counters()['foreign'] == 2
     ap.ack(400, common2.MAV_RESULT_TEMPORARILY_REJECTED)
     link.poll(0.2)
     assert h.result == CommandResult.TEMPORARILY_REJECTED and not h.accepted
@@ -148,18 +151,21 @@ def test_in_progress_extends_deadline():
 
 
 def test_default_streams_requested_on_discovery_one_at_a_time():
-    link, ap = make(stream_rates_hz=None)           # defaults: three streams at 50 Hz
+    link, ap = make(stream_rates_hz=None)           # defaults: ODOMETRY 50 Hz, the rest off
     ap.heartbeat()
     link.poll(0.0)
     got = []
-    for k in range(4):
+    for k in range(40):
         sent = ap.received('COMMAND_LONG')
         assert len(sent) <= 1                       # same command id: never interleaved
         got += [(m.command, m.param1, m.param2) for m in sent]
         for m in sent:
             ap.ack(511, 0)
         link.poll(0.1 * (k + 1))
-    assert got == [(511, 331.0, 20000.0), (511, 31.0, 20000.0), (511, 32.0, 20000.0)]
+    assert got[0] == (511, 331.0, 20000.0)          # ODOMETRY every 20 ms
+    stopped = {int(p1) for c, p1, p2 in got[1:] if c == 511 and p2 == -1.0}
+    assert stopped == {M.message_id(n) for n in px4.UNUSED_ONBOARD_STREAMS}
+    assert len(got) == 1 + len(px4.UNUSED_ONBOARD_STREAMS)
 
 
 def test_random_bytes_do_not_break_the_link():

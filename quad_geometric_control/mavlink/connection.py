@@ -20,7 +20,16 @@ Design
 Vehicle discovery: the first HEARTBEAT that comes from an autopilot (``autopilot !=
 MAV_AUTOPILOT_INVALID``, not a GCS or companion) fixes the target system/component —
 or, if ``target_system`` is configured, only that system is accepted. Messages from any
-other system are counted as foreign and dropped.
+other system are counted as foreign and dropped; so are COMMAND_ACKs from another
+component of the vehicle's system (a MAVROS or a camera cannot resolve our commands).
+
+Partner lock: on a ``udpin`` URL the transport is a
+:class:`~.transport.UdpPartnerServer`. It sends nothing before discovery; from the
+discovering HEARTBEAT on it sends to that datagram's source address only and drops
+datagrams from any other address unread (``receive_counters()['foreign_address']``),
+for the link's lifetime. So no other local sender receives the setpoint stream, and N
+senders never multiply our traffic (pymavlink's ``udpin`` sends every packet to every
+address it ever heard from).
 
 Commands (COMMAND_LONG): one command per command id is in flight at a time (the MAVLink
 command protocol matches COMMAND_ACK by command id only); further commands with the
@@ -33,6 +42,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
+import struct
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -54,9 +64,23 @@ _log = logging.getLogger(__name__)
 #: Companion side of PX4 SITL's offboard link (PX4 sends from UDP 14580 to 14540).
 DEFAULT_URL = 'udpin:127.0.0.1:14540'
 
-#: Streams requested on discovery (Hz): full state at the control rate.
-DEFAULT_STREAM_RATES_HZ = {'ODOMETRY': 50.0, 'ATTITUDE_QUATERNION': 50.0,
-                           'LOCAL_POSITION_NED': 50.0}
+#: Telemetry rate requested on discovery, Hz (PX4's onboard default is 30 Hz).
+TELEMETRY_RATE_HZ = 50.0
+
+
+def default_stream_rates(telemetry_source: str = 'odometry') -> dict:
+    """Streams requested on discovery: the telemetry the link reads at
+    :data:`TELEMETRY_RATE_HZ`, every other high-rate onboard stream stopped (rate 0)."""
+    wanted = {'odometry': ('ODOMETRY',),
+              'local_position_attitude': ('LOCAL_POSITION_NED', 'ATTITUDE_QUATERNION'),
+              'any': ('ODOMETRY', 'LOCAL_POSITION_NED', 'ATTITUDE_QUATERNION')}[telemetry_source]
+    rates = {name: TELEMETRY_RATE_HZ for name in wanted}
+    rates.update({name: 0.0 for name in px4.UNUSED_ONBOARD_STREAMS if name not in wanted})
+    return rates
+
+_INT_PARAM_TYPES = frozenset({mavlink2.MAV_PARAM_TYPE_UINT8, mavlink2.MAV_PARAM_TYPE_INT8,
+                              mavlink2.MAV_PARAM_TYPE_UINT16, mavlink2.MAV_PARAM_TYPE_INT16,
+                              mavlink2.MAV_PARAM_TYPE_UINT32, mavlink2.MAV_PARAM_TYPE_INT32})
 
 _NON_VEHICLE_TYPES = frozenset({
     mavlink2.MAV_TYPE_GCS, mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_TYPE_GIMBAL,
@@ -147,6 +171,7 @@ class LinkStats:
 
     rx_bytes: int = 0
     rx_messages: int = 0           # well-formed messages parsed (any system)
+    rx_accepted: int = 0           # messages of the target vehicle, dispatched
     rx_bad: int = 0                # malformed bytes / CRC errors (BAD_DATA)
     rx_signature_rejected: int = 0  # unsigned or wrongly signed packets (signing on)
     rx_unknown: int = 0            # valid frames of message ids outside the dialect
@@ -190,8 +215,9 @@ class MavlinkLink(TransportOwner):
     vehicle_timeout_s : the vehicle counts as lost after this long without its HEARTBEAT
         (PX4 uses 3 s for its own link-connected check).
     stream_rates_hz : message name → rate (Hz) requested with MAV_CMD_SET_MESSAGE_INTERVAL
-        when the vehicle is discovered. None (default): ODOMETRY, ATTITUDE_QUATERNION and
-        LOCAL_POSITION_NED at 50 Hz; ``{}``: request nothing (keep PX4's onboard rates).
+        when the vehicle is discovered (0 stops a stream). None (default):
+        :func:`default_stream_rates` — the telemetry of ``telemetry_source`` at 50 Hz,
+        PX4's other high-rate onboard streams stopped; ``{}``: request nothing.
     telemetry_source : ``'odometry'``, ``'local_position_attitude'`` or ``'any'``: which
         messages produce :class:`TelemetrySample` s.
     signing_key, signing_key_file : a 32-byte MAVLink 2 signing key (or a file holding
@@ -243,7 +269,7 @@ class MavlinkLink(TransportOwner):
         if signing_key is not None and signing_key_file is not None:
             raise ValueError('give signing_key or signing_key_file, not both')
         if stream_rates_hz is None:
-            stream_rates_hz = DEFAULT_STREAM_RATES_HZ
+            stream_rates_hz = default_stream_rates(telemetry_source)
         else:
             for name, rate in stream_rates_hz.items():
                 messages.message_id(name)  # raises on an unknown name
@@ -290,6 +316,9 @@ class MavlinkLink(TransportOwner):
         self.vehicle_connected = False
 
         self._mav = None
+        self._rx_address = None
+        #: the vehicle's (host, port), once the link is locked to it (UDP server links)
+        self.partner_address: tuple | None = None
         self._opened_at: float | None = None
         self._now = 0.0
         self._next_heartbeat = -math.inf
@@ -300,6 +329,9 @@ class MavlinkLink(TransportOwner):
         self._state_listeners: list[Callable[[TelemetrySample], None]] = []
         self._heartbeat_listeners: list[Callable[[px4.VehicleHeartbeat], None]] = []
         self._telemetry_warned = 0.0
+        #: vehicle parameters read so far (name → value)
+        self.params: dict[str, float] = {}
+        self._param_requests: dict[str, list] = {}
 
     # ------------------------------------------------------------------ life cycle
     @property
@@ -354,6 +386,21 @@ class MavlinkLink(TransportOwner):
         target vehicle; ``'*'`` for all of them."""
         self._listeners.setdefault(msg_type.upper(), []).append(cb)
 
+    def receive_counters(self) -> dict:
+        """What the link received, by verdict: ``accepted`` (the vehicle's messages),
+        ``malformed`` (CRC, framing, truncation), ``foreign`` (well-formed, from another
+        system, or a component of the vehicle that is not the autopilot answering our
+        commands), ``foreign_address`` (datagrams from another address than the
+        vehicle's, dropped unread once the link is locked), ``signature_rejected``
+        (unsigned or wrongly signed, signing on), ``unknown`` (ids outside the dialect),
+        ``non_vehicle_heartbeats`` (GCSs, companions)."""
+        st = self.stats
+        return {'accepted': st.rx_accepted, 'malformed': st.rx_bad, 'foreign': st.rx_foreign,
+                'foreign_address': int(getattr(self._conn, 'foreign_datagrams', 0) or 0),
+                'signature_rejected': st.rx_signature_rejected, 'unknown': st.rx_unknown,
+                'non_vehicle_heartbeats': st.rx_non_vehicle_heartbeats,
+                'unaddressed_writes': int(getattr(self._conn, 'unaddressed_writes', 0) or 0)}
+
     # ------------------------------------------------------------------ time
     def now(self) -> float:
         """The time of the last poll (or open)."""
@@ -381,9 +428,13 @@ class MavlinkLink(TransportOwner):
             raise RuntimeError('MavlinkLink.poll() before open()')
         self._now = self._clock() if now is None else float(now)
         n = 0
+        recv_from = getattr(self._conn, 'recv_from', None)
         for _ in range(max_reads):
             try:
-                data = self._conn.recv()
+                if recv_from is not None:
+                    data, self._rx_address = recv_from()
+                else:
+                    data = self._conn.recv()
             except OSError as exc:
                 self._log.debug('transport recv error: %s', exc)
                 break
@@ -392,6 +443,7 @@ class MavlinkLink(TransportOwner):
             if isinstance(data, str):
                 data = data.encode('latin-1')
             n += self.feed(data)
+        self._rx_address = None
         self._periodic()
         return n
 
@@ -423,6 +475,7 @@ class MavlinkLink(TransportOwner):
             self.stats.rx_messages += 1
             if self._dispatch(msg, mtype):
                 n += 1
+        self.stats.rx_accepted += n
         return n
 
     # ------------------------------------------------------------------ dispatch
@@ -436,6 +489,9 @@ class MavlinkLink(TransportOwner):
         now = self._now
         self.last_vehicle_message_time = now
         if mtype == 'COMMAND_ACK':
+            if comp != self.target_component:   # another component of the system (MAVROS,
+                self.stats.rx_foreign += 1       # a camera) cannot resolve our commands
+                return False
             self._on_command_ack(msg)
         elif mtype == 'TIMESYNC':
             reply = self.timesync.handle(msg.tc1, msg.ts1, self._now_ns())
@@ -451,6 +507,8 @@ class MavlinkLink(TransportOwner):
                 lpos = self._lpos
                 self._emit(lambda: state_from_local_position_attitude(lpos, msg),
                            'LOCAL_POSITION_NED+ATTITUDE_QUATERNION')
+        elif mtype == 'PARAM_VALUE':
+            self._on_param_value(msg)
         elif mtype == 'STATUSTEXT':
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode('utf-8', 'replace')
             level = logging.WARNING if msg.severity <= mavlink2.MAV_SEVERITY_WARNING else logging.INFO
@@ -472,6 +530,7 @@ class MavlinkLink(TransportOwner):
                 self.stats.rx_foreign += 1
                 return False
             self.target_system, self.target_component = src, comp
+            self._lock_partner()
             self._log.info('vehicle discovered: system %d component %d (autopilot %d, type %d), '
                            'mode %s, %s', src, comp, hb.autopilot, hb.vehicle_type, hb.mode.name,
                            'armed' if hb.armed else 'disarmed')
@@ -498,6 +557,15 @@ class MavlinkLink(TransportOwner):
         for cb in self._listeners.get('HEARTBEAT', []) + self._listeners.get('*', []):
             cb(msg)
         return True
+
+    def _lock_partner(self) -> None:
+        """Talk only to the address the vehicle's HEARTBEAT came from (transports that
+        know addresses: :class:`~.transport.UdpPartnerServer`)."""
+        lock = getattr(self._conn, 'lock', None)
+        if lock is not None and self._rx_address is not None:
+            lock(self._rx_address)
+            self.partner_address = tuple(self._rx_address)
+            self._log.info('link locked to the vehicle at %s:%d', *self.partner_address)
 
     def _on_discovered(self) -> None:
         for name, rate in self.stream_rates_hz.items():
@@ -540,6 +608,8 @@ class MavlinkLink(TransportOwner):
                     self._log.warning('%s: no COMMAND_ACK after %d transmissions', h.name,
                                       h.attempts)
                     self._resolve(h, CommandResult.TIMEOUT)
+        if self._param_requests and self.target_system is not None:
+            self._param_periodic()
         if self.vehicle_connected and self.last_heartbeat_time is not None \
                 and now - self.last_heartbeat_time > self.vehicle_timeout_s:
             self.vehicle_connected = False
@@ -671,6 +741,47 @@ class MavlinkLink(TransportOwner):
         return self.send_command(m.command, _params(m),
                                  name=f'SET_MESSAGE_INTERVAL {label} {rate_hz} Hz',
                                  callback=callback)
+
+    # ------------------------------------------------------------------ parameters
+    def request_param(self, name: str, callback: Callable[[str, float | None], None],
+                      attempts: int = 3, timeout_s: float = 1.0) -> None:
+        """Read one vehicle parameter (PARAM_REQUEST_READ by name); ``callback(name,
+        value)`` once, with None if the vehicle never answers within ``attempts`` ×
+        ``timeout_s``. PX4 sends integer parameters bytewise (the int's bytes in the
+        float field): they are decoded back to ints."""
+        name = str(name)
+        if not 0 < len(name) <= 16:
+            raise ValueError(f'parameter name must have 1..16 characters, got {name!r}')
+        self._require_target()
+        self._param_requests[name] = [callback, attempts, -math.inf, float(timeout_s)]
+        self._param_periodic()
+
+    def _param_periodic(self) -> None:
+        now = self._now
+        for name, req in list(self._param_requests.items()):
+            cb, left, deadline, timeout = req
+            if now < deadline:
+                continue
+            if left <= 0:
+                del self._param_requests[name]
+                self._log.warning('parameter %s: no PARAM_VALUE from the vehicle', name)
+                cb(name, None)
+                continue
+            ts, tc = self._require_target()
+            self.send(mavlink2.MAVLink_param_request_read_message(ts, tc, name.encode(), -1))
+            req[1], req[2] = left - 1, now + timeout
+
+    def _on_param_value(self, msg) -> None:
+        pid = msg.param_id
+        name = (pid.decode('ascii', 'replace') if isinstance(pid, bytes) else str(pid)).rstrip('\x00')
+        value = float(msg.param_value)
+        if msg.param_type in _INT_PARAM_TYPES:           # PX4: the int's bytes, bytewise
+            value = float(struct.unpack('<i', struct.pack('<f', value))[0])
+        self.params[name] = value
+        req = self._param_requests.pop(name, None)
+        if req is not None:
+            self._log.info('vehicle parameter %s = %g', name, value)
+            req[0](name, value)
 
     # ------------------------------------------------------------------ scripting helper
     def spin_until(self, predicate: Callable[[], bool], timeout_s: float,

@@ -210,6 +210,8 @@ def graph_env(domain_id: int | None = None) -> dict:
 def mavlink_bridge_params(args, sc, out: Path) -> dict:
     """The bridge's overrides for a bring-up: link, flight duration, stats file."""
     params = {'url': f'udpin:127.0.0.1:{args.mavlink_port}',
+              # a flight: the plan on the vehicle's clock, the hover thrust estimated
+              'odom_clock': 'vehicle', 'hover_thrust_estimate': True,
               'duration': float(args.duration if args.duration is not None else sc.sim.T),
               'stats_file': str((out / 'bridge_stats.json').resolve()),
               'vehicle.mass': float(sc.vehicle.mass), 'vehicle.gravity': float(sc.vehicle.g)}
@@ -310,8 +312,8 @@ def main(argv=None) -> int:
             params = {'output_dir': str(bag_dir.resolve()), 'storage': args.storage}
         if args.plant == 'mavlink':
             params['use_sim_time'] = False     # no /clock: PX4 runs in real time
-            if n == 'guidance':                # an analytic plan starts at the first odom
-                params['trajectory.start'] = 'first_odometry'
+            if n == 'guidance':      # take off from where the vehicle is, join the plan
+                params['trajectory.start'] = 'takeoff'
         if n == 'mavlink_bridge':
             params.update(mavlink_bridge_params(args, sc, out))
         procs.append(Proc(n, node_command(n, args.scenario, args.namespace, params,
