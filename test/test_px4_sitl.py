@@ -119,6 +119,8 @@ def test_px4_flies_the_paper_helix_from_the_ground(px4, tmp_path):
     res = bringup(out, 'px4_helix.yaml', 'attitude', 40.0, fresh_domain_id())
     guidance = (out / 'logs' / 'guidance.log').read_text(errors='replace')
     assert res.returncode == 0, res.stdout[-3000:]
-    # the helix starts at ground level (z = 0): shifted up to 1 m, joined from rest
-    assert 'shifted up by 1.00 m' in guidance, guidance
+    # the helix starts at ground level (z = 0): shifted up to 1 m above the ground point
+    # (the estimate at rest, within ~0.1 m of where the plan's frame puts the ground)
+    shift = re.search(r'shifted up by ([0-9.]+) m', guidance)
+    assert shift is not None and abs(float(shift.group(1)) - 1.0) < 0.15, guidance
     assert 'plan clock started' in guidance and 'on the plan' in guidance

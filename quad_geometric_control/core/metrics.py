@@ -90,3 +90,37 @@ def compute_metrics(t, pos_err, Phi, f_cmd, tau_cmd, omega_sq_unsat, h, steps,
         oe = np.linalg.norm(np.asarray(omega_err, dtype=float), axis=1)
         m['max_angular_velocity_error_after_transient_rad_s'] = float(np.max(oe[after]))
     return m
+
+
+def tracking_metrics(t, b, b_d, max_lag_s: float = 1.0, lag_step_s: float = 0.005) -> dict:
+    """How closely a flown path ``b`` follows its reference ``b_d`` (both (n, 3), m) at
+    the sample times ``t`` (n,) s, which need not be uniform (MAVLink telemetry).
+
+    * ``rms_m`` / ``max_m`` — RMS and max of ‖b − b_d‖.
+    * ``lag_s`` — the delay τ ∈ [0, max_lag_s] (grid ``lag_step_s``) that minimises the
+      RMS of b(t) − b_d(t − τ): how far behind the reference the vehicle flies.
+      ``rms_after_lag_m`` is that minimum (what is left once the lag is taken out).
+    * ``samples``, ``duration_s``.
+    """
+    t = np.asarray(t, dtype=float)
+    b = np.asarray(b, dtype=float)
+    b_d = np.asarray(b_d, dtype=float)
+    if t.ndim != 1 or b.shape != (t.size, 3) or b_d.shape != (t.size, 3) or t.size < 2:
+        raise ValueError(f'tracking_metrics: need t (n,), b and b_d (n, 3) with n >= 2, got '
+                         f'{t.shape}, {b.shape}, {b_d.shape}')
+    if np.any(np.diff(t) <= 0.0):
+        raise ValueError('tracking_metrics: t must increase')
+    e = np.linalg.norm(b - b_d, axis=1)
+    lags = np.arange(0.0, max_lag_s + 0.5 * lag_step_s, lag_step_s)
+    inside = t - t[0] >= max_lag_s          # samples whose delayed reference is known
+    if np.count_nonzero(inside) < 2:
+        inside = np.ones(t.size, dtype=bool)
+    best_lag, best = 0.0, math.inf
+    for lag in lags:
+        shifted = np.column_stack([np.interp(t[inside] - lag, t, b_d[:, i]) for i in range(3)])
+        r = float(np.sqrt(np.mean(np.sum((b[inside] - shifted) ** 2, axis=1))))
+        if r < best - 1e-15:
+            best_lag, best = float(lag), r
+    return {'rms_m': float(math.sqrt(np.mean(e ** 2))), 'max_m': float(e.max()),
+            'lag_s': best_lag, 'rms_after_lag_m': best, 'samples': int(t.size),
+            'duration_s': float(t[-1] - t[0])}

@@ -15,6 +15,18 @@ classes and converted with ``ros/conversions.py``; Φ and ω from ``core.laws.at
 unsaturated K⁻¹[f, τ] from ``core.laws.mixer.Mixer`` — hence the vehicle parameters come from a
 scenario file (``--scenario``; default the package's ``config/paper_helix.yaml``).
 ``s_d_branch`` is not on the wire and is NaN.
+
+A bag of a MAVLink flight (``qgc-bringup --plant mavlink``: PX4 or the test vehicle does
+attitude control and mixing, so there is no ``wrench_cmd`` / ``rotor_cmd``) is analysed on
+``odom``, ``reference`` and ``attitude_target`` (:data:`MAVLINK_CHAIN`): the rows are the
+telemetry stamps all three carry; f is the thrust the bridge sends (eq. 18 on the measured
+R), the torque and rotor columns are NaN. Its metrics (:func:`mavlink_metrics`) are the
+tracking error and lag (``core.metrics.tracking_metrics``), the attitude target against
+the attitude PX4 flew (Φ of eq. 28), the thrust, the odom → attitude_target latency as the
+recorder saw it, and, from a ``bridge_stats.json`` beside the bag (``qgc-bringup`` writes
+one), the bridge's telemetry-to-setpoint latency and link counters. Rows can be limited to
+a window of stamps (``window``) or, by default, to the time the vehicle followed our
+setpoints (``offboard_state`` = ``active``, when it was recorded).
 """
 from __future__ import annotations
 
@@ -26,9 +38,11 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ['BagMessage', 'BagContents', 'read_bag', 'recover_bag', 'log_from_bag',
-           'analyze_bag', 'default_scenario_path', 'AnalysisError']
+           'analyze_bag', 'default_scenario_path', 'AnalysisError', 'mavlink_metrics']
 
 CHAIN = ('odom', 'reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
+#: the chain of a MAVLink flight: PX4 (or the test vehicle) closes the attitude loop
+MAVLINK_CHAIN = ('odom', 'reference', 'attitude_target')
 
 
 class AnalysisError(ValueError):
@@ -212,10 +226,15 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
     from ..ros import conversions as cv
     from ..ros.recorder_node import message_class
 
+    from ..core.laws.position import thrust_magnitude
+
     ns = _namespace(contents, namespace)
+    counts = contents.counts()
+    mavlink = all(counts.get(f'{ns}/{n}', 0) == 0 for n in CHAIN[3:])  # declared, unused
+    chain = MAVLINK_CHAIN if mavlink else CHAIN
     first: dict[str, dict[int, tuple]] = {}
     raw_counts, differing = {}, {}
-    for name in CHAIN:
+    for name in chain:
         topic = f'{ns}/{name}'
         if topic not in contents.topics:
             raise AnalysisError(f'{contents.path}: topic {topic} is not in the bag')
@@ -231,11 +250,11 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
                 # by the serialiser, so equal messages can differ in those bytes
                 diff += by_stamp[t][0] != m.raw and by_stamp[t][1] != msg
                 continue
-            by_stamp[t] = (m.raw, msg)
+            by_stamp[t] = (m.raw, msg, m.t_ns)
         first[name], raw_counts[topic], differing[topic] = by_stamp, n, diff
-    stamps = sorted(set.intersection(*(set(first[n]) for n in CHAIN)))
+    stamps = sorted(set.intersection(*(set(first[n]) for n in chain)))
     if not stamps:
-        raise AnalysisError(f'{contents.path}: no control instant with all of {list(CHAIN)}')
+        raise AnalysisError(f'{contents.path}: no control instant with all of {list(chain)}')
     veh = scenario.vehicle
     mixer = Mixer(veh.rotor)
     lo, hi = mixer.u_min, mixer.u_max
@@ -245,13 +264,18 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
         state = cv.state_from_odom(first['odom'][t_ns][1])
         ref = cv.flat_from_reference(first['reference'][t_ns][1])
         target = cv.target_from_attitude_msg(first['attitude_target'][t_ns][1], veh.mass)
-        f, tau = cv.wrench_from_msg(first['wrench_cmd'][t_ns][1])
-        omega = cv.rotor_speeds_from_msg(first['rotor_cmd'][t_ns][1])
-        w2 = omega ** 2
-        f_app, tau_app = mixer.wrench_from_omega_sq(w2)
-        w2_unsat = mixer.K_inv @ np.array([f, tau[0], tau[1], tau[2]])
-        at_limit = np.any(np.isclose(w2, lo, rtol=1e-9, atol=0.0) |
-                          np.isclose(w2, hi, rtol=1e-9, atol=0.0))
+        if mavlink:       # the bridge sends f of eq. (18) on the measured R; no mixer here
+            f, tau = thrust_magnitude(target.phi_c, state.R, 0.0, np.inf), np.full(3, np.nan)
+            omega = w2 = w2_unsat = np.full(4, np.nan)
+            f_app, tau_app, at_limit = np.nan, tau, False
+        else:
+            f, tau = cv.wrench_from_msg(first['wrench_cmd'][t_ns][1])
+            omega = cv.rotor_speeds_from_msg(first['rotor_cmd'][t_ns][1])
+            w2 = omega ** 2
+            f_app, tau_app = mixer.wrench_from_omega_sq(w2)
+            w2_unsat = mixer.K_inv @ np.array([f, tau[0], tau[1], tau[2]])
+            at_limit = np.any(np.isclose(w2, lo, rtol=1e-9, atol=0.0) |
+                              np.isclose(w2, hi, rtol=1e-9, atol=0.0))
         Q, omega_err = attitude_errors(state.R, state.Omega, target.R_d, target.Omega_d)
         row = {
             't': cv.ns_to_s(t_ns), 'b': state.b, 'v': state.v, 'R': state.R,
@@ -268,18 +292,22 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
     dt = np.diff(np.array(stamps)) * 1e-9
     info = {
         'bag': str(contents.path), 'storage': contents.storage, 'complete': contents.complete,
-        'namespace': ns or '/', 'rows': N1,
+        'namespace': ns or '/', 'rows': N1, 'plant': 'mavlink' if mavlink else 'sim',
         'raw_counts': raw_counts,
-        'distinct_stamps': {f'{ns}/{n}': len(first[n]) for n in CHAIN},
+        'distinct_stamps': {f'{ns}/{n}': len(first[n]) for n in chain},
         'duplicates_dropped': {t: raw_counts[t] - len(first[n])
-                               for n, t in ((n, f'{ns}/{n}') for n in CHAIN)},
+                               for n, t in ((n, f'{ns}/{n}') for n in chain)},
         'duplicates_differing': differing,
         'odom_stamps_incomplete': len(first['odom']) - N1,
         'stamp_step_s': float(np.median(dt)) if dt.size else None,
         'waypoints_ned': _waypoints(contents, ns),
     }
+    # receive times (bag clock) of each row's odom and attitude_target: the chain's
+    # latency as the recorder saw it, and the rows' place on the bag's clock
+    info['_rx_ns'] = {n: np.array([first[n][t][2] for t in stamps], dtype=np.int64)
+                      for n in ('odom', 'attitude_target')}
     h = scenario.sim.h
-    if dt.size and np.max(np.abs(dt - h)) > 1e-9:
+    if not mavlink and dt.size and np.max(np.abs(dt - h)) > 1e-9:
         info['warning'] = (f'control instants are not every h = {h} s of the scenario '
                            f'(steps between {dt.min():.6f} and {dt.max():.6f} s)')
     return log, info
@@ -301,15 +329,75 @@ def _waypoints(contents: BagContents, ns: str):
     return pts
 
 
+# -- a MAVLink flight -------------------------------------------------------------------
+def _active_spans(contents: BagContents, ns: str):
+    """[(start, end)] bag-clock ns while ``offboard_state`` said ``active`` (the vehicle
+    followed our setpoints), or None when the bag has no ``offboard_state``."""
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import String
+
+    msgs = contents.on(f'{ns}/offboard_state')
+    if not msgs:
+        return None
+    spans, since = [], None
+    for m in msgs:
+        active = deserialize_message(m.raw, String).data == 'active'
+        if active and since is None:
+            since = m.t_ns
+        elif not active and since is not None:
+            spans.append((since, m.t_ns))
+            since = None
+    if since is not None:
+        spans.append((since, max(x.t_ns for x in contents.messages)))
+    return spans
+
+
+def _select_rows(log: dict, rows: np.ndarray) -> dict:
+    return {k: v[rows] for k, v in log.items()}
+
+
+def mavlink_metrics(log: dict, chain_latency_ms=None, bridge_stats: dict | None = None) -> dict:
+    """Metrics of a MAVLink flight's log (rows of :func:`log_from_bag`): tracking
+    (``core.metrics.tracking_metrics``: RMS, max, lag), the attitude PX4 flew against our
+    target (Φ, eq. 28), the thrust the bridge sent, the recorder's odom → attitude_target
+    latency (``chain_latency_ms``, per row) and the bridge's own figures when given."""
+    from ..core.metrics import tracking_metrics
+
+    t = log['t']
+    tr = tracking_metrics(t, log['b'], log['b_d'])
+    phi = np.degrees(log['Phi'])
+    m = {'plant': 'mavlink', 'steps': int(t.size - 1), 'T_s': float(t[-1] - t[0]),
+         'rms_position_error_m': tr['rms_m'], 'max_position_error_m': tr['max_m'],
+         'final_position_error_m': float(np.linalg.norm(log['pos_err'][-1])),
+         'tracking_lag_s': tr['lag_s'], 'rms_position_error_after_lag_m': tr['rms_after_lag_m'],
+         'rms_attitude_error_deg': float(np.sqrt(np.mean(phi ** 2))),
+         'max_attitude_error_deg': float(phi.max()),
+         'max_thrust_N': float(np.max(log['f_cmd'])), 'mean_thrust_N': float(np.mean(log['f_cmd'])),
+         'telemetry_rate_hz': float((t.size - 1) / (t[-1] - t[0])) if t[-1] > t[0] else None}
+    if chain_latency_ms is not None and len(chain_latency_ms):
+        lat = np.asarray(chain_latency_ms, dtype=float)
+        m['chain_latency_median_ms'] = float(np.median(lat))
+        m['chain_latency_p99_ms'] = float(np.percentile(lat, 99))
+    if bridge_stats:
+        for k in ('latency_median_ms', 'latency_p99_ms', 'latency_median_parts_ms', 'mode',
+                  'setpoints_sent', 'thrust_saturations', 'targets_rejected', 'link_rx',
+                  'thrust', 'health'):
+            if k in bridge_stats:
+                m[f'bridge_{k}'] = bridge_stats[k]
+    return m
+
+
 # -- the whole analysis ----------------------------------------------------------------------
 def analyze_bag(bag, out_dir, scenario=None, namespace: str | None = None,
-                plots: bool = True) -> dict:
+                plots: bool = True, window=None) -> dict:
     """Bag → ``out_dir/metrics.json`` (the DESIGN §8 keys of ``qgc-sim``, plus ``bag_*``),
     ``out_dir/results.npz`` (the log), ``out_dir/bag_info.json`` (counts, duplicates,
     namespace, scenario used) and the figures of ``tools.plots.FIGURES``. Returns metrics.
 
     ``scenario``: a scenario file (default :func:`default_scenario_path`) or a
     ``core.params.Scenario``; it supplies the vehicle (mass, rotors) and the step h.
+    ``window``: (t0, t1) s of the stamps to analyse (default all; a MAVLink flight: the
+    time the vehicle followed our setpoints, when ``offboard_state`` was recorded).
     """
     from ..core.closed_loop import metrics_from_log
     from ..core.params import Scenario, load_scenario
@@ -322,9 +410,32 @@ def analyze_bag(bag, out_dir, scenario=None, namespace: str | None = None,
         sc, sc_name = load_scenario(sc_path), str(sc_path)
     contents = read_bag(bag)
     log, info = log_from_bag(contents, sc, namespace)
-    metrics = metrics_from_log(log, sc.sim.h, info['rows'] - 1)
+    rx = info.pop('_rx_ns')
+    rows = np.ones(info['rows'], dtype=bool)
+    if window is not None:
+        t0, t1 = (float(x) for x in window)
+        rows &= (log['t'] >= t0) & (log['t'] <= t1)
+        info['window_s'] = [t0, t1]
+    elif info['plant'] == 'mavlink':
+        spans = _active_spans(contents, '' if info['namespace'] == '/' else info['namespace'])
+        if spans:
+            rows &= np.any([(rx['odom'] >= a) & (rx['odom'] <= b) for a, b in spans], axis=0)
+            info['window'] = 'offboard_state active'
+    if np.count_nonzero(rows) < 2:
+        raise AnalysisError(f'{contents.path}: fewer than 2 control instants in the window'
+                            + ('' if window is None else f' {list(window)} s'))
+    if not rows.all():
+        log = _select_rows(log, rows)
+        rx = {k: v[rows] for k, v in rx.items()}
+        info['rows_analysed'] = int(np.count_nonzero(rows))
+    if info['plant'] == 'mavlink':
+        stats_file = Path(bag).parent / 'bridge_stats.json'
+        stats = json.loads(stats_file.read_text()) if stats_file.is_file() else None
+        metrics = mavlink_metrics(log, (rx['attitude_target'] - rx['odom']) * 1e-6, stats)
+    else:
+        metrics = metrics_from_log(log, sc.sim.h, log['t'].size - 1)
     metrics['bag_complete'] = contents.complete
-    metrics['bag_rows'] = info['rows']
+    metrics['bag_rows'] = int(log['t'].size)
     metrics['bag_duplicates_dropped'] = int(sum(info['duplicates_dropped'].values()))
     wps = info.pop('waypoints_ned')
     info['waypoints'] = None if wps is None else np.asarray(wps).tolist()
@@ -335,5 +446,6 @@ def analyze_bag(bag, out_dir, scenario=None, namespace: str | None = None,
     (out / 'metrics.json').write_text(json.dumps(metrics, indent=2, sort_keys=True) + '\n')
     (out / 'bag_info.json').write_text(json.dumps(info, indent=2, sort_keys=True) + '\n')
     if plots:
-        write_figures(log, out, title=f'({Path(bag).name})', waypoints_ned=wps)
+        write_figures(log, out, title=f'({Path(bag).name})', waypoints_ned=wps,
+                      rotors=info['plant'] != 'mavlink')
     return metrics

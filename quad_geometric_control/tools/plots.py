@@ -21,8 +21,10 @@ def _plt():
     return plt
 
 
-def write_figures(log: dict, out_dir, title: str = '', waypoints_ned=None) -> list[Path]:
-    """Write the five figures into ``out_dir``; return their paths."""
+def write_figures(log: dict, out_dir, title: str = '', waypoints_ned=None,
+                  rotors: bool = True) -> list[Path]:
+    """Write the five figures into ``out_dir`` (four without ``rotors``: a MAVLink flight,
+    where PX4 mixes); return their paths."""
     plt = _plt()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -88,6 +90,8 @@ def write_figures(log: dict, out_dir, title: str = '', waypoints_ned=None) -> li
         a.grid(True, alpha=0.3)
     paths.append(_save(fig, out / FIGURES[3], plt))
 
+    if not rotors:
+        return paths
     fig, ax = plt.subplots(figsize=(8, 4))
     for i in range(4):
         ax.plot(t, log['rotor_speed'][:, i], label=f'rotor {i + 1}')
