@@ -39,6 +39,7 @@ CLI = [
     ('qgc-robustness', 'quad_geometric_control.tools.experiments.robustness_report:main'),
     ('qgc-doa', 'quad_geometric_control.tools.experiments.doa_study:main'),
     ('qgc-compare', 'quad_geometric_control.tools.experiments.compare_laws:main'),
+    ('qgc-px4-compare', 'quad_geometric_control.tools.px4_compare:main'),
     ('qgc-vehicle', 'quad_geometric_control.mavlink.vehicle_endpoint:main'),
 ]
 

@@ -160,3 +160,25 @@ def test_waypoint_flight_through_bridge_to_the_test_vehicle(tmp_path, mode):
     assert counts.get('/odom', 0) > 50 * FLIGHT_S * 0.8, counts
     for t in ('/reference', '/attitude_target', '/waypoints', '/planned_path'):
         assert counts.get(t, 0) > 0, (t, counts)
+
+    # qgc-analyze on the flight's bag (a MAVLink bag: no wrench_cmd / rotor_cmd) measures
+    # the same tracking over the square as the probe: the same odom and reference
+    # messages by stamp, so the two RMS differ only by the samples one of the two
+    # readers missed (each is a keep-last-10 reader of 50 Hz topics) — a few per cent
+    from quad_geometric_control.tools.bag_analysis import analyze_bag
+    from quad_geometric_control.tools.plots import FIGURES
+    an = tmp_path / 'analysis'
+    metrics = analyze_bag(out / 'bag', an, scenario=SCENARIO, window=(t_start, t_end))
+    rms = float(np.sqrt(np.mean(err ** 2)))
+    assert metrics['plant'] == 'mavlink'
+    assert metrics['rms_position_error_m'] == pytest.approx(rms, rel=0.2, abs=1e-3)
+    assert metrics['max_position_error_m'] <= TRACK_TOL_M
+    assert metrics['bag_rows'] > 0.5 * 50 * (t_end - t_start)
+    assert metrics['bridge_mode'] == mode and metrics['chain_latency_median_ms'] > 0.0
+    assert 0.0 <= metrics['tracking_lag_s'] < 0.5
+    assert [f for f in FIGURES if (an / f).exists()] == list(FIGURES[:4])  # no rotor figure
+    # without a window: the time the vehicle followed our setpoints (offboard_state)
+    whole = analyze_bag(out / 'bag', tmp_path / 'whole', scenario=SCENARIO, plots=False)
+    info = json.loads((tmp_path / 'whole' / 'bag_info.json').read_text())
+    assert info['window'] == 'offboard_state active'
+    assert whole['T_s'] == pytest.approx(FLIGHT_S, abs=3.0)

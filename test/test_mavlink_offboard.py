@@ -274,3 +274,22 @@ def test_set_attitude_rejects_bad_input_and_keeps_previous():
 def test_config_validation(kw, match):
     with pytest.raises(ValueError, match=match):
         OffboardConfig(**kw)
+
+
+def test_position_mode_streams_position_targets_and_no_thrust():
+    """mode position (the comparison with PX4's controller): the same start sequence
+    and stream, SET_POSITION_TARGET_LOCAL_NED instead of SET_ATTITUDE_TARGET."""
+    ctl, link = started()
+    for k in range(int(6.0 / 0.005) + 1):
+        t = round(k * 0.005, 9)
+        link.tick(t)
+        ctl.set_position((1.0, 2.0, -1.0), (0.5, 0.0, 0.0), (0.0, 0.25, 0.0), 0.25, t)
+        ctl.update(t)
+    assert ctl.state == OffboardState.ACTIVE
+    msg = link.setpoints[-1][1].message
+    assert msg.get_type() == 'SET_POSITION_TARGET_LOCAL_NED'
+    assert (msg.x, msg.y, msg.z, msg.vx, msg.afy, msg.yaw) == (1.0, 2.0, -1.0, 0.5, 0.25, 0.25)
+    assert len(ctl.thrust_sent) == 0 and ctl.thrust_saturations == 0
+    with pytest.raises(ValueError, match='b must'):
+        ctl.set_position((0.0, float('nan'), 0.0), (0, 0, 0), (0, 0, 0), 0.0, 6.0)
+    assert ctl.command.b.tolist() == [1.0, 2.0, -1.0]          # the previous one is kept

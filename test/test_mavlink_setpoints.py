@@ -180,3 +180,37 @@ def test_decode_heartbeat():
     d2 = px4.decode_heartbeat(roundtrip(common2.MAVLink_heartbeat_message(
         2, 12, 1, px4.HOLD.custom_mode, 3, 3)))
     assert not d2.armed and not d2.in_offboard and d2.mode == px4.HOLD
+
+
+# ----------------------------------------------------------------------- PX4's own position control
+def test_position_target_carries_position_velocity_acceleration_and_yaw():
+    from quad_geometric_control.mavlink.setpoints import position_target_setpoint
+    b, v, a = (1.5, -0.25, -1.0), (0.5, 0.125, -0.0625), (0.75, -1.5, 0.25)
+    sp = position_target_setpoint(b, v, a, 0.5, target_system=1, target_component=1,
+                                  time_boot_ms=1234)
+    msg = roundtrip(sp.message)          # values chosen exact in float32
+    assert msg.get_type() == 'SET_POSITION_TARGET_LOCAL_NED'
+    assert msg.coordinate_frame == common2.MAV_FRAME_LOCAL_NED
+    assert (msg.x, msg.y, msg.z) == b and (msg.vx, msg.vy, msg.vz) == v
+    assert (msg.afx, msg.afy, msg.afz) == a and msg.yaw == 0.5
+    mask = msg.type_mask
+    # PX4 (mavlink_receiver.cpp) uses a field unless its IGNORE bit is set; FORCE would be
+    # refused: position, velocity, acceleration and yaw on, yaw rate off
+    for bit in ('X', 'Y', 'Z', 'VX', 'VY', 'VZ', 'AX', 'AY', 'AZ', 'YAW'):
+        assert not mask & getattr(common2, f'POSITION_TARGET_TYPEMASK_{bit}_IGNORE'), bit
+    assert mask & common2.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+    assert not mask & common2.POSITION_TARGET_TYPEMASK_FORCE_SET
+    assert math.isnan(sp.thrust) and not sp.thrust_saturated
+
+
+@pytest.mark.parametrize('kw,match', [(dict(b=(0, float('nan'), 0)), 'b must'),
+                                      (dict(v=(0, 0)), 'v must'),
+                                      (dict(a=(0, 0, float('inf'))), 'a must'),
+                                      (dict(yaw=float('nan')), 'yaw')])
+def test_position_target_rejects_bad_input(kw, match):
+    from quad_geometric_control.mavlink.setpoints import position_target_setpoint
+    args = dict(b=(0, 0, -1), v=(0, 0, 0), a=(0, 0, 0), yaw=0.0)
+    args.update(kw)
+    with pytest.raises(ValueError, match=match):
+        position_target_setpoint(args['b'], args['v'], args['a'], args['yaw'],
+                                 target_system=1, target_component=1, time_boot_ms=0)

@@ -50,9 +50,11 @@ import numpy as np
 
 from ..core.so3 import is_rotation
 from .connection import CommandResult
-from .setpoints import ThrustModel, attitude_thrust_setpoint, body_rates_thrust_setpoint
+from .setpoints import (ThrustModel, attitude_thrust_setpoint, body_rates_thrust_setpoint,
+                        position_target_setpoint)
 
 __all__ = ['OffboardState', 'OffboardConfig', 'AttitudeCommand', 'BodyRatesCommand',
+           'PositionCommand',
            'OffboardController']
 
 _log = logging.getLogger(__name__)
@@ -160,6 +162,18 @@ class BodyRatesCommand:
     stamp: float
 
 
+@dataclass(frozen=True)
+class PositionCommand:
+    """Position, velocity, acceleration (NED, SI) and yaw (rad) for PX4's own position
+    controller (the comparison mode), stamp (s)."""
+
+    b: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    yaw: float
+    stamp: float
+
+
 class OffboardController:
     """Start OFFBOARD on a PX4 vehicle, stream setpoints, and yield when PX4 takes over.
 
@@ -240,6 +254,16 @@ class OffboardController:
         if not math.isfinite(f):
             raise ValueError(f'f must be finite (N), got {f}')
         self._command = BodyRatesCommand(w, f, float(now))
+
+    def set_position(self, b, v, a, yaw: float, now: float) -> None:
+        """New position target for PX4's position controller (NED b, v, a; yaw rad)."""
+        vals = [np.array(x, dtype=float) for x in (b, v, a)]
+        for name, x in zip(('b', 'v', 'a'), vals):
+            if x.shape != (3,) or not np.all(np.isfinite(x)):
+                raise ValueError(f'{name} must be a finite NED 3-vector, got {x.tolist()}')
+        if not math.isfinite(float(yaw)):
+            raise ValueError(f'yaw must be finite (rad), got {yaw}')
+        self._command = PositionCommand(*vals, float(yaw), float(now))
 
     @property
     def command(self):
@@ -477,6 +501,8 @@ class OffboardController:
                   time_boot_ms=link.time_boot_ms(now))
         if isinstance(c, AttitudeCommand):
             sp = attitude_thrust_setpoint(c.R_d, c.f, self.thrust_model, **kw)
+        elif isinstance(c, PositionCommand):
+            sp = position_target_setpoint(c.b, c.v, c.a, c.yaw, **kw)
         else:
             sp = body_rates_thrust_setpoint(c.Omega_d, c.f, self.thrust_model, **kw)
         if sp.thrust_saturated:
@@ -488,7 +514,8 @@ class OffboardController:
         link.send_setpoint(sp)
         self.setpoints_sent += 1
         self._send_times.append(now)
-        self.thrust_sent.append((now, sp.thrust))
+        if not math.isnan(sp.thrust):
+            self.thrust_sent.append((now, sp.thrust))
         self._last_sent = now
         if self._stream_started is None:
             self._stream_started = now

@@ -34,7 +34,8 @@ from .messages import mavlink2
 
 __all__ = [
     'ThrustModel', 'ThrustCurve', 'NormalisedThrust', 'AttitudeTargetSetpoint', 'TelemetryError',
-    'TYPE_MASK_ATTITUDE_THRUST', 'TYPE_MASK_BODY_RATES_THRUST',
+    'TYPE_MASK_ATTITUDE_THRUST', 'TYPE_MASK_BODY_RATES_THRUST', 'TYPE_MASK_POSITION_TARGET',
+    'PositionTargetSetpoint', 'position_target_setpoint',
     'attitude_thrust_setpoint', 'body_rates_thrust_setpoint',
     'state_from_odometry', 'state_from_local_position_attitude',
 ]
@@ -217,6 +218,47 @@ def body_rates_thrust_setpoint(Omega_d_frd, f, thrust_model: ThrustModel, *, tar
         body_roll_rate=float(w[0]), body_pitch_rate=float(w[1]), body_yaw_rate=float(w[2]),
         thrust=thrust.value)
     return AttitudeTargetSetpoint(msg, 'body_rates', thrust.value, thrust.saturated)
+
+
+#: SET_POSITION_TARGET_LOCAL_NED with position, velocity, acceleration and yaw (yaw rate
+#: ignored; acceleration as a feed-forward, not a force): PX4's own position controller
+#: flies the reference (mavlink_receiver.cpp → trajectory_setpoint; mc_pos_control).
+TYPE_MASK_POSITION_TARGET = mavlink2.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+
+
+@dataclass(frozen=True)
+class PositionTargetSetpoint:
+    """A built SET_POSITION_TARGET_LOCAL_NED (``mode`` ``'position'``; no thrust of ours:
+    ``thrust`` is NaN, never saturated)."""
+
+    message: object
+    mode: str = 'position'
+    thrust: float = math.nan
+    thrust_saturated: bool = False
+
+
+def position_target_setpoint(b, v, a, yaw: float, *, target_system: int, target_component: int,
+                             time_boot_ms: int) -> PositionTargetSetpoint:
+    """SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) for PX4's position controller:
+    position ``b`` (m), velocity ``v`` (m/s) and acceleration feed-forward ``a`` (m/s²), all
+    NED (3,), and heading ``yaw`` (rad, NED). This hands position control to PX4 — it is
+    the comparison against PX4's own controller (``mode: position``), not our law."""
+    ts, tc, tb = _check_ids(target_system, target_component, time_boot_ms)
+    vals = []
+    for name, x in (('b', b), ('v', v), ('a', a)):
+        arr = np.asarray(x, dtype=float)
+        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+            raise ValueError(f'{name} must be a finite NED 3-vector, got {arr.tolist()}')
+        vals.append([float(c) for c in arr])
+    yaw = float(yaw)
+    if not math.isfinite(yaw):
+        raise ValueError(f'yaw must be finite (rad), got {yaw}')
+    (x, y, z), (vx, vy, vz), (ax, ay, az) = vals
+    msg = mavlink2.MAVLink_set_position_target_local_ned_message(
+        time_boot_ms=tb, target_system=ts, target_component=tc,
+        coordinate_frame=mavlink2.MAV_FRAME_LOCAL_NED, type_mask=TYPE_MASK_POSITION_TARGET,
+        x=x, y=y, z=z, vx=vx, vy=vy, vz=vz, afx=ax, afy=ay, afz=az, yaw=yaw, yaw_rate=0.0)
+    return PositionTargetSetpoint(msg)
 
 
 # ---------------------------------------------------------------------------------------

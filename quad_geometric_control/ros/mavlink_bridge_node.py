@@ -33,7 +33,11 @@ A thin node on the ROS-free layer in :mod:`quad_geometric_control.mavlink`:
   sent.
 * ``attitude_target`` → f = e3ᵀRᵀφ̄_c (eq. 18, R from the latest telemetry) and either
   the attitude R_d (``mode: attitude``) or the kinematic body-rate command
-  Ω = QᵀΩ_d − κ z_K(Q), Q = R_dᵀR (``mode: body_rates``).
+  Ω = QᵀΩ_d − κ z_K(Q), Q = R_dᵀR (``mode: body_rates``);
+* ``mode: position`` is the comparison with PX4's own controller, not our law: the
+  bridge reads ``reference`` instead (guidance's b_d, v_d, a_d, heading) and sends it as
+  SET_POSITION_TARGET_LOCAL_NED with velocity and acceleration feed-forward, so PX4's
+  mc_pos_control and attitude loop fly the same plan (``qgc-px4-compare``).
 """
 from __future__ import annotations
 
@@ -78,7 +82,8 @@ _DARR = ParameterType.PARAMETER_DOUBLE_ARRAY
 # name, default, type, description
 PARAMETERS = (
     ('url', 'udpin:127.0.0.1:14540', _STR, 'mavutil connection string of the vehicle link'),
-    ('mode', 'attitude', _STR, "setpoint kind: 'attitude' or 'body_rates'"),
+    ('mode', 'attitude', _STR, "setpoint kind: 'attitude', 'body_rates' or 'position' (PX4's "
+     'own position controller flies the reference: the comparison)'),
     ('setpoint_rate_hz', 50.0, _DBL, 'SET_ATTITUDE_TARGET stream rate [Hz]'),
     ('thrust_model', 'hover', _STR, "'linear' (thrust_max_N) or 'hover' (hover_thrust)"),
     ('thrust_max_N', 85.0, _DBL, 'linear thrust model: force at normalised thrust 1 [N]'),
@@ -118,6 +123,7 @@ PARAMETERS = (
     ('odom_clock', 'wall', _STR, "odom stamps: 'vehicle' (the vehicle's telemetry time "
      "placed at the local epoch: plans run on the vehicle's clock) or 'wall' (receipt time)"),
 )
+MODES = ('attitude', 'body_rates', 'position')
 END_CONFIRM_S = 3.0         # wait for the HEARTBEAT confirming end_action
 EXIT_LINK = 2               # the link could not be opened
 EXIT_NOT_COMPLETED = 3      # the flight did not run its duration (see the log)
@@ -170,8 +176,8 @@ class MavlinkBridgeNode(Node):
                                    ParameterDescriptor(type=typ, description=desc, read_only=True))
         gp = lambda n: self.get_parameter(n).value  # noqa: E731
         self.mode = gp('mode')
-        if self.mode not in ('attitude', 'body_rates'):
-            raise ValueError(f"mode must be 'attitude' or 'body_rates', got {self.mode!r}")
+        if self.mode not in MODES:
+            raise ValueError(f'mode must be one of {list(MODES)}, got {self.mode!r}')
         rate = float(gp('setpoint_rate_hz'))
         if not (math.isfinite(rate) and rate > 0.0):
             raise ValueError(f'setpoint_rate_hz must be > 0, got {rate}')
@@ -224,7 +230,7 @@ class MavlinkBridgeNode(Node):
                                       on_state_change=self._on_state_change,
                                       health=self.health, logger=ros_log)
         self.thrust_cal = None
-        if kind == 'hover':
+        if kind == 'hover' and self.mode != 'position':    # position: PX4's own thrust
             self.thrust_cal = ThrustCalibration(
                 self.ctl, self.link, self.mass, self.g, float(gp('hover_thrust')), curve,
                 read_vehicle_param=bool(gp('hover_thrust_from_vehicle')),
@@ -241,8 +247,12 @@ class MavlinkBridgeNode(Node):
         # the offboard state, latched: guidance's takeoff waits for 'active'
         self.pub_state = self.create_publisher(String, 'offboard_state', qos.LATCHED)
         self.pub_state.publish(String(data=self.ctl.state.value))
-        self.create_subscription(MultiDOFJointTrajectory, 'attitude_target', self._on_target,
-                                 qos.STATE)
+        if self.mode == 'position':
+            self.create_subscription(MultiDOFJointTrajectory, 'reference', self._on_reference,
+                                     qos.STATE)
+        else:
+            self.create_subscription(MultiDOFJointTrajectory, 'attitude_target',
+                                     self._on_target, qos.STATE)
         self.targets_rejected = 0
         self.targets_received = 0
         self.telemetry_samples = 0
@@ -530,6 +540,52 @@ class MavlinkBridgeNode(Node):
         if len(self._rx_of_stamp) > STAMPS_KEPT:
             self._rx_of_stamp.popitem(last=False)
 
+    def _target_age(self, stamp: int) -> float:
+        """Age (s) of a stamp on the odom clock: "now" is the newest odom's stamp plus the
+        time since it went out (the vehicle's clock may run at another rate than ours)."""
+        now_ns = (self._latest_odom[0] + int((time.monotonic() - self._latest_odom[1]) * 1e9)
+                  if self._latest_odom is not None else self.get_clock().now().nanoseconds)
+        return (now_ns - stamp) * 1e-9
+
+    def _reject_age(self, what: str, age: float) -> bool:
+        if -self.max_target_age_s <= age <= self.max_target_age_s:
+            return False
+        self.targets_rejected += 1
+        self.get_logger().warning(
+            f'{what} rejected: its stamp is {age:+.3f} s from now (beyond '
+            f'±{self.max_target_age_s} s: stale, replayed or on another clock)',
+            throttle_duration_sec=2.0)
+        return True
+
+    def _sent_for(self, stamp: int, t_in: float, now: float) -> None:
+        seen = self._rx_of_stamp.pop(stamp, None)
+        if seen is not None:
+            self._pending_rx = (seen[0], seen[1], t_in)
+        if self.send_on_update and not self._ending:
+            self.ctl.update(now, send_now=True)
+        self._account_sends()
+
+    def _on_reference(self, msg) -> None:
+        """mode position: guidance's reference → SET_POSITION_TARGET_LOCAL_NED."""
+        t_in = time.monotonic()
+        self.targets_received += 1
+        if self.link.latest is None:
+            return
+        try:
+            ref = cv.flat_from_reference(msg)
+            yaw = 0.0 if ref.yaw is None else ref.yaw
+            stamp = cv.stamp_ns(msg.header.stamp)
+            age = self._target_age(stamp)
+            if self._reject_age('reference', age):
+                return
+            now = time.monotonic()
+            self.ctl.set_position(ref.b, ref.v, ref.a, yaw, now - max(age, 0.0))
+        except ValueError as exc:
+            self.targets_rejected += 1
+            self.get_logger().warning(f'reference rejected: {exc}', throttle_duration_sec=2.0)
+            return
+        self._sent_for(stamp, t_in, now)
+
     def _on_target(self, msg) -> None:
         t_in = time.monotonic()
         self.targets_received += 1
@@ -544,17 +600,8 @@ class MavlinkBridgeNode(Node):
                                       throttle_duration_sec=2.0)
             return
         stamp = cv.stamp_ns(msg.header.stamp)
-        # the age on the odom clock: "now" is the newest odom's stamp plus the time since
-        # it went out (the vehicle's clock may run at another rate than ours)
-        now_ns = (self._latest_odom[0] + int((time.monotonic() - self._latest_odom[1]) * 1e9)
-                  if self._latest_odom is not None else self.get_clock().now().nanoseconds)
-        age = (now_ns - stamp) * 1e-9
-        if not -self.max_target_age_s <= age <= self.max_target_age_s:
-            self.targets_rejected += 1
-            self.get_logger().warning(
-                f'attitude_target rejected: its stamp is {age:+.3f} s from now (beyond '
-                f'±{self.max_target_age_s} s: stale, replayed or on another clock)',
-                throttle_duration_sec=2.0)
+        age = self._target_age(stamp)
+        if self._reject_age('attitude_target', age):
             return
         R = s.state.R
         f = thrust_magnitude(tgt.phi_c, R, 0.0, math.inf)
@@ -566,12 +613,7 @@ class MavlinkBridgeNode(Node):
             Q = tgt.R_d.T @ R
             omega = kinematic_rate_command(Q, np.asarray(tgt.Omega_d, dtype=float), self.gains)
             self.ctl.set_body_rates(omega, f, born)
-        seen = self._rx_of_stamp.pop(stamp, None)
-        if seen is not None:
-            self._pending_rx = (seen[0], seen[1], t_in)
-        if self.send_on_update and not self._ending:
-            self.ctl.update(now, send_now=True)
-        self._account_sends()
+        self._sent_for(stamp, t_in, now)
 
 
 def main(args=None):

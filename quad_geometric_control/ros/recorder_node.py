@@ -71,6 +71,7 @@ GRAPH_TOPICS: dict[str, tuple[str, QoSProfile]] = {
     'waypoints': ('nav_msgs/msg/Path', graph_qos.LATCHED),
     'planned_path': ('nav_msgs/msg/Path', graph_qos.LATCHED),
     'waypoint_markers': ('visualization_msgs/msg/MarkerArray', graph_qos.LATCHED),
+    'offboard_state': ('std_msgs/msg/String', graph_qos.LATCHED),
     '/clock': ('rosgraph_msgs/msg/Clock', graph_qos.CLOCK),
 }
 DEFAULT_TOPICS = tuple(GRAPH_TOPICS)

@@ -254,8 +254,11 @@ def main(argv=None) -> int:
                          '(default 14540, PX4 SITL\'s)')
     ap.add_argument('--external-vehicle', action='store_true',
                     help='--plant mavlink: do not start the test vehicle (fly a PX4 SITL)')
-    ap.add_argument('--bridge-mode', choices=('attitude', 'body_rates'), default=None,
-                    help='--plant mavlink: setpoint kind (default: the scenario\'s)')
+    ap.add_argument('--bridge-mode', choices=('attitude', 'body_rates', 'position'),
+                    default=None,
+                    help="--plant mavlink: setpoint kind (default: the scenario's); "
+                         "'position' hands the reference to PX4's own position controller "
+                         '(the comparison, qgc-px4-compare)')
     ap.add_argument('--extra-odom-subscribers', type=int, default=0,
                     help='lockstep: also wait for this many more odom subscribers (e.g. a '
                          'tool of yours) before leaving t_0')
