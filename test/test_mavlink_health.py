@@ -8,6 +8,7 @@ import pytest
 from quad_geometric_control.core.types import RigidBodyState
 from quad_geometric_control.mavlink.health import (FORBIDDEN_FLAGS, PREARM_CHECK, REQUIRED_FLAGS,
                                                    HealthConfig, VehicleHealth)
+from quad_geometric_control.mavlink import px4
 from quad_geometric_control.mavlink.offboard import OffboardController, OffboardState
 
 from test_mavlink_offboard import TM, FakeLink, run
@@ -102,3 +103,34 @@ def test_controller_streams_only_once_healthy_and_logs_why(caplog):
     assert link.setpoints and link.setpoints[0][0] >= 2.0 + 0.95 - 1e-9  # ~1 s still, then stream
     run(ctl, link, t, t + 5.0)
     assert ctl.state == OffboardState.ACTIVE
+
+
+def test_a_disarmed_vehicle_left_in_offboard_is_not_waited_for_prearm():
+    """PX4's pre-arm checks are the current mode's: a disarmed vehicle sitting in OFFBOARD
+    (PX4 1.14 after a flight ended by LAND and auto-disarm) lacks PREARM_CHECK until an
+    offboard setpoint stream exists. Waiting for the bit would wait forever (measured on
+    PX4 SIH: 60 s, then the bridge's start timeout); the stream starts instead, and PX4
+    checks everything at arming. The estimator and the settling are still required."""
+    h = VehicleHealth(HealthConfig(settle_s=1.0))
+    for k in range(100):
+        h.on_state(state(), 0.02 * k)
+    reports(h, 2.0, health=0x2220803F)                # no PREARM_CHECK
+    assert not h.ready(2.0) and 'PREARM_CHECK' in h.reason
+    assert h.ready(2.0, in_offboard=True)
+    reports(h, 2.1, health=0x2220803F, flags=EARLY_FLAGS)
+    assert not h.ready(2.1, in_offboard=True) and 'estimator' in h.reason
+    # the controller: the vehicle reports OFFBOARD and disarmed, the bit never comes
+    link = FakeLink(mode=px4.OFFBOARD)
+    h = VehicleHealth(HealthConfig(settle_s=1.0))
+    ctl = OffboardController(link, TM, health=h)
+    ctl.start(0.0)
+    t = 0.0
+    for k in range(300):
+        t = 0.02 * k
+        reports(h, t, health=0x2220803F)
+        h.on_state(state(), t)
+        link.tick(t)
+        ctl.set_attitude(np.eye(3), 42.0, t)
+        ctl.update(t)
+    assert link.setpoints, ctl.reason
+    assert ctl.state == OffboardState.ACTIVE and link.true_armed

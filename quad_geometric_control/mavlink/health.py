@@ -154,14 +154,22 @@ class VehicleHealth:
                                - np.mean([x[1] for x in window[:k]], axis=0))
         return span, float(np.linalg.norm(v)), float(drift)
 
-    def ready(self, now: float, still_expected: bool = True) -> bool:
+    def ready(self, now: float, still_expected: bool = True,
+              in_offboard: bool = False) -> bool:
         """True when every required check passes at ``now``; ``reason`` names the first
         missing one. ``still_expected``: the vehicle should be sitting still (disarmed
-        on the ground), so the settling check applies; an airborne vehicle skips it."""
+        on the ground), so the settling check applies; an airborne vehicle skips it.
+
+        ``in_offboard``: the (disarmed) vehicle is already in OFFBOARD, e.g. left there
+        by an earlier flight. PX4's pre-arm checks are those of the current mode, and
+        OFFBOARD's need a setpoint stream (``offboard_control_signal_lost``), so
+        PREARM_CHECK stays off until we stream: the check is not waited for then (PX4
+        still checks everything when we arm, and a refusal fails the arming step).
+        """
         cfg = self.config
         self._now = now = float(now)
         why = None
-        if cfg.require_prearm:
+        if cfg.require_prearm and not in_offboard:
             if self.sys_health is None or now - self._sys_t > cfg.report_timeout_s:
                 why = 'waiting for SYS_STATUS (pre-arm check state)'
             elif not self.sys_health & PREARM_CHECK:

@@ -331,7 +331,9 @@ class OffboardController:
         if st == OffboardState.WAITING_FOR_VEHICLE:
             healthy = True
             if link_ok and link.vehicle_connected and self.health is not None:
-                healthy = self.health.ready(now, still_expected=not link.vehicle.armed)
+                hb = link.vehicle
+                healthy = self.health.ready(now, still_expected=not hb.armed,
+                                            in_offboard=hb.in_offboard and not hb.armed)
                 kind = self.health.reason.split(':')[0]     # the check, not its numbers
                 if not healthy and (kind != self._health_logged
                                     or now - self._wait_logged >= 5.0):
