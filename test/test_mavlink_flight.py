@@ -169,7 +169,9 @@ def test_waypoint_flight_through_bridge_to_the_test_vehicle(tmp_path, mode):
     from quad_geometric_control.tools.plots import FIGURES
     an = tmp_path / 'analysis'
     metrics = analyze_bag(out / 'bag', an, scenario=SCENARIO, window=(t_start, t_end))
-    rms = float(np.sqrt(np.mean(err ** 2)))
+    inside = [k for k in common if t_start * 1e9 <= k <= t_end * 1e9]
+    rms = float(np.sqrt(np.mean([np.sum((follower.odom[k] - follower.ref[k]) ** 2)
+                                 for k in inside])))
     assert metrics['plant'] == 'mavlink'
     assert metrics['rms_position_error_m'] == pytest.approx(rms, rel=0.2, abs=1e-3)
     assert metrics['max_position_error_m'] <= TRACK_TOL_M

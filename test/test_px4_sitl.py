@@ -124,3 +124,27 @@ def test_px4_flies_the_paper_helix_from_the_ground(px4, tmp_path):
     shift = re.search(r'shifted up by ([0-9.]+) m', guidance)
     assert shift is not None and abs(float(shift.group(1)) - 1.0) < 0.15, guidance
     assert 'plan clock started' in guidance and 'on the plan' in guidance
+
+
+def test_px4_square_through_our_bridge_and_through_px4s_own_controller(px4, tmp_path):
+    """qgc-px4-compare on a fresh PX4: the README's square in attitude, body_rates and
+    PX4's own position controller (pos/vel/acc feed-forward of the same reference), each
+    from the ground, each landing before the next. Ours (eq. 17–25 with PX4's attitude
+    or rate loop) tracks the estimate closer than PX4's own controller. Measured here:
+    attitude 0.105–0.145 m RMS, body rates 0.18 m, PX4's own 0.40 m (issue 12: 0.41 m);
+    the bound 0.75× leaves room for the run-to-run spread of SIH's GPS noise."""
+    from graph_util import fresh_domain_id
+    from quad_geometric_control.tools.px4_compare import main
+    out = tmp_path / 'compare'
+    rc = main(['--out', str(out), '--mavlink-port', str(14540 + INSTANCE),
+               '--domain-id', str(fresh_domain_id())])
+    res = json.loads((out / 'compare.json').read_text())
+    assert rc == 0, res
+    print('\n' + json.dumps({m: {k: res[m][k] for k in ('rms_position_error_m',
+                                                        'max_position_error_m', 'tracking_lag_s')}
+                             for m in res}))
+    own = res['position']['rms_position_error_m']
+    for mode in ('attitude', 'body_rates'):
+        assert res[mode]['rms_position_error_m'] < 0.75 * own, res
+        assert res[mode]['tracking_lag_s'] < res['position']['tracking_lag_s']
+    assert (out / 'compare.png').exists()

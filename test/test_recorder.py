@@ -307,7 +307,8 @@ def test_flight_recorded_to_mcap_and_sqlite3(tmp_path, fast_discovery):
             assert tm['type_description_hash'].startswith('RIHS01_')
             (q,) = tm['offered_qos_profiles']
             latched = name.rsplit('/', 1)[-1] in ('waypoints', 'planned_path',
-                                                  'waypoint_markers', 'chatter')
+                                                  'waypoint_markers', 'chatter',
+                                                  'offboard_state')
             assert q['reliability'] == 'reliable'
             assert q['durability'] == ('transient_local' if latched else 'volatile'), name
             assert {'history', 'depth', 'deadline', 'lifespan', 'liveliness',
