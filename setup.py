@@ -29,7 +29,7 @@ CLI = [
     ('qgc-robustness', 'quad_geometric_control.tools.robustness_report:main'),
     ('qgc-doa', 'quad_geometric_control.tools.doa_study:main'),
     ('qgc-compare', 'quad_geometric_control.tools.compare_laws:main'),
-    ('qgc-vehicle', 'quad_geometric_control.mavlink.vehicle_endpoint:main'),
+    ('qgc-vehicle', 'quad_geometric_control.sim.vehicle_endpoint:main'),
 ]
 
 setup(

@@ -30,7 +30,7 @@ from quad_geometric_control.core.attitude_control import (
     AttitudeGains, FiniteTimeAttitudeController, H_matrix, V_rot, V_rot_dot_predicted,
     attitude_errors, finite_time_torque, in_set_S, kappa_theorem1, kinematic_rate_command,
     psi_vec, s_K, w_K, z_K)
-from quad_geometric_control.core.lgvi import LGVI
+from quad_geometric_control.core.plant.lgvi import LGVI
 from quad_geometric_control.core.so3 import exp_so3, hat, principal_angle
 from quad_geometric_control.core.types import AttitudeTarget, RigidBodyState
 

@@ -21,7 +21,7 @@ from quad_geometric_control.core.batch import (
     BatchClosedLoop, BatchState, principal_angle_soa, rotation_log_soa)
 from quad_geometric_control.core.closed_loop import build_stages, run_closed_loop
 from quad_geometric_control.core.lee_control import LEE_NOMINAL, LeeAttitudeController
-from quad_geometric_control.core.lgvi import LGVI
+from quad_geometric_control.core.plant.lgvi import LGVI
 from quad_geometric_control.core.params import (
     read_param_file, scenario_from_flat, validated_groups)
 from quad_geometric_control.core.so3 import (

@@ -73,9 +73,11 @@ def test_blocker_really_blocks_ros():
 
 
 def test_every_core_module_imports_and_runs_without_ros():
-    modules = sorted(m.name for m in pkgutil.iter_modules([str(CORE_DIR)]))
+    prefix = 'quad_geometric_control.core.'
+    modules = sorted(m.name[len(prefix):] for m in pkgutil.walk_packages(core.__path__, prefix))
     assert {'so3', 'attitude_control', 'position_control', 'mixer', 'params', 'metrics',
-            'closed_loop', 'lgvi', 'trajectory', 'guidance', 'types'} <= set(modules)
+            'closed_loop', 'plant', 'plant.lgvi', 'trajectory', 'guidance',
+            'types'} <= set(modules)
     r = _run(f'''
         import importlib
         import quad_geometric_control.core
@@ -95,16 +97,17 @@ def test_every_core_module_imports_and_runs_without_ros():
     assert r.stdout.startswith('ok')
 
 
-def _ros_imports(tree):
+def _ros_imports(tree, depth: int = 0):
     """ROS imports in a module's AST: import/from-import of a ROS package, importlib /
-    __import__ calls with a literal ROS name, and relative imports leaving core/."""
+    __import__ calls with a literal ROS name, and relative imports leaving core/ (for a
+    file ``depth`` packages below core/, e.g. 1 for core/plant/x.py)."""
     found = []
     for node in ast.walk(tree):
         names = []
         if isinstance(node, ast.Import):
             names = [a.name for a in node.names]
         elif isinstance(node, ast.ImportFrom):
-            if node.level >= 2:                      # up out of core/, e.g. ..ros
+            if node.level >= 2 + depth:              # up out of core/, e.g. ..ros
                 found.append('.' * node.level + (node.module or ''))
             elif node.level == 0 and node.module:
                 names = [node.module]
@@ -120,7 +123,8 @@ def test_no_core_file_imports_ros():
     files = sorted(CORE_DIR.rglob('*.py'))
     assert len(files) >= 12
     offenders = [(f.name, n) for f in files
-                 for n in _ros_imports(ast.parse(f.read_text(), filename=str(f)))]
+                 for n in _ros_imports(ast.parse(f.read_text(), filename=str(f)),
+                                       len(f.relative_to(CORE_DIR).parts) - 1)]
     assert not offenders, offenders
 
 
@@ -131,3 +135,6 @@ def test_static_check_would_catch_an_offender():
            'from .so3 import hat\n')
     assert _ros_imports(ast.parse(src)) == ['rclpy', 'geometry_msgs.msg', '..ros',
                                             'std_msgs.msg']
+    # one package down (core/plant/): '..' is still core, '...' leaves it
+    assert _ros_imports(ast.parse('from ..so3 import hat\nfrom ...ros import qos\n'),
+                        depth=1) == ['...ros']

@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from quad_geometric_control.core.attitude_control import (AttitudeGains,
                                                           FiniteTimeAttitudeController)
 from quad_geometric_control.core.guidance import Guidance, PlanRejected
-from quad_geometric_control.core.lgvi import LGVI
+from quad_geometric_control.core.plant.lgvi import LGVI
 from quad_geometric_control.core.mixer import Mixer, RotorParams
 from quad_geometric_control.core.position_control import PositionController, PositionGains
 from quad_geometric_control.core.so3 import is_rotation, matrix_from_quat_wxyz
@@ -206,7 +206,7 @@ def test_waypoints_from_path_then_replan_never_raises_anything_else(msg, t_now):
 # -- MAVLink receiver -------------------------------------------------------------------
 def _link():
     from quad_geometric_control.mavlink.connection import MavlinkLink
-    from quad_geometric_control.mavlink.testing import memory_pipe
+    from quad_geometric_control.sim.testing import memory_pipe
     return MavlinkLink(None, connection=memory_pipe()[0], timesync_period_s=0.0,
                        stream_rates_hz={}).open(now=0.0)
 

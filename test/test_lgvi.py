@@ -1,4 +1,4 @@
-"""Tests of the Lie group variational integrator, eq. (45) (core/lgvi.py).
+"""Tests of the Lie group variational integrator, eq. (45) (core/plant/lgvi.py).
 
 Physics checked: the implicit F_k solves the LLM equation h(JΩ)^ = F J_d − J_d Fᵀ; R stays
 on SO(3) without re-projection; the torque-free body conserves energy (implicit) and
@@ -14,7 +14,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation
 
-from quad_geometric_control.core.lgvi import (
+from quad_geometric_control.core.plant.lgvi import (
     LGVI, cayley_so3, lgvi_residual, rigid_body_energy, solve_F_explicit,
     solve_F_implicit, spatial_angular_momentum)
 from quad_geometric_control.core.so3 import hat, log_so3

@@ -21,8 +21,8 @@ from graph_util import fresh_domain_id
 from quad_geometric_control.core.types import AttitudeTarget
 from quad_geometric_control.mavlink import px4
 from quad_geometric_control.mavlink.offboard import OffboardState
-from quad_geometric_control.mavlink.testing import free_udp_port
-from quad_geometric_control.mavlink.vehicle_endpoint import VehicleConfig, VehicleEndpoint
+from quad_geometric_control.sim.testing import free_udp_port
+from quad_geometric_control.sim.vehicle_endpoint import VehicleConfig, VehicleEndpoint
 from quad_geometric_control.ros import conversions as cv
 from quad_geometric_control.ros import qos
 from quad_geometric_control.ros.mavlink_bridge_node import MavlinkBridgeNode

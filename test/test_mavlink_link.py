@@ -5,7 +5,7 @@ from pymavlink.dialects.v20 import common as common2
 
 from quad_geometric_control.mavlink import px4
 from quad_geometric_control.mavlink.connection import CommandResult, MavlinkLink, NoVehicleError
-from quad_geometric_control.mavlink.testing import memory_pipe
+from quad_geometric_control.sim.testing import memory_pipe
 
 
 class Autopilot:

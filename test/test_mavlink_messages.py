@@ -13,8 +13,8 @@ from quad_geometric_control.mavlink.connection import MavlinkLink
 from quad_geometric_control.mavlink.setpoints import (
     TYPE_MASK_ATTITUDE_THRUST, TYPE_MASK_BODY_RATES_THRUST, ThrustModel,
     attitude_thrust_setpoint, body_rates_thrust_setpoint)
-from quad_geometric_control.mavlink.testing import memory_pipe
-from quad_geometric_control.mavlink.vehicle_endpoint import VehicleConfig, VehicleEndpoint
+from quad_geometric_control.sim.testing import memory_pipe
+from quad_geometric_control.sim.vehicle_endpoint import VehicleConfig, VehicleEndpoint
 
 F32 = 1e-6  # MAVLink floats are float32
 

@@ -22,8 +22,8 @@ from quad_geometric_control.mavlink import px4
 from quad_geometric_control.mavlink.connection import CommandResult, MavlinkLink
 from quad_geometric_control.mavlink.offboard import OffboardConfig, OffboardController, OffboardState
 from quad_geometric_control.mavlink.setpoints import ThrustModel
-from quad_geometric_control.mavlink.testing import free_udp_port
-from quad_geometric_control.mavlink.vehicle_endpoint import VehicleConfig, VehicleEndpoint
+from quad_geometric_control.sim.testing import free_udp_port
+from quad_geometric_control.sim.vehicle_endpoint import VehicleConfig, VehicleEndpoint
 
 MASS, G = 4.34, 9.81
 TM = ThrustModel.from_hover_thrust(0.5, MASS, G)

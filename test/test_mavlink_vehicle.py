@@ -15,8 +15,8 @@ from quad_geometric_control.mavlink import messages as M
 from quad_geometric_control.mavlink import px4
 from quad_geometric_control.mavlink.setpoints import ThrustModel, attitude_thrust_setpoint, \
     body_rates_thrust_setpoint
-from quad_geometric_control.mavlink.testing import memory_pipe
-from quad_geometric_control.mavlink.vehicle_endpoint import VehicleConfig, VehicleEndpoint
+from quad_geometric_control.sim.testing import memory_pipe
+from quad_geometric_control.sim.vehicle_endpoint import VehicleConfig, VehicleEndpoint
 
 MASS, G = 4.34, 9.81
 
@@ -287,6 +287,6 @@ def test_thrust_model_shared_with_companion():
 
 
 def test_cli_help():
-    out = subprocess.run([sys.executable, '-m', 'quad_geometric_control.mavlink.vehicle_endpoint',
+    out = subprocess.run([sys.executable, '-m', 'quad_geometric_control.sim.vehicle_endpoint',
                           '--help'], capture_output=True, text=True, timeout=30)
     assert out.returncode == 0 and '--offboard-loss-action' in out.stdout and 'Not PX4' in out.stdout

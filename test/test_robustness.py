@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from quad_geometric_control.core import disturbances as dist
+from quad_geometric_control.core.plant import disturbances as dist
 from quad_geometric_control.core.closed_loop import build_stages, run_closed_loop
 from quad_geometric_control.core.guidance import Guidance, vehicle_accel_limit
 from quad_geometric_control.core.params import ParameterError, read_param_file

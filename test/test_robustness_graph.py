@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from graph_util import CONFIG, Graph, fresh_domain_id
-from quad_geometric_control.core import disturbances as dist
+from quad_geometric_control.core.plant import disturbances as dist
 from quad_geometric_control.core.closed_loop import run_closed_loop
 from quad_geometric_control.core.params import read_param_file, validated_groups
 from quad_geometric_control.core.types import RigidBodyState

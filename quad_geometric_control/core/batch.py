@@ -28,7 +28,7 @@ import numpy as np
 
 from .closed_loop import with_heading
 from .lee_control import LEE_NOMINAL, LeeGains
-from .lgvi import LGVI
+from .plant.lgvi import LGVI
 from .mixer import Mixer
 from .params import Scenario
 from .so3 import matrix_from_quat_wxyz

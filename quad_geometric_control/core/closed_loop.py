@@ -21,11 +21,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from . import disturbances as dist
+from .plant import disturbances as dist
 from .attitude_control import FiniteTimeAttitudeController, attitude_errors
 from .fast_control import (FastControlMixin, FastFiniteTimeAttitudeController, FastMixer,
                            FastPositionController)
-from .lgvi import LGVI
+from .plant.lgvi import LGVI
 from .metrics import compute_metrics
 from .mixer import Mixer
 from .params import Scenario
@@ -121,7 +121,7 @@ def run_closed_loop(sc: Scenario, stages: Stages | None = None, progress=None,
     callable(t, state) -> (force_ned (3,), torque_frd (3,)) added in the plant.
 
     The scenario's ``disturbance.*`` / ``model_error.*`` / ``odom_noise.*`` parameters
-    (core/disturbances.py; all off by default) act on the simulated world only: the
+    (core/plant/disturbances.py; all off by default) act on the simulated world only: the
     controllers keep ``vehicle.*`` and see the measured state, the plant is the perturbed
     vehicle, and the log's errors are of the true state.
     """

@@ -146,7 +146,7 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
            '"odom:4,reference:2" (topic:count, relative names); empty: no gate'),
         _S('start_settle_s', 0.0, 'after the gate opens, wait this long (wall) for the rest '
            'of the graph to discover itself', 's', min=0.0),
-        # Robustness (core/disturbances.py): the simulated world vs the controllers' model
+        # Robustness (core/plant/disturbances.py): the simulated world vs the controllers' model
         # (vehicle.*). All off by default.
         _S('disturbance.seed', 0.0, 'seed of the gust and odometry-noise generators (whole '
            'number)', '', min=0.0),

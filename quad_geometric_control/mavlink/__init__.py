@@ -10,9 +10,9 @@ connection        MavlinkLink: non-blocking link (discovery, heartbeat, commands
                   telemetry, signing).
 offboard          OffboardController: start-up and supervision state machine.
 timesync, signing helpers.
-vehicle_endpoint  VehicleEndpoint: a PX4-like test vehicle around the LGVI plant (a fixture,
-                  not PX4); ``python -m quad_geometric_control.mavlink.vehicle_endpoint``.
-testing           in-memory transports and free-port helper for tests.
+
+The PX4-like test vehicle and the in-memory transports for tests are fixtures, not
+protocol code: they live in :mod:`quad_geometric_control.sim`.
 
 Submodules are imported explicitly (``from quad_geometric_control.mavlink.connection
 import MavlinkLink``); importing this package imports nothing else.

@@ -2,7 +2,7 @@
 
 Publishes ``/clock`` (rosgraph_msgs/Clock) and ``odom`` (nav_msgs/Odometry, ENU/FLU);
 subscribes ``rotor_cmd`` (sensor_msgs/JointState). Rotor speeds become the wrench
-u = K ω̄² (eq. 44) and the state advances by the LGVI (eq. 45, core/lgvi.py).
+u = K ω̄² (eq. 44) and the state advances by the LGVI (eq. 45, core/plant/lgvi.py).
 
 Modes (parameter ``mode``):
 
@@ -32,9 +32,9 @@ from rclpy.clock import Clock, ClockType
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 
-from ..core import disturbances as dist
+from ..core.plant import disturbances as dist
 from ..core.closed_loop import initial_state
-from ..core.lgvi import LGVI
+from ..core.plant.lgvi import LGVI
 from ..core.mixer import Mixer
 from . import cdr
 from . import conversions as cv
@@ -56,7 +56,7 @@ class SimulatorNode(QgcNode):
         self.mode = sm['mode']
         self.h_ns = int(round(sc.sim.h * 1e9))
         self.N = sc.sim.steps if sc.sim.T > 0 else None
-        # The simulated world may differ from the controllers' model (core/disturbances.py)
+        # The simulated world may differ from the controllers' model (core/plant/disturbances.py)
         self.world_cfg = dist.config_from_flat(sm)
         self.world = dist.SimulatedWorld.from_config(self.world_cfg)
         m_p, J_p = dist.plant_mass_inertia(sc.vehicle.mass, sc.vehicle.J, self.world_cfg)

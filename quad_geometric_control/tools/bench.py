@@ -54,7 +54,7 @@ def _section(title: str, fig: dict, keys) -> None:
 
 def core_figures(scenario: str) -> dict:
     from ..core.closed_loop import build_stages, initial_state, run_closed_loop
-    from ..core.lgvi import LGVI
+    from ..core.plant.lgvi import LGVI
     from ..core.params import load_scenario
     sc = load_scenario(scenario)
     st = build_stages(sc)

@@ -44,7 +44,7 @@ NODE_MODULES = {
     'recorder': 'quad_geometric_control.ros.recorder_node',
     'mavlink_bridge': 'quad_geometric_control.ros.mavlink_bridge_node',
 }
-VEHICLE_MODULE = 'quad_geometric_control.mavlink.vehicle_endpoint'
+VEHICLE_MODULE = 'quad_geometric_control.sim.vehicle_endpoint'
 STOP_GRACE_S = 10.0
 POLL_S = 0.05
 
@@ -214,7 +214,7 @@ def mavlink_bridge_params(args, sc, out: Path) -> dict:
 
 
 def vehicle_command(port: int, sc, scenario_path) -> list:
-    """The PX4-like test vehicle (mavlink/vehicle_endpoint.py) sending to our port, with
+    """The PX4-like test vehicle (sim/vehicle_endpoint.py) sending to our port, with
     the mass and the thrust model the scenario gives the bridge (so that the bridge's
     normalised thrust means the same force to the vehicle)."""
     from ..core.params import read_param_file

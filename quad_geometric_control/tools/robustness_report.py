@@ -7,7 +7,7 @@ with the tuned gains (config/helix_tuned.yaml), with the paper's gains
 square of config/waypoints_square.yaml), for our finite-time law and — when
 ``core/lee_control.py`` is present — the Lee et al. baseline with its nominal gains.
 Cases are scenario parameter overrides (``core/params.py`` SCHEMA, ``simulator`` group;
-see core/disturbances.py), so any of them can be flown through the ROS graph too.
+see core/plant/disturbances.py), so any of them can be flown through the ROS graph too.
 
 Writes DIR/robustness.md (table), DIR/robustness.json (every number) and PNG plots
 (position error against time per scenario and law; RMS error per case). ``--quick``

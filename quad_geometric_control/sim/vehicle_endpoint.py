@@ -40,14 +40,14 @@ be exercised end to end without a PX4 build:
 * Robustness: malformed bytes are counted and dropped; packets from systems outside
   ``accept_from_systems`` (when set) are dropped; MAVLink 2 signing optional (unsigned or
   wrongly signed packets rejected).
-* Plant: the core LGVI (``core/lgvi.py``), NED/FRD, stepped at ``rate_hz`` (250 Hz).
+* Plant: the core LGVI (``core/plant/lgvi.py``), NED/FRD, stepped at ``rate_hz`` (250 Hz).
   Simple ground contact: NED z ≤ 0 is above ground; the vehicle rests at z = 0 (no
   velocity, no rotation) until the upward thrust component exceeds its weight.
 
 Time is simulated: :meth:`VehicleEndpoint.step` advances it by ``1/rate_hz``;
 :meth:`run_for` steps without sleeping (deterministic tests); :meth:`start` runs a
 background thread that paces the steps to the wall clock. Run it as a demo with
-``python -m quad_geometric_control.mavlink.vehicle_endpoint --help``.
+``python -m quad_geometric_control.sim.vehicle_endpoint --help``.
 """
 from __future__ import annotations
 
@@ -63,11 +63,11 @@ import numpy as np
 
 from ..core.so3 import matrix_from_quat_wxyz, quat_wxyz_from_matrix
 from ..core.types import RigidBodyState
-from . import px4
-from .messages import discard_partial_frame, mavlink2, message_id, rejection
-from .setpoints import ThrustModel
-from .signing import apply_signing, load_signing_key
-from .transport import TransportOwner, mavutil_connection
+from ..mavlink import px4
+from ..mavlink.messages import discard_partial_frame, mavlink2, message_id, rejection
+from ..mavlink.setpoints import ThrustModel
+from ..mavlink.signing import apply_signing, load_signing_key
+from ..mavlink.transport import TransportOwner, mavutil_connection
 
 __all__ = ['VehicleConfig', 'InnerLoopGains', 'AttitudeRateController', 'VehicleEndpoint',
            'main']
@@ -865,10 +865,10 @@ def _level(R) -> np.ndarray:
 def _make_plant(cfg: VehicleConfig, J, h):
     """The core LGVI (imported here so that this module loads without it)."""
     import importlib.util
-    if importlib.util.find_spec('quad_geometric_control.core.lgvi') is None:
-        raise RuntimeError('quad_geometric_control/core/lgvi.py is missing: pass plant=... '
+    if importlib.util.find_spec('quad_geometric_control.core.plant.lgvi') is None:
+        raise RuntimeError('quad_geometric_control/core/plant/lgvi.py is missing: pass plant=... '
                            'to VehicleEndpoint')
-    from ..core.lgvi import LGVI
+    from ..core.plant.lgvi import LGVI
     return LGVI(cfg.mass, J, h, g=cfg.g, method='implicit')
 
 
@@ -879,7 +879,7 @@ def _make_plant(cfg: VehicleConfig, J, h):
 def main(argv=None) -> int:
     """Run the demo vehicle in real time until Ctrl-C (or ``--duration``)."""
     p = argparse.ArgumentParser(
-        prog='python -m quad_geometric_control.mavlink.vehicle_endpoint',
+        prog='python -m quad_geometric_control.sim.vehicle_endpoint',
         description='PX4-like MAVLink test vehicle (LGVI plant). Not PX4: a fixture that '
                     'speaks the offboard protocol, for demos and tests.')
     p.add_argument('--url', default=DEFAULT_VEHICLE_URL,

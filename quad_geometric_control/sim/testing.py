@@ -3,7 +3,7 @@
 Used by this package's tests and meant for the tests of code built on top of it (the ROS
 bridge node): a :class:`MemoryTransport` pair stands in for a UDP link, so a
 :class:`~quad_geometric_control.mavlink.connection.MavlinkLink` and a
-:class:`~quad_geometric_control.mavlink.vehicle_endpoint.VehicleEndpoint` can talk with
+:class:`~quad_geometric_control.sim.vehicle_endpoint.VehicleEndpoint` can talk with
 no socket at all, deterministically.
 """
 from __future__ import annotations

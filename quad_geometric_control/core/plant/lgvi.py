@@ -39,7 +39,7 @@ import math
 
 import numpy as np
 
-from .types import RigidBodyState
+from ..types import RigidBodyState
 
 __all__ = [
     'solve_F_implicit', 'solve_F_explicit', 'cayley_so3', 'lgvi_residual',

@@ -45,8 +45,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .so3 import exp_so3
-from .types import RigidBodyState
+from ..so3 import exp_so3
+from ..types import RigidBodyState
 
 __all__ = [
     'DisturbanceConfig', 'GustField', 'WrenchDisturbance', 'OdometryModel',

@@ -1,0 +1,1 @@
+"""The one vehicle model: rotor model, motor dynamics, disturbances, LGVI (eq. 45)."""
