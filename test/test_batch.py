@@ -8,8 +8,9 @@ to the signal's scale (max(1, max |signal|)): torques reach 10²–10³ N·m wit
 unregularised law. Horizons are short (0.6–1.5 s) because the paper's set (ε = 0,
 finite-difference Ω̇_d, saturated yaw in every sample) amplifies round-off chaotically: the
 two paths drift apart from 1e-16 to ~1e-9 in about a second, which is sensitivity of the
-loop, not a difference of algorithm (the other sets stay at 1e-13). The SoA kernels (LGVI step,
-principal angle, rotation log) are checked against the scalar core functions.
+loop, not a difference of algorithm (the other sets stay at 1e-13). The SoA kernels (principal
+angle, rotation log) are checked against the scalar core functions; the plant's (the LGVI step
+and the rotor model) in test_lgvi.py and test_plant.py.
 """
 from dataclasses import replace
 from pathlib import Path
@@ -21,12 +22,10 @@ from quad_geometric_control.core.batch import (
     BatchClosedLoop, BatchState, principal_angle_soa, rotation_log_soa)
 from quad_geometric_control.core.closed_loop import build_stages, run_closed_loop
 from quad_geometric_control.core.lee_control import LEE_NOMINAL, LeeAttitudeController
-from quad_geometric_control.core.plant.lgvi import LGVI
 from quad_geometric_control.core.params import (
     read_param_file, scenario_from_flat, validated_groups)
 from quad_geometric_control.core.so3 import (
     exp_so3, log_so3, principal_angle, quat_wxyz_from_matrix)
-from quad_geometric_control.core.types import RigidBodyState
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
 FIELDS = ('b', 'v', 'R', 'Omega', 'R_d', 'Omega_d', 'dOmega_d', 'phi_c', 'f_cmd', 'tau_cmd',
@@ -74,6 +73,13 @@ CASES = {
     'prop2, finite-difference, Lee law': (
         'paper_helix.yaml', {'position_control': {'s_d.method': 'prop2'}}, 'lee', 150,
         {'pos': 0.5}),
+    'motor lag and rate limit, wind, gusts, model error': (
+        'waypoint_flight.yaml',
+        {'shared': {'vehicle.motor_time_constant': 0.03, 'vehicle.rotor_accel_max': 5000.0},
+         'simulator': {'disturbance.wind_force_ned': [2.0, -1.0, 0.5],
+                       'disturbance.gust_std_ned': [1.0, 1.0, 0.5], 'disturbance.seed': 2.0,
+                       'model_error.mass_scale': 1.1, 'model_error.rotor_speed_max': 950.0}},
+        'finite_time', 150, {}),
 }
 
 
@@ -122,28 +128,6 @@ def test_blocks_do_not_change_results():
     assert np.array_equal(a.switches, b.switches)
     for name in ('R', 'b', 'v', 'Omega'):
         assert np.max(np.abs(getattr(a.final, name) - getattr(b.final, name))) <= 1e-12
-
-
-@pytest.mark.parametrize('method', ['implicit', 'explicit'])
-def test_soa_lgvi_step_equals_scalar_step(method):
-    sc = _scenario('waypoint_flight.yaml', simulator={'integrator': method})
-    rng = np.random.default_rng(11)
-    n = 50
-    st = _states(sc, rng, n, rate=3.0)
-    f = rng.uniform(0.0, 100.0, n)
-    tau = rng.normal(size=(n, 3)) * 2.0
-    loop = BatchClosedLoop(sc, n)
-    R, b, v, W, failed = loop._lgvi(np.transpose(st.R, (1, 2, 0)).copy(), st.b.T.copy(),
-                                    st.v.T.copy(), st.Omega.T.copy(), f, tau.T.copy())
-    assert not failed.any()
-    plant = LGVI(sc.vehicle.mass, sc.vehicle.J, sc.sim.h, g=sc.vehicle.g, method=method)
-    for i in range(n):
-        s1 = plant.step(RigidBodyState(R=st.R[i], b=st.b[i], v=st.v[i], Omega=st.Omega[i]),
-                        f[i], tau[i])
-        assert np.max(np.abs(s1.R - R[:, :, i])) < 1e-14
-        assert np.max(np.abs(s1.Omega - W[:, i])) < 1e-13
-        assert np.max(np.abs(s1.v - v[:, i])) < 1e-14
-        assert np.max(np.abs(s1.b - b[:, i])) < 1e-15
 
 
 def test_soa_angle_and_log_match_scalar_everywhere():

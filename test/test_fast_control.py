@@ -167,6 +167,8 @@ def _log_reference(sc):
     N, h = sc.sim.steps, sc.sim.h
     log = {k: np.zeros((N + 1,) + s) for k, s in LOG_FIELDS.items()}
     state = initial_state(sc)
+    # instantaneous rotors: their speed at t_k is the command of t_(k-1); hover at t_0
+    rotor = np.full(4, math.sqrt(sc.vehicle.mass * sc.vehicle.g / (4 * sc.vehicle.rotor.k_f)))
     for k in range(N + 1):
         state = replace(state, t=k * h)
         ref, target, f, tau, mix = st.control(state)
@@ -178,12 +180,13 @@ def _log_reference(sc):
                'rotor_speed': mix.omega, 'omega_sq_unsat': mix.omega_sq_unsat,
                'saturated': float(mix.saturated), 'Phi': principal_angle(Q),
                'omega_err': omega, 'pos_err': state.b - ref.b, 'vel_err': state.v - ref.v,
-               's_d_branch': target.s_d_branch}
+               's_d_branch': target.s_d_branch, 'rotor_speed_plant': rotor}
         for name, val in row.items():
             log[name][k] = val
         if k == N:
             break
         state = st.plant.step(state, mix.f, mix.tau)
+        rotor = mix.omega
         assert np.all(np.isfinite(state.b)) and np.all(np.isfinite(state.R))
     return log
 
@@ -203,23 +206,23 @@ def test_run_closed_loop_log_is_unchanged(cfg):
 def test_run_closed_loop_still_stops_on_divergence():
     """A plant step that returns a non-finite position or attitude ends the run with
     FloatingPointError (the check on floats that replaced np.all(np.isfinite))."""
+    from quad_geometric_control.core import closed_loop
     sc = load_scenario(CONFIG / 'paper_helix.yaml')
     sc = replace(sc, sim=replace(sc.sim, T=0.5))
     for field in ('b', 'R'):
-        st = build_stages(sc)
-        lgvi = st.plant
-
-        class Broken:
-            def step(self, state, f, tau, **kw):
-                nxt = lgvi.step(state, f, tau, **kw)
+        class Broken(closed_loop.Plant):
+            def integrate(self, *args, **kw):
+                nxt = super().integrate(*args, **kw)
                 if nxt.t < 0.105:
                     return nxt
                 bad = getattr(nxt, field).copy()
                 bad.flat[-1] = math.nan
-                return replace(nxt, **{field: bad})
-        st = replace(st, plant=Broken())
-        with pytest.raises(FloatingPointError, match='diverged at t = 0.110'):
-            run_closed_loop(sc, stages=st)
+                self.state = replace(nxt, **{field: bad})
+                return self.state
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(closed_loop, 'Plant', Broken)
+            with pytest.raises(FloatingPointError, match='diverged at t = 0.110'):
+                run_closed_loop(sc)
 
 
 def test_rotorpy_helix_derivatives_are_consistent():

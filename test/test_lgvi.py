@@ -5,7 +5,8 @@ on SO(3) without re-projection; the torque-free body conserves energy (implicit)
 spatial angular momentum (both F choices); second-order agreement with a tight
 solve_ivp reference; the explicit F of the paper drifts in energy (NOTES.md item 10);
 translational motion under gravity, thrust along −b3 and external forces; the batch
-path equals the single-vehicle path; bad inputs are rejected by name.
+kernel (the fleet's) equals the single-vehicle step and flags the vehicles whose solve
+fails; bad inputs are rejected by name.
 """
 import math
 
@@ -14,6 +15,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation
 
+from quad_geometric_control.core.batch import _Scratch
 from quad_geometric_control.core.plant.lgvi import (
     LGVI, cayley_so3, lgvi_residual, rigid_body_energy, solve_F_explicit,
     solve_F_implicit, spatial_angular_momentum)
@@ -339,12 +341,31 @@ def test_step_matches_eq45_in_body_velocity_form(method):
 
 
 # --------------------------------------------------------------------------------------
-# Batch path
+# Batch kernel (structure of arrays, the fleet's): LGVI.step_batch
 # --------------------------------------------------------------------------------------
+
+def _soa_step(lg, R, b, v, W, f, tau, fe=None, te=None):
+    """LGVI.step_batch on (N, ...) inputs: (R, b, v, W) (N, ...) and the failed mask."""
+    n = len(f)
+    ws = _Scratch(n)
+    out = (np.empty((3, 3, n)), np.empty((3, n)), np.empty((3, n)), np.empty((3, n)))
+    failed = lg.step_batch(np.ascontiguousarray(np.transpose(R, (1, 2, 0))),
+                           np.ascontiguousarray(b.T), np.ascontiguousarray(v.T),
+                           np.ascontiguousarray(W.T), np.asarray(f, float),
+                           np.ascontiguousarray(tau.T), ws, out,
+                           force_ext_ned=None if fe is None else np.ascontiguousarray(fe.T),
+                           torque_ext_frd=None if te is None else np.ascontiguousarray(te.T))
+    Rn, bn, vn, Wn = out
+    return np.transpose(Rn, (2, 0, 1)), bn.T, vn.T, Wn.T, failed
+
 
 @pytest.mark.parametrize('method', ['implicit', 'explicit'])
 @pytest.mark.parametrize('J_kind', ['paper', 'full'])
 def test_batch_equals_single_step(method, J_kind):
+    """Every vehicle of the SoA kernel equals LGVI.step to round-off: the same operations,
+    summed in another order in places (einsum's R X, gravity after the thrust term), so a
+    few ulp of the largest term (|b| ~ 30 m, |v| ~ 10 m/s, |Ω| ≤ 10 rad/s) — 1e-12 leaves
+    a factor > 10 over that."""
     rng = np.random.default_rng(7)
     J = J_PAPER if J_kind == 'paper' else _full_inertia(rng)
     lg = LGVI(MASS, J, 0.01, g=G, method=method)
@@ -358,8 +379,8 @@ def test_batch_equals_single_step(method, J_kind):
     tau = rng.normal(size=(N, 3))
     fe = rng.normal(size=(N, 3))
     te = rng.normal(size=(N, 3)) * 0.1
-    Rb, bb, vb, Wb = lg.step_wrench_batch(R, b, v, W, f, tau, force_ext_ned=fe,
-                                          torque_ext_frd=te)
+    Rb, bb, vb, Wb, failed = _soa_step(lg, R, b, v, W, f, tau, fe, te)
+    assert not failed.any()
     it_batch = lg.last_newton_iterations
     its = []
     for i in range(N):
@@ -372,20 +393,21 @@ def test_batch_equals_single_step(method, J_kind):
     assert np.max(np.abs(np.einsum('nji,njk->nik', Rb, Rb) - np.eye(3))) < 1e-14
 
 
-def test_batch_rejects_bad_rows_by_name():
-    lg = LGVI(MASS, J_PAPER, 0.01)
-    N = 3
+def test_batch_marks_the_vehicles_whose_solve_fails():
+    """A vehicle the Newton iteration cannot converge for within newton_max_iter (a fast
+    spin with one update allowed), or a non-finite one, is flagged; the rest are exact."""
+    lg = LGVI(MASS, J_PAPER, 0.01, newton_max_iter=1)
+    N = 4
     R = np.repeat(np.eye(3)[None], N, axis=0)
     z = np.zeros((N, 3))
-    f = np.full(N, 10.0)
-    bad = z.copy()
-    bad[1, 2] = np.nan
-    with pytest.raises(ValueError, match='tau'):
-        lg.step_wrench_batch(R, z, z, z, f, bad)
-    with pytest.raises(ValueError, match='f must have shape'):
-        lg.step_wrench_batch(R, z, z, z, f[:2], z)
-    with pytest.raises(ValueError, match='Omega'):
-        lg.step_wrench_batch(R, z, z, bad, f, z)
+    W = z.copy()
+    W[1] = [30.0, -20.0, 10.0]     # needs several updates
+    W[3] = [np.nan, 0.0, 0.0]
+    _, bn, _, Wn, failed = _soa_step(lg, R, z, z, W, np.full(N, 10.0), z)
+    assert failed.tolist() == [False, True, False, True]
+    one = LGVI(MASS, J_PAPER, 0.01)
+    s = one.step(_state(), 10.0, np.zeros(3))
+    assert np.max(np.abs(Wn[0] - s.Omega)) < 1e-15 and np.max(np.abs(bn[2] - s.b)) < 1e-15
 
 
 # --------------------------------------------------------------------------------------
@@ -449,14 +471,17 @@ def test_batch_long_run_keeps_invariants():
     N = 4
     R = Rotation.random(N, random_state=rng).as_matrix()
     W = np.vstack([OMEGA0, rng.normal(size=(N - 1, 3)) * 2.0])
-    b = np.zeros((N, 3))
-    v = np.zeros((N, 3))
-    f = np.zeros(N)
-    tau = np.zeros((N, 3))
     E0 = 0.5 * np.einsum('ni,ij,nj->n', W, J_PAPER, W)
     pi0 = np.einsum('nij,jk,nk->ni', R, J_PAPER, W)
+    ws = _Scratch(N)
+    state = [np.ascontiguousarray(np.transpose(R, (1, 2, 0))), np.zeros((3, N)),
+             np.zeros((3, N)), np.ascontiguousarray(W.T)]
+    spare = [np.empty_like(x) for x in state]
+    f, tau = np.zeros(N), np.zeros((3, N))
     for _ in range(10_000):
-        R, b, v, W = lg.step_wrench_batch(R, b, v, W, f, tau)
+        assert not lg.step_batch(*state, f, tau, ws, spare).any()
+        state, spare = spare, state
+    R, W = np.transpose(state[0], (2, 0, 1)), state[3].T
     E = 0.5 * np.einsum('ni,ij,nj->n', W, J_PAPER, W)
     pi = np.einsum('nij,jk,nk->ni', R, J_PAPER, W)
     assert np.max(np.abs(E / E0 - 1.0)) < 1e-12

@@ -4,7 +4,8 @@ Same sequence, same equations and same per-vehicle state as
 :func:`~.closed_loop.run_closed_loop` — guidance sample → position control (eq. 17–21,
 analytic or finite-difference Ω_d, s_d with per-vehicle hysteresis) → attitude torque
 (finite-time eq. 32, or the Lee–Leok–McClamroch baseline) → mixer (eq. 44, the same priority
-saturation) → implicit (or explicit) LGVI step (eq. 45) — for N vehicles that share one
+saturation) → the plant (core/plant ``BatchPlant``, the batched twin of the single vehicle's
+``Plant``: actuators, disturbances, LGVI step eq. 45) — for N vehicles that share one
 :class:`~.params.Scenario` (gains, vehicle, reference) and differ in their initial state.
 Tests check every vehicle against the single-vehicle path to 1e-9.
 
@@ -28,7 +29,7 @@ import numpy as np
 
 from .closed_loop import with_heading
 from .lee_control import LEE_NOMINAL, LeeGains
-from .plant.lgvi import LGVI
+from .plant.vehicle import BatchPlant
 from .mixer import Mixer
 from .params import Scenario
 from .so3 import matrix_from_quat_wxyz
@@ -365,9 +366,6 @@ class BatchClosedLoop:
         mixer = Mixer(veh.rotor)
         self.K, self.Ki = mixer.K, mixer.K_inv
         self.u_lo, self.u_hi = mixer.u_min, mixer.u_max
-        plant = LGVI(veh.mass, veh.J, sc.sim.h, g=veh.g, method=sc.sim.integrator)
-        self.plant = plant
-        self._ldl = plant._ldl
         self.reset()
 
     @staticmethod
@@ -381,7 +379,9 @@ class BatchClosedLoop:
         self._prev_R_d = None
         self._prev_Omega_d = None
         self._ws = _Scratch(self.n)
-        self._parity = 0  # which of two buffer sets the next LGVI step writes the state to
+        # the simulated vehicles (core/plant: actuators, disturbances, LGVI), in this
+        # kernel's scratch; a block kernel gets its own (_block_kernel)
+        self._plant = BatchPlant.from_scenario(self.sc, self.n, ws=self._ws)
 
     # -- stages ----------------------------------------------------------------------
     def _position(self, R, b, v, W, ref):
@@ -851,241 +851,6 @@ class BatchClosedLoop:
         ua = self.K @ w
         return w, ua[0], ua[1:], sat
 
-    def _lgvi(self, R, b, v, W, f, tau):
-        """Eq. (45) for every vehicle (LGVI.step, component-wise); returns the new state
-        and a (N,) mask of vehicles whose implicit solve failed.
-
-        The new state is written to one of two aligned buffer sets, alternating per call
-        (the caller still reads the old state while the new one is formed), and the Newton
-        iteration of a diagonal J works in aligned scratch with ``out=``: the same
-        operations in the same order as the expressions of LGVI.step, bit for bit."""
-        h, J, pl, ws = self.h, self.J, self.plant, self._ws
-        mul, add, sub = np.multiply, np.add, np.subtract
-        par = self._parity
-        self._parity ^= 1
-        Rn, bn, vn, Wn = (ws.m(f'R{par}'), ws.v(f'b{par}'), ws.v(f'v{par}'), ws.v(f'W{par}'))
-        if self._Jd is not None:
-            p = mul(self._Jd[:, None], W, out=ws.v('p'))
-        else:
-            p = J @ W
-        failed = np.zeros(self.n, dtype=bool)
-        X = ws.m('X')
-        if pl._implicit and pl._2j[1] == 0.0 and pl._2j[2] == 0.0 and pl._2j[4] == 0.0:
-            # diagonal J: G and its Jacobian without the zero products; the nine products
-            # f_i a_j of the residual are the ones the Jacobian needs (f_i a_j = a_j f_i)
-            m00, _, _, m11, _, m22 = pl._2j
-            A = mul(h, p, out=ws.v('a'))
-            a0, a1, a2 = A
-            F, Fn = ws.v('f'), ws.v('fn')
-            mul(0.5 * h, W, out=F)
-            t, u = ws.s('t'), ws.s('u')
-            tol = np.abs(a0, out=ws.s('tol'))
-            np.maximum(tol, np.abs(a1, out=t), out=tol)
-            np.maximum(tol, np.abs(a2, out=t), out=tol)
-            tol *= pl.newton_tol
-            active = np.ones(self.n, dtype=bool)
-            it = 0
-            S, gmax = ws.s('S'), ws.s('gmax')
-            P00, P11, P22 = ws.s('P00'), ws.s('P11'), ws.s('P22')
-            Q01, Q02, Q10, Q12, Q20, Q21 = (ws.s('Q01'), ws.s('Q02'), ws.s('Q10'), ws.s('Q12'),
-                                            ws.s('Q20'), ws.s('Q21'))
-            G0, G1, G2 = ws.s('G0'), ws.s('G1'), ws.s('G2')
-            D00, D11, D22 = ws.s('D00'), ws.s('D11'), ws.s('D22')
-            C00, C01, C02, DET = ws.s('C00'), ws.s('C01'), ws.s('C02'), ws.s('DET')
-            while True:
-                f0, f1, f2 = F
-                # s = f0 a0 + f1 a1 + f2 a2
-                mul(f0, a0, out=P00)
-                mul(f1, a1, out=P11)
-                mul(f2, a2, out=P22)
-                add(P00, P11, out=S)
-                S += P22
-                # g0 = a0 + a1 f2 − a2 f1 + f0 (s − m00), and cyclically
-                mul(a1, f2, out=Q21)
-                mul(a2, f1, out=Q12)
-                mul(a2, f0, out=Q02)
-                mul(a0, f2, out=Q20)
-                mul(a0, f1, out=Q10)
-                mul(a1, f0, out=Q01)
-                for G, a_, qp, qm, fi, mii in ((G0, a0, Q21, Q12, f0, m00),
-                                                (G1, a1, Q02, Q20, f1, m11),
-                                                (G2, a2, Q10, Q01, f2, m22)):
-                    add(a_, qp, out=G)
-                    G -= qm
-                    sub(S, mii, out=t)
-                    t *= fi
-                    G += t
-                # ‖G‖_∞ ≤ tol (a NaN residual never converges, as in _newton_cayley)
-                np.abs(G0, out=gmax)
-                np.maximum(gmax, np.abs(G1, out=t), out=gmax)
-                np.maximum(gmax, np.abs(G2, out=t), out=gmax)
-                active &= ~(gmax <= tol)
-                if not active.any():
-                    break
-                if it >= pl.newton_max_iter:
-                    failed = active.copy()
-                    break
-                # Jacobian: d_ii = s + f_i a_i − m_ii; off-diagonal in place of the products
-                add(S, P00, out=D00)
-                D00 -= m00
-                add(S, P11, out=D11)
-                D11 -= m11
-                add(S, P22, out=D22)
-                D22 -= m22
-                d00, d11, d22 = D00, D11, D22
-                d01 = sub(Q01, a2, out=Q01)
-                d02 = add(Q02, a1, out=Q02)
-                d10 = add(Q10, a2, out=Q10)
-                d12 = sub(Q12, a0, out=Q12)
-                d20 = sub(Q20, a1, out=Q20)
-                d21 = add(Q21, a0, out=Q21)
-                mul(d11, d22, out=C00)
-                C00 -= mul(d12, d21, out=t)
-                mul(d02, d21, out=C01)
-                C01 -= mul(d01, d22, out=t)
-                mul(d01, d12, out=C02)
-                C02 -= mul(d02, d11, out=t)
-                mul(d00, C00, out=DET)
-                DET += mul(d10, C01, out=t)
-                DET += mul(d20, C02, out=t)
-                with np.errstate(divide='ignore', invalid='ignore'):
-                    k = np.where(active, np.divide(-1.0, DET, out=t), 0.0)  # converged stay
-                n0, n1, n2 = Fn
-                # n0 = f0 + k (c00 g0 + c01 g1 + c02 g2)
-                mul(C00, G0, out=n0)
-                n0 += mul(C01, G1, out=t)
-                n0 += mul(C02, G2, out=t)
-                n0 *= k
-                add(f0, n0, out=n0)
-                # n1 = f1 + k ((d12 d20 − d10 d22) g0 + (d00 d22 − d02 d20) g1
-                #              + (d02 d10 − d00 d12) g2), n2 likewise
-                for nn, fi, terms in (
-                        (n1, f1, ((d12, d20, d10, d22, G0), (d00, d22, d02, d20, G1),
-                                  (d02, d10, d00, d12, G2))),
-                        (n2, f2, ((d10, d21, d11, d20, G0), (d01, d20, d00, d21, G1),
-                                  (d00, d11, d01, d10, G2)))):
-                    for j, (x1, y1, x2, y2, G) in enumerate(terms):
-                        dst = nn if j == 0 else u
-                        mul(x1, y1, out=dst)
-                        dst -= mul(x2, y2, out=t)
-                        dst *= G
-                        if j:
-                            nn += u
-                    nn *= k
-                    add(fi, nn, out=nn)
-                F, Fn = Fn, F
-                it += 1
-            self.last_newton_iterations = it
-            f0, f1, f2 = F
-            # _cayley_increment: X = k2 (f^ + f^f^), k2 = 2/(1 + fᵀf)
-            q00, q11, q22 = mul(f0, f0, out=P00), mul(f1, f1, out=P11), mul(f2, f2, out=P22)
-            t2 = add(q00, q11, out=S)
-            t2 += q22
-            k2 = add(1.0, t2, out=gmax)
-            np.divide(2.0, k2, out=k2)
-            s01, s02, s12 = mul(f0, f1, out=Q01), mul(f0, f2, out=Q02), mul(f1, f2, out=Q12)
-            for (i, j), (x, op, y) in zip(
-                    ((0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2), (2, 0), (2, 1), (2, 2)),
-                    ((q00, sub, t2), (s01, sub, f2), (s02, add, f1), (s01, add, f2),
-                     (q11, sub, t2), (s12, sub, f0), (s02, sub, f1), (s12, add, f0),
-                     (q22, sub, t2))):
-                op(x, y, out=X[i, j])
-                X[i, j] *= k2
-        elif pl._implicit:
-            m00, m01, m02, m11, m12, m22 = pl._2j
-            a0, a1, a2 = h * p
-            f0, f1, f2 = 0.5 * h * W
-            tol = pl.newton_tol * np.maximum(np.maximum(np.abs(a0), np.abs(a1)), np.abs(a2))
-            active = np.ones(self.n, dtype=bool)
-            it = 0
-            while True:
-                s = f0 * a0 + f1 * a1 + f2 * a2
-                g0 = a0 + a1 * f2 - a2 * f1 + f0 * s - (m00 * f0 + m01 * f1 + m02 * f2)
-                g1 = a1 + a2 * f0 - a0 * f2 + f1 * s - (m01 * f0 + m11 * f1 + m12 * f2)
-                g2 = a2 + a0 * f1 - a1 * f0 + f2 * s - (m02 * f0 + m12 * f1 + m22 * f2)
-                gmax = np.abs(g0)
-                np.maximum(gmax, np.abs(g1), out=gmax)
-                np.maximum(gmax, np.abs(g2), out=gmax)
-                active &= ~(gmax <= tol)
-                if not active.any():
-                    break
-                if it >= pl.newton_max_iter:
-                    failed = active.copy()
-                    break
-                d00 = s + f0 * a0 - m00
-                d11 = s + f1 * a1 - m11
-                d22 = s + f2 * a2 - m22
-                d01 = f0 * a1 - a2 - m01
-                d02 = f0 * a2 + a1 - m02
-                d10 = f1 * a0 + a2 - m01
-                d12 = f1 * a2 - a0 - m12
-                d20 = f2 * a0 - a1 - m02
-                d21 = f2 * a1 + a0 - m12
-                c00 = d11 * d22 - d12 * d21
-                c01 = d02 * d21 - d01 * d22
-                c02 = d01 * d12 - d02 * d11
-                det = d00 * c00 + d10 * c01 + d20 * c02
-                with np.errstate(divide='ignore', invalid='ignore'):
-                    k = np.where(active, -1.0 / det, 0.0)  # converged vehicles stay put
-                n0 = f0 + k * (c00 * g0 + c01 * g1 + c02 * g2)
-                n1 = f1 + k * ((d12 * d20 - d10 * d22) * g0 + (d00 * d22 - d02 * d20) * g1
-                               + (d02 * d10 - d00 * d12) * g2)
-                n2 = f2 + k * ((d10 * d21 - d11 * d20) * g0 + (d01 * d20 - d00 * d21) * g1
-                               + (d00 * d11 - d01 * d10) * g2)
-                f0, f1, f2 = n0, n1, n2
-                it += 1
-            self.last_newton_iterations = it
-            q00, q11, q22 = f0 * f0, f1 * f1, f2 * f2
-            t2 = q00 + q11 + q22
-            k2 = 2.0 / (1.0 + t2)
-            s01, s02, s12 = f0 * f1, f0 * f2, f1 * f2
-            for (i, j), val in zip(((0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2), (2, 0),
-                                    (2, 1), (2, 2)),
-                                   (q00 - t2, s01 - f2, s02 + f1, s01 + f2, q11 - t2, s12 - f0,
-                                    s02 - f1, s12 + f0, q22 - t2)):
-                np.multiply(k2, val, out=X[i, j])
-        else:
-            p0, p1, p2 = h * W
-            th2 = p0 * p0 + p1 * p1 + p2 * p2
-            small = th2 < 1e-12
-            safe = np.where(small, 1.0, th2)
-            th = np.sqrt(safe)
-            ca = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
-            cb = np.where(small, 0.5 - th2 / 24.0, 2.0 * np.sin(0.5 * th) ** 2 / safe)
-            X[0, 0], X[0, 1], X[0, 2] = cb * (p0 * p0 - th2), -ca * p2 + cb * p0 * p1, \
-                ca * p1 + cb * p0 * p2
-            X[1, 0], X[1, 1], X[1, 2] = ca * p2 + cb * p0 * p1, cb * (p1 * p1 - th2), \
-                -ca * p0 + cb * p1 * p2
-            X[2, 0], X[2, 1], X[2, 2] = -ca * p1 + cb * p0 * p2, ca * p0 + cb * p1 * p2, \
-                cb * (p2 * p2 - th2)
-        # R_{k+1} = R + R X; v_{k+1} = v − (h f/m) R_{k+1} e3 + h g e3; b_{k+1} = b + h v
-        add(R, np.einsum('ikn,kjn->ijn', R, X, out=ws.m('RX')), out=Rn)
-        t = ws.s('t')
-        mul(h, f, out=t)
-        t /= self.m
-        sub(v, mul(t, Rn[:, 2], out=vn), out=vn)
-        vn[2] += h * self.g
-        mul(h, v, out=bn)
-        add(b, bn, out=bn)
-        # Π_{k+1} = p + (Xᵀp + h τ), then Ω_{k+1} = J⁻¹Π by the LDLᵀ constants
-        q = np.einsum('kjn,kn->jn', X, p, out=ws.v('q'))
-        q += mul(h, tau, out=ws.v('htau'))
-        add(p, q, out=q)
-        l10, l20, l21, u01, u02, u11, u12, u22, u00 = self._ldl
-        y1, u = ws.s('y1'), ws.s('u')
-        sub(q[1], mul(l10, q[0], out=u), out=y1)
-        # Wn[2] = (q2 − l20 q0 − l21 y1)/u22, Wn[1] = (y1 − u12 Wn[2])/u11,
-        # Wn[0] = (q0 − u01 Wn[1] − u02 Wn[2])/u00
-        sub(q[2], mul(l20, q[0], out=u), out=Wn[2])
-        Wn[2] -= mul(l21, y1, out=u)
-        Wn[2] /= u22
-        sub(y1, mul(u12, Wn[2], out=u), out=Wn[1])
-        Wn[1] /= u11
-        sub(q[0], mul(u01, Wn[1], out=u), out=Wn[0])
-        Wn[0] -= mul(u02, Wn[2], out=u)
-        Wn[0] /= u00
-        return Rn, bn, vn, Wn, failed
-
     # -- driver ----------------------------------------------------------------------
     def desired_attitude(self, b, v, t: float = 0.0, R=None, Omega=None) -> np.ndarray:
         """R_d (N, 3, 3) that eq. (17)–(21) give at time t for positions b and velocities
@@ -1193,7 +958,8 @@ class BatchClosedLoop:
             div |= bad
             f = np.where(bad, 0.0, f)
             tau = np.where(bad, 0.0, tau)
-        wsq, fa, taua, sat = ker._mix(f, tau)
+        wsq, _, _, sat = ker._mix(f, tau)
+        fa, taua = ker._plant.actuate(f, tau, wsq)  # the wrench the actuators produce
         Phi = principal_angle_soa(Q)
         bt = b - ref.b[:, None]
         pe = np.sqrt(_dot(bt, bt))
@@ -1224,7 +990,7 @@ class BatchClosedLoop:
                                  if x.ndim > 1 else x)
         if k == steps:
             return
-        R, b, v, W, failed = ker._lgvi(R, b, v, W, fa, taua)
+        R, b, v, W, failed = ker._plant.integrate(R, b, v, W)
         newly = failed | ~np.isfinite(_dot(b, b) + _dot(v, v) + _dot(W, W) + R[0, 0])
         if newly.any():
             div |= newly

@@ -1,4 +1,4 @@
-"""Offline closed loop: guidance → position control → attitude control → mixer → LGVI.
+"""Offline closed loop: guidance → position control → attitude control → mixer → plant.
 
 This is the exact sequence the ROS graph runs in lockstep (DESIGN §4), one stage per
 node, so that a graph run must equal :func:`run_closed_loop` of the same scenario to
@@ -9,10 +9,17 @@ round-off. At each control instant t_k = k h (k = 0 … N):
     f_k      = thrust_magnitude(φ̄_c, R_k)                   eq. (18)
     τ_k      = attitude.update(state_k, target_k)           eq. (32)
     ω̄_k      = mixer.mix(f_k, τ_k)                          eq. (44), saturated
-    state_k+1 = lgvi.step(state_k, K ω̄_k²)                  eq. (45)
+    state_k+1 = plant.step(f_k, τ_k, ω̄_k²)                  core/plant: (f, τ) with ideal
+                                                            actuators, K⟨ω̄²⟩ through the
+                                                            rotor model with rotors; eq. (45)
 
-The command at t_N is computed and logged but not integrated. Every signal of the
-paper's Figures 2–5 is logged (see :class:`Log`).
+The controllers see ``plant.odometry`` (the true state unless the scenario adds odometry
+noise or delay). The command at t_N is computed and logged but not integrated. Every
+signal of the paper's Figures 2–5 is logged (see :data:`LOG_FIELDS`; ``f_applied``,
+``tau_applied`` are what the plant's actuators produce over the step, ``rotor_speed`` the
+mixer's command, ``rotor_speed_plant`` the simulated rotors' speeds at t_k — NaN with ideal
+actuators — and ``omega_sq_unsat``, ``saturated`` the mixer's unclipped ω̄² and whether it
+was infeasible).
 """
 from __future__ import annotations
 
@@ -21,11 +28,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .plant import disturbances as dist
 from .attitude_control import FiniteTimeAttitudeController, attitude_errors
 from .fast_control import (FastControlMixin, FastFiniteTimeAttitudeController, FastMixer,
                            FastPositionController)
 from .plant.lgvi import LGVI
+from .plant.vehicle import Plant
 from .metrics import compute_metrics
 from .mixer import Mixer
 from .params import Scenario
@@ -108,7 +115,7 @@ LOG_FIELDS = {
     'b_d': (3,), 'v_d': (3,), 'a_d': (3,), 'yaw_d': (),
     'R_d': (3, 3), 'Omega_d': (3,), 'dOmega_d': (3,), 'phi_c': (3,),
     'f_cmd': (), 'tau_cmd': (3,), 'f_applied': (), 'tau_applied': (3,),
-    'rotor_speed': (4,), 'omega_sq_unsat': (4,), 'saturated': (),
+    'rotor_speed': (4,), 'omega_sq_unsat': (4,), 'saturated': (), 'rotor_speed_plant': (4,),
     'Phi': (), 'omega_err': (3,), 'pos_err': (3,), 'vel_err': (3,), 's_d_branch': (),
 }
 
@@ -129,29 +136,25 @@ def run_closed_loop(sc: Scenario, stages: Stages | None = None, progress=None,
     N = sc.sim.steps
     h = sc.sim.h
     log = {k: np.zeros((N + 1,) + s) for k, s in LOG_FIELDS.items()}
-    state = initial_state(sc)
-    world_cfg = dist.config_from_flat(sc.flat.get('simulator', {}))
-    world = dist.SimulatedWorld.from_config(world_cfg)
-    plant = st.plant
-    if world_cfg.has_model_error:
-        m_p, J_p = dist.plant_mass_inertia(sc.vehicle.mass, sc.vehicle.J, world_cfg)
-        plant = LGVI(m_p, J_p, h, g=sc.vehicle.g, method=sc.sim.integrator)
+    plant = Plant.from_scenario(sc, initial_state(sc))
     # the log's rows written straight into its arrays (one row view per field and step
     # would cost more than the values: no per-step dict, no dataclasses.replace)
     (L_t, L_b, L_v, L_R, L_Omega, L_bd, L_vd, L_ad, L_yaw, L_Rd, L_Wd, L_dWd, L_phi, L_f,
      L_tau, L_fa, L_taua, L_rs, L_usq, L_sat, L_Phi, L_werr, L_perr, L_verr,
-     L_branch) = (log[k] for k in (
+     L_branch, L_rsp) = (log[k] for k in (
         't', 'b', 'v', 'R', 'Omega', 'b_d', 'v_d', 'a_d', 'yaw_d', 'R_d', 'Omega_d',
         'dOmega_d', 'phi_c', 'f_cmd', 'tau_cmd', 'f_applied', 'tau_applied', 'rotor_speed',
         'omega_sq_unsat', 'saturated', 'Phi', 'omega_err', 'pos_err', 'vel_err',
-        's_d_branch'))
+        's_d_branch', 'rotor_speed_plant'))
+    if plant.rotors is None:
+        L_rsp[:] = np.nan  # ideal actuators: no rotor is simulated
     subtract, isfinite = np.subtract, math.isfinite
-    speed_max = world_cfg.rotor_speed_max
     for k in range(N + 1):
-        t = k * h  # exact instants, no accumulated round-off
-        state = RigidBodyState(R=state.R, b=state.b, v=state.v, Omega=state.Omega, t=t)
-        ref, target, f, tau, mix = st.control(world.measure(state))
+        state = plant.state  # t = k h exactly (the plant counts steps)
+        t = state.t
+        ref, target, f, tau, mix = st.control(plant.odometry)
         Q, omega = attitude_errors(state.R, state.Omega, target.R_d, target.Omega_d)
+        f_a, tau_a = plant.actuate(f, tau, mix.omega_sq)
         L_t[k] = t
         L_b[k] = state.b
         L_v[k] = state.v
@@ -167,11 +170,13 @@ def run_closed_loop(sc: Scenario, stages: Stages | None = None, progress=None,
         L_phi[k] = target.phi_c
         L_f[k] = f
         L_tau[k] = tau
-        L_fa[k] = mix.f
-        L_taua[k] = mix.tau
+        L_fa[k] = f_a
+        L_taua[k] = tau_a
         L_rs[k] = mix.omega
         L_usq[k] = mix.omega_sq_unsat
         L_sat[k] = float(mix.saturated)
+        if plant.rotor_speed is not None:
+            L_rsp[k] = plant.rotor_speed
         L_Phi[k] = principal_angle(Q.tolist())  # floats: the same arithmetic, no indexing
         L_werr[k] = omega
         subtract(state.b, ref.b, out=L_perr[k])
@@ -181,16 +186,10 @@ def run_closed_loop(sc: Scenario, stages: Stages | None = None, progress=None,
             progress(k, N)
         if k == N:
             break
-        fe, te = world.external_wrench(t, state)
+        fu = tu = None
         if disturbance is not None:
             fu, tu = disturbance(t, state)
-            fe = fu if fe is None else fe + np.asarray(fu, float)
-            te = tu if te is None else te + np.asarray(tu, float)
-        f_p, tau_p = mix.f, mix.tau
-        if speed_max > 0.0:
-            f_p, tau_p = st.mixer.wrench_from_omega_sq(
-                np.square(dist.clip_rotor_speeds(mix.omega, world_cfg)))
-        state = plant.step(state, f_p, tau_p, force_ext_ned=fe, torque_ext_frd=te)
+        state = plant.integrate(fu, tu)
         if not all(map(isfinite, state.b.tolist() + state.R.ravel().tolist())):
             raise FloatingPointError(f'closed loop diverged at t = {state.t:.3f} s (non-finite)')
     metrics = metrics_from_log(log, h, N)

@@ -30,6 +30,7 @@ import yaml
 
 from .attitude_control import AttitudeGains
 from .mixer import RotorParams
+from .plant.vehicle import ACTUATORS
 from .position_control import OMEGA_D_METHODS, S_D_METHODS, PositionGains
 
 __all__ = [
@@ -55,6 +56,10 @@ class ParamSpec:
     length: int | None = None
 
 
+#: Default ``vehicle.motor_time_constant`` (s): PX4 SIH's SIH_T_TAU
+#: (src/modules/simulation/simulator_sih/sih_params.yaml), the PX4 reference plant.
+MOTOR_TIME_CONSTANT_S = 0.0
+
 _S = ParamSpec
 # Groups: 'shared' lives under /** (every node reads it); the others under one node each.
 SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
@@ -71,6 +76,17 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('vehicle.arm_length', 0.315, 'rotor arm length D (eq. 44)', 'm', True, 1e-6),
         _S('vehicle.rotor_speed_min', 100.0, 'lowest rotor speed (idle)', 'rad/s', True, 0.0),
         _S('vehicle.rotor_speed_max', 1000.0, 'highest rotor speed', 'rad/s', True, 1e-6),
+        _S('vehicle.actuators', 'rotors', 'plant actuators: ideal (the wrench (f, tau) drives '
+           'the body exactly, eqs. 41-45; the mixer still runs and its infeasible commands are '
+           'counted) or rotors (the mixer\'s rotor speeds through speed limits and motor lag, '
+           'u = K <w^2>, eq. 44)', '', True, choices=ACTUATORS),
+        _S('vehicle.motor_time_constant', MOTOR_TIME_CONSTANT_S, 'first-order rotor-speed lag '
+           'tau_m of the simulated rotors (0 = instantaneous; ignored with ideal actuators). '
+           'Default: PX4 SIH\'s SIH_T_TAU (0.05 s); published values run from 5 ms (rotorpy '
+           'hummingbird, 0.5 kg) over 12.5/25 ms up/down (RotorS firefly, 1.5 kg) to 50 ms, '
+           'and grow with rotor size', 's', True, 0.0, 1.0),
+        _S('vehicle.rotor_accel_max', 0.0, 'rotor-speed rate limit |dw/dt| of the simulated '
+           'rotors (0 = none)', 'rad/s^2', True, 0.0),
         _S('h', 0.01, 'control and integration step h', 's', True, 1e-6, 1.0),
     ),
     'guidance': (
@@ -272,12 +288,17 @@ def _check_number(name: str, x: float, spec: ParamSpec) -> float:
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """Mass m (kg), inertia J (3,3) kg·m² FRD, gravity g (m/s²), rotors."""
+    """Mass m (kg), inertia J (3,3) kg·m² FRD, gravity g (m/s²), rotors; the plant's
+    actuators ('ideal' | 'rotors'), motor time constant τ_m (s) and rotor-speed rate limit
+    (rad/s², 0 = none) — core/plant/vehicle.py."""
 
     mass: float = 4.34
     J: np.ndarray = field(default_factory=lambda: np.diag([0.0820, 0.0845, 0.1377]))
     g: float = 9.81
     rotor: RotorParams = RotorParams()
+    actuators: str = 'rotors'
+    motor_time_constant: float = MOTOR_TIME_CONSTANT_S
+    rotor_accel_max: float = 0.0
 
     def __post_init__(self):
         if not (math.isfinite(self.mass) and self.mass > 0.0):
@@ -367,7 +388,17 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
     J = np.diag(sh['vehicle.inertia_diag'])
     if np.any(np.diag(J) <= 0.0):
         raise ParameterError('vehicle.inertia_diag: must be positive')
-    vehicle = VehicleParams(mass=sh['vehicle.mass'], J=J, g=sh['vehicle.gravity'], rotor=rotor)
+    vehicle = VehicleParams(mass=sh['vehicle.mass'], J=J, g=sh['vehicle.gravity'], rotor=rotor,
+                            actuators=sh['vehicle.actuators'],
+                            motor_time_constant=sh['vehicle.motor_time_constant'],
+                            rotor_accel_max=sh['vehicle.rotor_accel_max'])
+    rsm = sm['model_error.rotor_speed_max']
+    if rsm > 0.0 and vehicle.actuators == 'ideal':
+        raise ParameterError('model_error.rotor_speed_max: limits the simulated rotors, which '
+                             'vehicle.actuators: ideal does not model (use rotors)')
+    if 0.0 < rsm <= rotor.omega_min:
+        raise ParameterError(f'model_error.rotor_speed_max: must exceed vehicle.rotor_speed_min '
+                             f'({rotor.omega_min} rad/s), got {rsm}')
     margin = pc['thrust_margin']
     f_lo, f_hi = rotor.thrust_min, rotor.thrust_max
     position = PositionGains(

@@ -1,19 +1,23 @@
 """LGVI simulator node: the plant, and the owner of time in simulation.
 
-Publishes ``/clock`` (rosgraph_msgs/Clock) and ``odom`` (nav_msgs/Odometry, ENU/FLU);
-subscribes ``rotor_cmd`` (sensor_msgs/JointState). Rotor speeds become the wrench
-u = K ω̄² (eq. 44) and the state advances by the LGVI (eq. 45, core/plant/lgvi.py).
+Publishes ``/clock`` (rosgraph_msgs/Clock) and ``odom`` (nav_msgs/Odometry, ENU/FLU).
+The plant is core/plant's ``Plant``, the code the offline loop steps: with
+``vehicle.actuators: rotors`` the node subscribes ``rotor_cmd`` (sensor_msgs/JointState)
+and the rotor speeds go through the rotor model (limits, motor lag, u = K⟨ω̄²⟩, eq. 44);
+with ``ideal`` it subscribes ``wrench_cmd`` (geometry_msgs/WrenchStamped) and applies
+(f, τ) exactly (eqs. 41–43). The LGVI (eq. 45) then advances the state.
 
 Modes (parameter ``mode``):
 
-* ``lockstep`` (default): publish /clock and odom stamped t_k, wait for the rotor_cmd
-  stamped t_k, integrate to t_k+1, repeat. The run is deterministic and as fast as the
-  graph allows, and equals ``core.closed_loop`` to round-off. While waiting, odom t_k is
+* ``lockstep`` (default): publish /clock and odom stamped t_k, wait for the command
+  (rotor_cmd; wrench_cmd with ideal actuators) stamped t_k, integrate to t_k+1, repeat.
+  The run is deterministic and as fast as the graph allows, and equals
+  ``core.closed_loop`` to round-off. While waiting, odom t_k is
   re-published every ``retry_s`` (a subscriber may not have matched yet at start-up; the
   stages answer a repeated stamp from their cache), and a warning is logged once the
   command is ``warn_after_s`` late — the simulator holds, it does not crash.
-* ``free_running``: step on the wall clock every h, applying the newest rotor command
-  (zero-order hold). Measures the odom → rotor_cmd latency of the chain.
+* ``free_running``: step on the wall clock every h, applying the newest command
+  (zero-order hold). Measures the odom → command latency of the chain.
 
 With ``duration`` > 0 the run ends after the command for t_N (N = duration/h) arrives (or
 at t_N in free-running mode); with ``exit_at_end`` the node then exits, so a bring-up can
@@ -24,18 +28,16 @@ from __future__ import annotations
 import json
 from collections import deque
 import time
-from dataclasses import replace
 
 import numpy as np
+from geometry_msgs.msg import WrenchStamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 
-from ..core.plant import disturbances as dist
 from ..core.closed_loop import initial_state
-from ..core.plant.lgvi import LGVI
-from ..core.mixer import Mixer
+from ..core.plant.vehicle import Plant
 from . import cdr
 from . import conversions as cv
 from . import qos
@@ -56,14 +58,10 @@ class SimulatorNode(QgcNode):
         self.mode = sm['mode']
         self.h_ns = int(round(sc.sim.h * 1e9))
         self.N = sc.sim.steps if sc.sim.T > 0 else None
-        # The simulated world may differ from the controllers' model (core/plant/disturbances.py)
-        self.world_cfg = dist.config_from_flat(sm)
-        self.world = dist.SimulatedWorld.from_config(self.world_cfg)
-        m_p, J_p = dist.plant_mass_inertia(sc.vehicle.mass, sc.vehicle.J, self.world_cfg)
-        self.plant = LGVI(m_p, J_p, sc.sim.h, g=sc.vehicle.g, method=sc.sim.integrator)
-        self.mixer = Mixer(sc.vehicle.rotor)
-        self.state = initial_state(sc)
-        self._odom_state = self.world.measure(self.state)  # what odom k carries
+        # the scenario's simulated vehicle (core/plant: actuators, disturbances, model
+        # error, odometry model), the same Plant the offline loop steps
+        self.plant = Plant.from_scenario(sc, initial_state(sc))
+        self.ideal = self.plant.rotors is None
         self.k = 0
         self.done = False
         self.retry_s = sm['retry_s']
@@ -78,15 +76,24 @@ class SimulatorNode(QgcNode):
         self._published_wall = {}   # k -> wall time odom k was first published
         # the newest latency samples only: an endless run must not grow without bound
         self.latencies_s = deque(maxlen=LATENCY_SAMPLES)
-        self._last_cmd = None       # free-running: newest rotor speeds
+        self._last_cmd = None       # free-running: newest command
         self._late_warned = False
         self._t_start_wall = None
         self._t_end_wall = None
 
         self.pub_clock = self.create_publisher(ClockMsg, '/clock', qos.CLOCK)
         self.pub_odom = self.create_publisher(Odometry, 'odom', qos.STATE)
-        self.create_subscription(JointState, 'rotor_cmd', self._on_rotor_cmd, qos.STATE,
-                                 raw=True)   # CDR in and out: ros/cdr.py
+        # CDR in and out: ros/cdr.py. Ideal actuators take the wrench, rotors the speeds.
+        if self.ideal:
+            self._cmd_topic, self._decode = 'wrench_cmd', (cdr.wrench_stamped,
+                                                           cv.wrench_from_msg)
+            self.create_subscription(WrenchStamped, 'wrench_cmd', self._on_command,
+                                     qos.STATE, raw=True)
+        else:
+            self._cmd_topic, self._decode = 'rotor_cmd', (cdr.joint_state,
+                                                          cv.rotor_speeds_from_msg)
+            self.create_subscription(JointState, 'rotor_cmd', self._on_command, qos.STATE,
+                                     raw=True)
         if self.mode == 'lockstep':
             self.create_timer(self.retry_s, self._retry, clock=self._steady)
             self._publish_state()
@@ -94,7 +101,8 @@ class SimulatorNode(QgcNode):
             self.create_timer(sc.sim.h, self._free_tick, clock=self._steady)
         self.get_logger().info(
             f'simulator ready: {self.mode}, h = {sc.sim.h} s, '
-            f'{"endless" if self.N is None else f"{self.N} steps"}, LGVI {sc.sim.integrator}')
+            f'{"endless" if self.N is None else f"{self.N} steps"}, LGVI {sc.sim.integrator}, '
+            f'{sc.vehicle.actuators} actuators (input {self._cmd_topic})')
 
     # -- time and publishing ------------------------------------------------------------
     def t_ns(self, k: int) -> int:
@@ -108,20 +116,19 @@ class SimulatorNode(QgcNode):
         clock = ClockMsg()
         clock.clock = cv.time_msg(t_ns)
         self.pub_clock.publish(clock)
-        self.pub_odom.publish(cdr.odom(self._odom_state, t_ns))
+        self.pub_odom.publish(cdr.odom(self.plant.odometry, t_ns))
         now = self._wall()
         self._published_wall.setdefault(self.k, now)
         if self._t_start_wall is None:
             self._t_start_wall = now
 
-    def _step(self, omega) -> None:
-        omega = dist.clip_rotor_speeds(omega, self.world_cfg)
-        f, tau = self.mixer.wrench_from_omega_sq(np.square(omega))
-        fe, te = self.world.external_wrench(self.state.t, self.state)
-        self.state = self.plant.step(self.state, f, tau, force_ext_ned=fe, torque_ext_frd=te)
+    def _step(self, cmd) -> None:
+        if self.ideal:
+            f, tau = cmd
+            self.plant.step(f, tau)
+        else:
+            self.plant.step(None, None, np.square(cmd))
         self.k += 1
-        self.state = replace(self.state, t=cv.ns_to_s(self.t_ns(self.k)))
-        self._odom_state = self.world.measure(self.state)
         # Keep a window of publish times: in free-running mode an answer more than two
         # steps late must still count in the latency statistics, not vanish from them.
         self._published_wall.pop(self.k - LATENCY_WINDOW_STEPS, None)
@@ -176,13 +183,13 @@ class SimulatorNode(QgcNode):
         return now - self._gate_open_wall >= self._settle_s
 
     # -- lockstep -----------------------------------------------------------------------
-    def _on_rotor_cmd(self, raw: bytes) -> None:
+    def _on_command(self, raw: bytes) -> None:
         if self.done:
             return
-        got = self.take(raw, cdr.joint_state, cv.rotor_speeds_from_msg, 'rotor_cmd')
+        got = self.take(raw, *self._decode, self._cmd_topic)
         if got is None:
             return
-        t_ns, omega = got
+        t_ns, cmd = got
         k_msg, rem = divmod(t_ns, self.h_ns)
         if rem == 0 and k_msg in self._published_wall:
             if self.mode == 'lockstep' and k_msg != self.k:
@@ -190,7 +197,7 @@ class SimulatorNode(QgcNode):
             if self.mode != 'lockstep' or k_msg > 0:  # t_0 waits for discovery, not the chain
                 self.latencies_s.append(self._wall() - self._published_wall[k_msg])
         if self.mode != 'lockstep':
-            self._last_cmd = omega
+            self._last_cmd = cmd
             return
         if k_msg != self.k or rem != 0:
             return
@@ -204,7 +211,7 @@ class SimulatorNode(QgcNode):
         if self.N is not None and self.k >= self.N:
             self._finish()
             return
-        self._step(omega)
+        self._step(cmd)
         self._publish_state()
 
     def _retry(self) -> None:
@@ -212,14 +219,14 @@ class SimulatorNode(QgcNode):
             return
         waited = self._wall() - self._published_wall.get(self.k, self._wall())
         if waited >= self.retry_s:
-            self.pub_odom.publish(cdr.odom(self._odom_state, self.t_ns(self.k)))
+            self.pub_odom.publish(cdr.odom(self.plant.odometry, self.t_ns(self.k)))
             clock = ClockMsg()
             clock.clock = cv.time_msg(self.t_ns(self.k))
             self.pub_clock.publish(clock)
         if waited > self.warn_after_s and not self._late_warned:
             self._late_warned = True
             self.get_logger().warning(
-                f'lockstep: no rotor_cmd for t = {cv.ns_to_s(self.t_ns(self.k)):.3f} s after '
+                f'lockstep: no {self._cmd_topic} for t = {cv.ns_to_s(self.t_ns(self.k)):.3f} s after '
                 f'{waited:.1f} s; holding (is the controller chain running?)')
 
     # -- free running -------------------------------------------------------------------
@@ -229,11 +236,12 @@ class SimulatorNode(QgcNode):
         if self.N is not None and self.k >= self.N:
             self._finish()
             return
-        omega = self._last_cmd
-        if omega is None:  # nothing yet: rotors at idle
-            omega = np.full(4, self.scenario.vehicle.rotor.omega_min)
+        cmd = self._last_cmd
+        if cmd is None:  # nothing yet: zero wrench, or the rotors at idle
+            cmd = ((0.0, np.zeros(3)) if self.ideal
+                   else np.full(4, self.scenario.vehicle.rotor.omega_min))
         if self._t_start_wall is not None:  # the first tick publishes t_0 only
-            self._step(omega)
+            self._step(cmd)
         self._publish_state()
 
     # -- statistics ---------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""A PX4-like MAVLink *vehicle* for tests and demos: the LGVI plant behind a UDP link.
+"""A PX4-like MAVLink *vehicle* for tests and demos: the core plant behind a UDP link.
 
 This is a documented test fixture and demo plant, **not PX4**. It implements the part of
 PX4's behaviour that an offboard companion depends on, as read from the PX4 sources
@@ -40,9 +40,14 @@ be exercised end to end without a PX4 build:
 * Robustness: malformed bytes are counted and dropped; packets from systems outside
   ``accept_from_systems`` (when set) are dropped; MAVLink 2 signing optional (unsigned or
   wrongly signed packets rejected).
-* Plant: the core LGVI (``core/plant/lgvi.py``), NED/FRD, stepped at ``rate_hz`` (250 Hz).
-  Simple ground contact: NED z ≤ 0 is above ground; the vehicle rests at z = 0 (no
-  velocity, no rotation) until the upward thrust component exceeds its weight.
+* Plant: the core plant (``core/plant``: ``Plant``, the one the offline loop and the
+  simulator node step), NED/FRD, stepped at ``rate_hz`` (250 Hz). ``actuators='ideal'``
+  (default) applies the inner loop's thrust and torque exactly; ``'rotors'`` mixes them
+  with the core mixer (eq. 44, the priority saturation of PX4's allocator without airmode)
+  and flies the rotor model: speed band, first-order motor lag ``motor_time_constant``
+  (PX4 SIH models the same, ``SIH_T_TAU``), optional rate limit. Simple ground contact:
+  NED z ≤ 0 is above ground; the vehicle rests at z = 0 (no velocity, no rotation) until
+  the upward component of the thrust the actuators produce exceeds its weight.
 
 Time is simulated: :meth:`VehicleEndpoint.step` advances it by ``1/rate_hz``;
 :meth:`run_for` steps without sleeping (deterministic tests); :meth:`start` runs a
@@ -61,6 +66,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..core.mixer import Mixer, RotorParams
+from ..core.plant.vehicle import ACTUATORS, Plant
 from ..core.so3 import matrix_from_quat_wxyz, quat_wxyz_from_matrix
 from ..core.types import RigidBodyState
 from ..mavlink import px4
@@ -193,6 +200,10 @@ class VehicleConfig:
     disarm_land_s : auto-disarm after touchdown in LAND (COM_DISARM_LAND), s.
     land_speed : LAND descent rate, m/s (MPC_LAND_SPEED).
     gains : :class:`InnerLoopGains`.
+    actuators : ``'ideal'`` (thrust and torque applied exactly) or ``'rotors'`` (mixed to
+        rotor speeds, through the rotor model; core/plant/vehicle.py).
+    rotor : RotorParams of the rotors (k_f, c_τf, arm, speed band); rotors only.
+    motor_time_constant : τ_m, s (0 = instantaneous); rotor_accel_max : rad/s² (0 = none).
     """
 
     url: str = DEFAULT_VEHICLE_URL
@@ -218,6 +229,10 @@ class VehicleConfig:
     disarm_land_s: float = 2.0
     land_speed: float = 0.7
     gains: InnerLoopGains = field(default_factory=InnerLoopGains)
+    actuators: str = 'ideal'
+    rotor: RotorParams = field(default_factory=RotorParams)
+    motor_time_constant: float = 0.0
+    rotor_accel_max: float = 0.0
 
     def __post_init__(self):
         for name in ('rate_hz', 'mass', 'g', 'of_loss_timeout_s', 'land_speed'):
@@ -226,6 +241,13 @@ class VehicleConfig:
                 raise ValueError(f'VehicleConfig.{name} must be finite and > 0, got {v!r}')
         if len(self.J) != 3 or not all(math.isfinite(x) and x > 0 for x in self.J):
             raise ValueError(f'VehicleConfig.J must be 3 positive inertias (kg m^2), got {self.J!r}')
+        if self.actuators not in ACTUATORS:
+            raise ValueError(f'VehicleConfig.actuators must be one of {list(ACTUATORS)}, '
+                             f'got {self.actuators!r}')
+        for name in ('motor_time_constant', 'rotor_accel_max'):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f'VehicleConfig.{name} must be finite and >= 0, got {v!r}')
         if self.offboard_loss_action not in ('hold', 'land'):
             raise ValueError("offboard_loss_action must be 'hold' or 'land', "
                              f'got {self.offboard_loss_action!r}')
@@ -270,15 +292,15 @@ class VehicleStats:
 
 
 class VehicleEndpoint(TransportOwner):
-    """PX4-like MAVLink vehicle around the LGVI plant (see the module docstring).
+    """PX4-like MAVLink vehicle around the core plant (see the module docstring).
 
     Parameters
     ----------
     config : :class:`VehicleConfig`.
     connection : transport to adopt instead of opening ``config.url`` (``recv()`` →
         bytes, ``write(bytes)``, ``close()``).
-    plant : object with ``step(state, f, tau) -> RigidBodyState`` (default: the core
-        ``LGVI`` with the configured mass, inertia and step).
+    plant : a core ``Plant`` with step ``1/rate_hz`` to fly instead of the one the
+        configuration describes (its state is the vehicle's).
     logger : ``logging.Logger``.
     """
 
@@ -292,12 +314,18 @@ class VehicleEndpoint(TransportOwner):
         self.h = 1.0 / cfg.rate_hz
         self.thrust_model = cfg.make_thrust_model()
         self.J = np.diag(np.asarray(cfg.J, dtype=float))
-        self._plant = plant
         self.inner = AttitudeRateController(self.J, self.h, cfg.gains)
         cy, sy = math.cos(cfg.initial_yaw), math.sin(cfg.initial_yaw)
         R0 = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-        #: Plant state (core frame), simulation time ``state.t`` (s).
-        self.state = RigidBodyState(R=R0, b=np.zeros(3), v=np.zeros(3), Omega=np.zeros(3), t=0.0)
+        #: The simulated vehicle (core/plant), on the ground with its rotors at idle.
+        self.plant = plant if plant is not None else Plant(
+            cfg.mass, self.J, self.h, g=cfg.g, integrator='implicit', actuators=cfg.actuators,
+            rotor=cfg.rotor, motor_time_constant=cfg.motor_time_constant,
+            rotor_accel_max=cfg.rotor_accel_max,
+            state=RigidBodyState(R=R0, b=np.zeros(3), v=np.zeros(3), Omega=np.zeros(3)),
+            rotor_speed=cfg.rotor.omega_min)
+        #: the allocator of the inner loop's wrench to the rotors (rotors only)
+        self._mixer = Mixer(cfg.rotor) if self.plant.rotors is not None else None
         self.landed = True
         self.armed = False
         self.mode: px4.FlightMode = cfg.initial_mode
@@ -343,8 +371,6 @@ class VehicleEndpoint(TransportOwner):
         if key is not None:
             apply_signing(mav, key, link_id=0)
         self._mav = mav
-        if self._plant is None:
-            self._plant = _make_plant(cfg, self.J, self.h)
         self._log.info('vehicle %d/%d on %s, mode %s%s', cfg.system_id, cfg.component_id,
                        cfg.url if self._injected is None else type(self._conn).__name__,
                        self.mode.name, ' (signing on)' if key is not None else '')
@@ -355,6 +381,11 @@ class VehicleEndpoint(TransportOwner):
         self._close_transport()
 
     # ------------------------------------------------------------------ clocks
+    @property
+    def state(self) -> RigidBodyState:
+        """Plant state (core frame), simulation time ``state.t`` (s)."""
+        return self.plant.state
+
     @property
     def t(self) -> float:
         """Simulation time, s."""
@@ -723,8 +754,12 @@ class VehicleEndpoint(TransportOwner):
     def _integrate(self) -> None:
         s = self.state
         cfg = self.config
+        plant = self.plant
         weight = cfg.mass * cfg.g
-        up_thrust = self._f * s.R[2, 2]                  # −f R e3 · (−e3)
+        w_sq = (None if self._mixer is None
+                else self._mixer.mix(self._f, self._tau).omega_sq)
+        f_a, _ = plant.actuate(self._f, self._tau, w_sq)
+        up_thrust = f_a * s.R[2, 2]                      # −f R e3 · (−e3)
         if self.landed:
             if self.armed and up_thrust > weight:
                 self.landed = False
@@ -732,18 +767,18 @@ class VehicleEndpoint(TransportOwner):
                 self._touchdown_at = None
                 self._log.info('vehicle: takeoff at t = %.2f s', s.t)
             else:
-                self.state = RigidBodyState(R=s.R, b=np.array([s.b[0], s.b[1], 0.0]),
-                                            v=np.zeros(3), Omega=np.zeros(3), t=s.t + self.h)
+                plant.integrate()   # time and rotors advance; the ground holds the body
+                plant.place(RigidBodyState(R=s.R, b=np.array([s.b[0], s.b[1], 0.0]),
+                                           v=np.zeros(3), Omega=np.zeros(3)))
                 return
-        new = self._plant.step(s, self._f, self._tau)
+        new = plant.integrate()
         if new.b[2] > 0.0 or (new.b[2] >= 0.0 and new.v[2] > 0.0):   # touchdown
             self.landed = True
             self._touchdown_at = new.t
             self.inner.reset()
-            new = RigidBodyState(R=_level(new.R), b=np.array([new.b[0], new.b[1], 0.0]),
-                                 v=np.zeros(3), Omega=np.zeros(3), t=new.t)
+            plant.place(RigidBodyState(R=_level(new.R), b=np.array([new.b[0], new.b[1], 0.0]),
+                                       v=np.zeros(3), Omega=np.zeros(3)))
             self._log.info('vehicle: touchdown at t = %.2f s', new.t)
-        self.state = new
 
     # ------------------------------------------------------------------ sending
     def _set_stream(self, name: str, rate_hz: float) -> None:
@@ -862,16 +897,6 @@ def _level(R) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _make_plant(cfg: VehicleConfig, J, h):
-    """The core LGVI (imported here so that this module loads without it)."""
-    import importlib.util
-    if importlib.util.find_spec('quad_geometric_control.core.plant.lgvi') is None:
-        raise RuntimeError('quad_geometric_control/core/plant/lgvi.py is missing: pass plant=... '
-                           'to VehicleEndpoint')
-    from ..core.plant.lgvi import LGVI
-    return LGVI(cfg.mass, J, h, g=cfg.g, method='implicit')
-
-
 # ---------------------------------------------------------------------------------------
 # command line
 # ---------------------------------------------------------------------------------------
@@ -880,8 +905,9 @@ def main(argv=None) -> int:
     """Run the demo vehicle in real time until Ctrl-C (or ``--duration``)."""
     p = argparse.ArgumentParser(
         prog='python -m quad_geometric_control.sim.vehicle_endpoint',
-        description='PX4-like MAVLink test vehicle (LGVI plant). Not PX4: a fixture that '
-                    'speaks the offboard protocol, for demos and tests.')
+        description='PX4-like MAVLink test vehicle (the core plant: LGVI, optionally rotors '
+                    'with motor lag). Not PX4: a fixture that speaks the offboard protocol, '
+                    'for demos and tests.')
     p.add_argument('--url', default=DEFAULT_VEHICLE_URL,
                    help='mavutil connection (default %(default)s: send to the companion '
                         'port, like PX4 SITL)')
@@ -898,6 +924,24 @@ def main(argv=None) -> int:
                    default='local_ned')
     p.add_argument('--signing-key-file', default=None,
                    help='32-byte MAVLink 2 signing key (raw or 64 hex digits)')
+    p.add_argument('--actuators', choices=ACTUATORS, default='ideal',
+                   help='ideal: thrust and torque applied exactly (default); rotors: mixed to '
+                        'rotor speeds through the rotor model')
+    rp = RotorParams()
+    p.add_argument('--motor-time-constant', type=float, default=0.0,
+                   help='rotors: first-order rotor-speed lag, s (default 0: instantaneous)')
+    p.add_argument('--rotor-accel-max', type=float, default=0.0,
+                   help='rotors: rotor-speed rate limit, rad/s^2 (default 0: none)')
+    p.add_argument('--k-f', type=float, default=rp.k_f,
+                   help='rotors: thrust coefficient, N s^2/rad^2 (default %(default)s)')
+    p.add_argument('--c-tauf', type=float, default=rp.c_tauf,
+                   help='rotors: torque-to-thrust ratio, m (default %(default)s)')
+    p.add_argument('--arm-length', type=float, default=rp.D,
+                   help='rotors: arm length, m (default %(default)s)')
+    p.add_argument('--rotor-speed-min', type=float, default=rp.omega_min,
+                   help='rotors: idle speed, rad/s (default %(default)s)')
+    p.add_argument('--rotor-speed-max', type=float, default=rp.omega_max,
+                   help='rotors: top speed, rad/s (default %(default)s)')
     p.add_argument('--duration', type=float, default=None, help='stop after this many seconds')
     p.add_argument('--log-level', default='INFO')
     args = p.parse_args(argv)
@@ -908,7 +952,12 @@ def main(argv=None) -> int:
                         of_loss_timeout_s=args.of_loss_timeout,
                         offboard_loss_action=args.offboard_loss_action,
                         odometry_velocity_frame=args.odometry_velocity_frame,
-                        signing_key_file=args.signing_key_file)
+                        signing_key_file=args.signing_key_file, actuators=args.actuators,
+                        rotor=RotorParams(k_f=args.k_f, c_tauf=args.c_tauf, D=args.arm_length,
+                                          omega_min=args.rotor_speed_min,
+                                          omega_max=args.rotor_speed_max),
+                        motor_time_constant=args.motor_time_constant,
+                        rotor_accel_max=args.rotor_accel_max)
     vehicle = VehicleEndpoint(cfg)
     vehicle.start()
     t_end = None if args.duration is None else time.monotonic() + args.duration

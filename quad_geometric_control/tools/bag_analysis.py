@@ -215,6 +215,7 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
     from ..core.attitude_control import attitude_errors
     from ..core.closed_loop import LOG_FIELDS
     from ..core.mixer import Mixer
+    from ..core.plant.vehicle import Plant
     from ..core.so3 import principal_angle
     from ..ros import conversions as cv
     from ..ros.recorder_node import message_class
@@ -246,6 +247,8 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
     veh = scenario.vehicle
     mixer = Mixer(veh.rotor)
     lo, hi = mixer.u_min, mixer.u_max
+    plant = Plant.from_scenario(scenario)
+    rotors, speed = plant.rotors, plant.rotor_speed  # the simulated rotors, at t_0
     N1 = len(stamps)
     log = {k: np.zeros((N1,) + s) for k, s in LOG_FIELDS.items()}
     for k, t_ns in enumerate(stamps):
@@ -255,7 +258,12 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
         f, tau = cv.wrench_from_msg(first['wrench_cmd'][t_ns][1])
         omega = cv.rotor_speeds_from_msg(first['rotor_cmd'][t_ns][1])
         w2 = omega ** 2
-        f_app, tau_app = mixer.wrench_from_omega_sq(w2)
+        if rotors is None:
+            f_app, tau_app, speed_k = f, tau, np.full(4, np.nan)
+        else:
+            speed_k = speed
+            speed, w_mean = rotors.step(speed, *w2.tolist())
+            f_app, *tau_app = rotors.wrench(*w_mean)
         w2_unsat = mixer.K_inv @ np.array([f, tau[0], tau[1], tau[2]])
         at_limit = np.any(np.isclose(w2, lo, rtol=1e-9, atol=0.0) |
                           np.isclose(w2, hi, rtol=1e-9, atol=0.0))
@@ -266,6 +274,7 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
             'R_d': target.R_d, 'Omega_d': target.Omega_d, 'dOmega_d': target.dOmega_d,
             'phi_c': target.phi_c, 'f_cmd': f, 'tau_cmd': tau, 'f_applied': f_app,
             'tau_applied': tau_app, 'rotor_speed': omega, 'omega_sq_unsat': w2_unsat,
+            'rotor_speed_plant': speed_k,
             'saturated': float(at_limit or np.any(w2_unsat < lo) or np.any(w2_unsat > hi)),
             'Phi': principal_angle(Q), 'omega_err': omega_err, 'pos_err': state.b - ref.b,
             'vel_err': state.v - ref.v, 's_d_branch': np.nan,
@@ -342,5 +351,6 @@ def analyze_bag(bag, out_dir, scenario=None, namespace: str | None = None,
     (out / 'metrics.json').write_text(json.dumps(metrics, indent=2, sort_keys=True) + '\n')
     (out / 'bag_info.json').write_text(json.dumps(info, indent=2, sort_keys=True) + '\n')
     if plots:
-        write_figures(log, out, title=f'({Path(bag).name})', waypoints_ned=wps)
+        write_figures(log, out, title=f'({Path(bag).name})', waypoints_ned=wps,
+                      rotor_band=(sc.vehicle.rotor.omega_min, sc.vehicle.rotor.omega_max))
     return metrics

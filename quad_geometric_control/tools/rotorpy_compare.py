@@ -18,7 +18,7 @@ the reference, and time each step with ``perf_counter_ns`` (medians):
 * **ours**: the paper's helix scenario (config/paper_helix.yaml: m = 4.34 kg, NED, from its
   initial state 1.2 m off the reference, as in the paper) with the implicit LGVI,
   ``Stages.control`` (guidance sample + eq. 17–21 + eq. 32 + eq. 44, fast path) and
-  ``LGVI.step`` (eq. 45).
+  ``Plant.step`` (core/plant: the scenario's actuators, then the LGVI step, eq. 45).
 
 The vehicles and gains differ, so the tracking errors printed alongside only show that
 both loops fly the course; the figure compared is time per closed-loop step.
@@ -99,27 +99,29 @@ def rotorpy_step_cost(steps: int) -> dict:
 
 
 def ours_step_cost(steps: int, scenario: str | None = None) -> dict:
-    """Our fast stages + implicit LGVI for ``steps`` steps of the paper's helix at h = 0.01 s;
-    the same figures as :func:`rotorpy_step_cost`."""
+    """Our fast stages + the plant (core/plant ``Plant``: the scenario's actuators, implicit
+    LGVI) for ``steps`` steps of the paper's helix at h = 0.01 s; the same figures as
+    :func:`rotorpy_step_cost`."""
     from ..core.closed_loop import build_stages, initial_state
     from ..core.params import load_scenario
+    from ..core.plant.vehicle import Plant
     path = scenario or str(Path(__file__).resolve().parents[2] / 'config' / 'paper_helix.yaml')
     sc = load_scenario(path)
     sc = replace(sc, sim=replace(sc.sim, h=H, integrator='implicit'))
     st = build_stages(sc)
-    state = initial_state(sc)
+    plant = Plant.from_scenario(sc, initial_state(sc))
     clk = time.perf_counter_ns
     ctl, veh, err2 = [], [], 0.0
     for k in range(steps):
-        state = replace(state, t=k * H)
+        state = plant.odometry
         t0 = clk()
-        _, _, _, _, mix = st.control(state)
+        _, _, f, tau, mix = st.control(state)
         t1 = clk()
-        state = st.plant.step(state, mix.f, mix.tau)
+        plant.step(f, tau, mix.omega_sq)
         t2 = clk()
         ctl.append(t1 - t0)
         veh.append(t2 - t1)
-        err2 += float(np.sum((state.b - st.trajectory.sample(state.t).b) ** 2))
+        err2 += float(np.sum((plant.state.b - st.trajectory.sample(plant.state.t).b) ** 2))
     ctl, veh = np.array(ctl) / 1e3, np.array(veh) / 1e3
     return {'step_us': float(np.median(ctl + veh)), 'controller_us': float(np.median(ctl)),
             'plant_us': float(np.median(veh)), 'rms_pos_err_m': math.sqrt(err2 / steps)}

@@ -66,7 +66,8 @@ def main(argv=None) -> int:
     metrics['realtime_factor'] = realtime_factor(elapsed, sc)
     write_results(out, log, metrics)
     if not args.no_plots:
-        write_figures(log, out, title=f'({sc.name})')
+        write_figures(log, out, title=f'({sc.name})',
+                      rotor_band=(sc.vehicle.rotor.omega_min, sc.vehicle.rotor.omega_max))
     print(json.dumps({k: metrics[k] for k in ('final_position_error_m', 'max_thrust_N',
                                               'max_torque_Nm', 't_attitude_0p1deg_s',
                                               'realtime_factor')}))

@@ -2,9 +2,10 @@
 
 Everything here acts on the *simulated world*, never on the controllers: the scenario's
 ``vehicle.*`` parameters are the model the controllers use, and this module decides how
-the simulated vehicle and its odometry differ from that model. The offline loop
-(:func:`core.closed_loop.run_closed_loop`) and the simulator node apply the same objects,
-built from the same ``simulator`` parameters, so a graph run still equals the offline run.
+the simulated vehicle and its odometry differ from that model. The one plant
+(core/plant/vehicle.py) applies these objects, built from the ``simulator`` parameters,
+for every user — offline loop, batch fleet, simulator node — so a graph run still equals
+the offline run.
 
 Pieces (all OFF by default; parameters in ``core/params.py`` SCHEMA, group ``simulator``):
 
@@ -23,7 +24,8 @@ Pieces (all OFF by default; parameters in ``core/params.py`` SCHEMA, group ``sim
   model, dimensionless): the simulated vehicle has m·s_m and diag(J)·s_J while the
   controllers keep ``vehicle.*``. ``model_error.rotor_speed_max`` (rad/s, 0 = off): the
   plant's rotors cannot exceed this (a weak motor or a low battery the mixer does not
-  know about); the commanded speeds are clipped before K ω̄² (eq. 44).
+  know about): it lowers the top of the simulated rotors' speed band (core/plant/rotors.py,
+  ``vehicle.plant_rotor_params``); it needs ``vehicle.actuators: rotors``.
   Rotor limits *known* to the controller are ``vehicle.rotor_speed_min/max`` (the mixer
   saturates by priority, core/mixer.py); a scenario overrides them there.
 * **Odometry noise** ``odom_noise.{position,velocity,attitude,rate}_std`` (m, m/s, rad,
@@ -50,7 +52,7 @@ from ..types import RigidBodyState
 
 __all__ = [
     'DisturbanceConfig', 'GustField', 'WrenchDisturbance', 'OdometryModel',
-    'make_generators', 'add_odometry_noise', 'plant_mass_inertia', 'clip_rotor_speeds',
+    'make_generators', 'add_odometry_noise', 'plant_mass_inertia',
     'config_from_flat', 'GUST_COMPONENTS',
 ]
 
@@ -245,15 +247,6 @@ def plant_mass_inertia(mass: float, J, cfg: DisturbanceConfig):
     diagonal of a diagonal J scaled by s_J (kg, kg·m²)."""
     S = np.diag(np.sqrt(np.asarray(cfg.inertia_scale, dtype=float)))
     return float(mass) * cfg.mass_scale, S @ np.asarray(J, dtype=float) @ S
-
-
-def clip_rotor_speeds(omega, cfg: DisturbanceConfig) -> np.ndarray:
-    """Rotor speeds the plant can actually reach (rad/s): clipped to
-    ``model_error.rotor_speed_max`` when that is set (> 0)."""
-    omega = np.asarray(omega, dtype=float)
-    if cfg.rotor_speed_max > 0.0:
-        return np.minimum(omega, cfg.rotor_speed_max)
-    return omega
 
 
 @dataclass

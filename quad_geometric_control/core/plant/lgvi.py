@@ -28,10 +28,11 @@ increment X = F − I (R_{k+1} = R_k + R_k X_k), the Newton tolerance is relativ
 |h J Ω|, and Ω = J⁻¹(J Ω) is recovered by division rather than by a rounded J⁻¹ (each of
 the three alternatives left a measurable secular drift of 1e-13…5e-11 over 1e4 steps).
 
-Everything here is pure numpy / Python floats; no ROS imports. The single-vehicle path
-is written out in scalar arithmetic because numpy's generic routines cost several µs
-per call on 3-vectors (STYLE.md habit 7); :meth:`LGVI.step_wrench_batch` is the
-vectorised path over N vehicles and is tested against :meth:`LGVI.step`.
+Everything here is pure numpy / Python floats; no ROS imports. Two forms of one step
+stand side by side in :class:`LGVI`: :meth:`LGVI.step`, one vehicle in scalar arithmetic
+(numpy's generic routines cost several µs per call on 3-vectors, STYLE.md habit 7), and
+:meth:`LGVI.step_batch`, N vehicles in structure-of-arrays layout — the kernel the batch
+fleet runs (core/plant/vehicle.py ``BatchPlant``) — tested against the scalar step.
 """
 from __future__ import annotations
 
@@ -361,9 +362,12 @@ class LGVI:
         self._j = (J[0, 0], J[0, 1], J[0, 2], J[1, 1], J[1, 2], J[2, 2])
         self._2j = tuple(2.0 * x for x in self._j)
         self._ldl = _ldl_constants(J)
+        # (3, 1) column of a diagonal J for the batch kernel, None otherwise
+        self._jdiag = (np.diag(J).copy()[:, None]
+                       if J[0, 1] == 0.0 and J[0, 2] == 0.0 and J[1, 2] == 0.0 else None)
         self._implicit = method == 'implicit'
-        #: Newton updates used by the last implicit step (max over vehicles for the
-        #: batch path); 0 for the explicit method.
+        #: Newton updates used by the last implicit step (for :meth:`step_batch` the
+        #: common count until every vehicle converged); 0 for the explicit method.
         self.last_newton_iterations = 0
 
     def __repr__(self) -> str:
@@ -371,7 +375,7 @@ class LGVI:
                 f'method={self.method!r})')
 
     def step(self, state: RigidBodyState, f, tau, force_ext_ned=None,
-             torque_ext_frd=None) -> RigidBodyState:
+             torque_ext_frd=None, t_next: float | None = None) -> RigidBodyState:
         """Advance one step h by eq. (45).
 
         Parameters
@@ -383,6 +387,8 @@ class LGVI:
         force_ext_ned : optional (3,) external force, inertial NED, N; enters the
             translational equation as + h R_{k+1}ᵀ force_ext_ned.
         torque_ext_frd : optional (3,) external torque, body FRD, N·m; enters as + h τ_ext.
+        t_next : time stamp of the result, s (default ``state.t + h``; a caller that counts
+            steps passes (k + 1) h, which accumulates no round-off).
 
         Returns
         -------
@@ -470,128 +476,260 @@ class LGVI:
             b=np.array((b0 + h * v0, b1 + h * v1, b2 + h * v2)),
             v=np.array((v0 + a0, v1 + a1, v2 + a2)),
             Omega=np.array((o0, o1, o2)),
-            t=state.t + h,
+            t=state.t + h if t_next is None else t_next,
         )
 
-    def step_wrench_batch(self, R, b, v, Omega, f, tau, force_ext_ned=None,
-                          torque_ext_frd=None):
-        """Eq. (45) for N vehicles at once (same constants), vectorised over the first axis.
+    def step_batch(self, R, b, v, W, f, tau, ws, out, force_ext_ned=None,
+                   torque_ext_frd=None):
+        """Eq. (45) for N vehicles at once — the batch fleet's kernel (:meth:`step`'s twin).
 
-        Parameters
-        ----------
-        R : (N, 3, 3) body FRD → NED; b : (N, 3) NED m; v : (N, 3) inertial NED m/s;
-        Omega : (N, 3) body FRD rad/s; f : (N,) thrust along −b3, N; tau : (N, 3) body
-        torque, N·m; force_ext_ned, torque_ext_frd : optional (N, 3) as in :meth:`step`.
+        Structure of arrays: R (3, 3, N) body FRD → NED; b (3, N) NED m; v (3, N) inertial
+        NED m/s; W (3, N) body FRD rad/s; f (N,) thrust along −b3, N; tau (3, N) body FRD
+        N·m; force_ext_ned (3,) or (3, N) N, torque_ext_frd (3,) or (3, N) N·m, optional,
+        as in :meth:`step`. ``ws``: the caller's work arrays — an object whose ``s(name)``,
+        ``v(name)``, ``m(name)`` return a reused (N,), (3, N), (3, 3, N) float64 buffer
+        (core/batch.py ``_Scratch``, 64-byte aligned); ``out``: (R, b, v, W) arrays of the
+        input shapes the new state is written to (they must not alias the inputs).
 
-        Returns
-        -------
-        (R, b, v, Omega) at t_{k+1}, new arrays of the same shapes. The implicit Newton
-        iteration runs on all vehicles together until every one has converged;
-        :attr:`last_newton_iterations` is that common count. Agrees with :meth:`step`
-        to ~1e-15 (measured max 4e-16 on 1000 random states). Cost ≈ 1.6 µs per vehicle
-        at N = 1000 (≈ 0.3 ms fixed overhead per call).
+        Returns a (N,) bool mask of the vehicles whose implicit Newton solve did not
+        converge within ``newton_max_iter`` (their new state is not meaningful); the
+        iteration runs until every vehicle has converged, the ones that have stay put, and
+        :attr:`last_newton_iterations` is that common count.
+
+        The operations are those of :meth:`step`, component by component; a diagonal J
+        (every scenario: ``vehicle.inertia_diag``) takes the Newton iteration without its
+        zero products, in ``ws`` with ``out=``; any other J the written-out formulas on
+        numpy temporaries. The translational rows add gravity after the thrust term, so
+        v agrees with :meth:`step` to round-off rather than bit for bit (tested).
         """
-        R = self._batch_array(R, 'R', (3, 3))
-        n = R.shape[0]
-        b = self._batch_array(b, 'b', (3,), n)
-        v = self._batch_array(v, 'v', (3,), n)
-        W = self._batch_array(Omega, 'Omega', (3,), n)
-        fk = self._batch_array(f, 'f', (), n)
-        T = self._batch_array(tau, 'tau', (3,), n)
+        h, m = self.h, self.mass
+        mul, add, sub = np.multiply, np.add, np.subtract
+        n = W.shape[1]
+        Rn, bn, vn, Wn = out
+        diag = self._jdiag is not None
+        p = mul(self._jdiag, W, out=ws.v('p')) if diag else self.J @ W
         if torque_ext_frd is not None:
-            T = T + self._batch_array(torque_ext_frd, 'torque_ext_frd', (3,), n)
-        h, J = self.h, self.J
-
-        P = W @ J  # Π = J Ω per row (J symmetric)
-        if self._implicit:
-            X = self._cayley_increment_batch(self._newton_batch(h * P, 0.5 * h * W))
+            tau = add(tau, np.reshape(torque_ext_frd, (3, -1)), out=ws.v('tau_ext'))
+        failed = np.zeros(n, dtype=bool)
+        X = ws.m('X')
+        if self._implicit and diag:
+            # G and its Jacobian without the zero products; the nine products f_i a_j of
+            # the residual are the ones the Jacobian needs (f_i a_j = a_j f_i)
+            m00, _, _, m11, _, m22 = self._2j
+            A = mul(h, p, out=ws.v('a'))
+            a0, a1, a2 = A
+            F, Fn = ws.v('f'), ws.v('fn')
+            mul(0.5 * h, W, out=F)
+            t, u = ws.s('t'), ws.s('u')
+            tol = np.abs(a0, out=ws.s('tol'))
+            np.maximum(tol, np.abs(a1, out=t), out=tol)
+            np.maximum(tol, np.abs(a2, out=t), out=tol)
+            tol *= self.newton_tol
+            active = np.ones(n, dtype=bool)
+            it = 0
+            S, gmax = ws.s('S'), ws.s('gmax')
+            P00, P11, P22 = ws.s('P00'), ws.s('P11'), ws.s('P22')
+            Q01, Q02, Q10, Q12, Q20, Q21 = (ws.s('Q01'), ws.s('Q02'), ws.s('Q10'), ws.s('Q12'),
+                                            ws.s('Q20'), ws.s('Q21'))
+            G0, G1, G2 = ws.s('G0'), ws.s('G1'), ws.s('G2')
+            D00, D11, D22 = ws.s('D00'), ws.s('D11'), ws.s('D22')
+            C00, C01, C02, DET = ws.s('C00'), ws.s('C01'), ws.s('C02'), ws.s('DET')
+            while True:
+                f0, f1, f2 = F
+                # s = f0 a0 + f1 a1 + f2 a2
+                mul(f0, a0, out=P00)
+                mul(f1, a1, out=P11)
+                mul(f2, a2, out=P22)
+                add(P00, P11, out=S)
+                S += P22
+                # g0 = a0 + a1 f2 − a2 f1 + f0 (s − m00), and cyclically
+                mul(a1, f2, out=Q21)
+                mul(a2, f1, out=Q12)
+                mul(a2, f0, out=Q02)
+                mul(a0, f2, out=Q20)
+                mul(a0, f1, out=Q10)
+                mul(a1, f0, out=Q01)
+                for G, a_, qp, qm, fi, mii in ((G0, a0, Q21, Q12, f0, m00),
+                                                (G1, a1, Q02, Q20, f1, m11),
+                                                (G2, a2, Q10, Q01, f2, m22)):
+                    add(a_, qp, out=G)
+                    G -= qm
+                    sub(S, mii, out=t)
+                    t *= fi
+                    G += t
+                # ‖G‖_∞ ≤ tol (a NaN residual never converges, as in _newton_cayley)
+                np.abs(G0, out=gmax)
+                np.maximum(gmax, np.abs(G1, out=t), out=gmax)
+                np.maximum(gmax, np.abs(G2, out=t), out=gmax)
+                active &= ~(gmax <= tol)
+                if not active.any():
+                    break
+                if it >= self.newton_max_iter:
+                    failed = active.copy()
+                    break
+                # Jacobian: d_ii = s + f_i a_i − m_ii; off-diagonal in place of the products
+                add(S, P00, out=D00)
+                D00 -= m00
+                add(S, P11, out=D11)
+                D11 -= m11
+                add(S, P22, out=D22)
+                D22 -= m22
+                d00, d11, d22 = D00, D11, D22
+                d01 = sub(Q01, a2, out=Q01)
+                d02 = add(Q02, a1, out=Q02)
+                d10 = add(Q10, a2, out=Q10)
+                d12 = sub(Q12, a0, out=Q12)
+                d20 = sub(Q20, a1, out=Q20)
+                d21 = add(Q21, a0, out=Q21)
+                mul(d11, d22, out=C00)
+                C00 -= mul(d12, d21, out=t)
+                mul(d02, d21, out=C01)
+                C01 -= mul(d01, d22, out=t)
+                mul(d01, d12, out=C02)
+                C02 -= mul(d02, d11, out=t)
+                mul(d00, C00, out=DET)
+                DET += mul(d10, C01, out=t)
+                DET += mul(d20, C02, out=t)
+                with np.errstate(divide='ignore', invalid='ignore'):
+                    k = np.where(active, np.divide(-1.0, DET, out=t), 0.0)  # converged stay
+                n0, n1, n2 = Fn
+                # n0 = f0 + k (c00 g0 + c01 g1 + c02 g2)
+                mul(C00, G0, out=n0)
+                n0 += mul(C01, G1, out=t)
+                n0 += mul(C02, G2, out=t)
+                n0 *= k
+                add(f0, n0, out=n0)
+                # n1 = f1 + k ((d12 d20 − d10 d22) g0 + (d00 d22 − d02 d20) g1
+                #              + (d02 d10 − d00 d12) g2), n2 likewise
+                for nn, fi, terms in (
+                        (n1, f1, ((d12, d20, d10, d22, G0), (d00, d22, d02, d20, G1),
+                                  (d02, d10, d00, d12, G2))),
+                        (n2, f2, ((d10, d21, d11, d20, G0), (d01, d20, d00, d21, G1),
+                                  (d00, d11, d01, d10, G2)))):
+                    for j, (x1, y1, x2, y2, G) in enumerate(terms):
+                        dst = nn if j == 0 else u
+                        mul(x1, y1, out=dst)
+                        dst -= mul(x2, y2, out=t)
+                        dst *= G
+                        if j:
+                            nn += u
+                    nn *= k
+                    add(fi, nn, out=nn)
+                F, Fn = Fn, F
+                it += 1
+            self.last_newton_iterations = it
+            f0, f1, f2 = F
+            # _cayley_increment: X = k2 (f^ + f^f^), k2 = 2/(1 + fᵀf)
+            q00, q11, q22 = mul(f0, f0, out=P00), mul(f1, f1, out=P11), mul(f2, f2, out=P22)
+            t2 = add(q00, q11, out=S)
+            t2 += q22
+            k2 = add(1.0, t2, out=gmax)
+            np.divide(2.0, k2, out=k2)
+            s01, s02, s12 = mul(f0, f1, out=Q01), mul(f0, f2, out=Q02), mul(f1, f2, out=Q12)
+            for (i, j), (x, op, y) in zip(
+                    ((0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2), (2, 0), (2, 1), (2, 2)),
+                    ((q00, sub, t2), (s01, sub, f2), (s02, add, f1), (s01, add, f2),
+                     (q11, sub, t2), (s12, sub, f0), (s02, sub, f1), (s12, add, f0),
+                     (q22, sub, t2))):
+                op(x, y, out=X[i, j])
+                X[i, j] *= k2
+        elif self._implicit:
+            # any J: _newton_cayley written out on numpy temporaries
+            m00, m01, m02, m11, m12, m22 = self._2j
+            a0, a1, a2 = h * p
+            f0, f1, f2 = 0.5 * h * W
+            tol = self.newton_tol * np.maximum(np.maximum(np.abs(a0), np.abs(a1)), np.abs(a2))
+            active = np.ones(n, dtype=bool)
+            it = 0
+            while True:
+                s = f0 * a0 + f1 * a1 + f2 * a2
+                g0 = a0 + a1 * f2 - a2 * f1 + f0 * s - (m00 * f0 + m01 * f1 + m02 * f2)
+                g1 = a1 + a2 * f0 - a0 * f2 + f1 * s - (m01 * f0 + m11 * f1 + m12 * f2)
+                g2 = a2 + a0 * f1 - a1 * f0 + f2 * s - (m02 * f0 + m12 * f1 + m22 * f2)
+                gmax = np.abs(g0)
+                np.maximum(gmax, np.abs(g1), out=gmax)
+                np.maximum(gmax, np.abs(g2), out=gmax)
+                active &= ~(gmax <= tol)
+                if not active.any():
+                    break
+                if it >= self.newton_max_iter:
+                    failed = active.copy()
+                    break
+                d00 = s + f0 * a0 - m00
+                d11 = s + f1 * a1 - m11
+                d22 = s + f2 * a2 - m22
+                d01 = f0 * a1 - a2 - m01
+                d02 = f0 * a2 + a1 - m02
+                d10 = f1 * a0 + a2 - m01
+                d12 = f1 * a2 - a0 - m12
+                d20 = f2 * a0 - a1 - m02
+                d21 = f2 * a1 + a0 - m12
+                c00 = d11 * d22 - d12 * d21
+                c01 = d02 * d21 - d01 * d22
+                c02 = d01 * d12 - d02 * d11
+                det = d00 * c00 + d10 * c01 + d20 * c02
+                with np.errstate(divide='ignore', invalid='ignore'):
+                    k = np.where(active, -1.0 / det, 0.0)  # converged vehicles stay put
+                n0 = f0 + k * (c00 * g0 + c01 * g1 + c02 * g2)
+                n1 = f1 + k * ((d12 * d20 - d10 * d22) * g0 + (d00 * d22 - d02 * d20) * g1
+                               + (d02 * d10 - d00 * d12) * g2)
+                n2 = f2 + k * ((d10 * d21 - d11 * d20) * g0 + (d01 * d20 - d00 * d21) * g1
+                               + (d00 * d11 - d01 * d10) * g2)
+                f0, f1, f2 = n0, n1, n2
+                it += 1
+            self.last_newton_iterations = it
+            q00, q11, q22 = f0 * f0, f1 * f1, f2 * f2
+            t2 = q00 + q11 + q22
+            k2 = 2.0 / (1.0 + t2)
+            s01, s02, s12 = f0 * f1, f0 * f2, f1 * f2
+            for (i, j), val in zip(((0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2), (2, 0),
+                                    (2, 1), (2, 2)),
+                                   (q00 - t2, s01 - f2, s02 + f1, s01 + f2, q11 - t2, s12 - f0,
+                                    s02 - f1, s12 + f0, q22 - t2)):
+                np.multiply(k2, val, out=X[i, j])
         else:
-            X = self._rodrigues_increment_batch(h * W)
+            # the paper's F_k = exp(hΩ^): _rodrigues_increment, component-wise
             self.last_newton_iterations = 0
-
-        Rn = R + R @ X  # R_k F_k with F_k = I + X_k
-        acc = (-(h / self.mass) * fk)[:, None] * Rn[:, :, 2]
-        acc[:, 2] += h * self.g
+            p0, p1, p2 = h * W
+            th2 = p0 * p0 + p1 * p1 + p2 * p2
+            small = th2 < 1e-12
+            safe = np.where(small, 1.0, th2)
+            th = np.sqrt(safe)
+            ca = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
+            cb = np.where(small, 0.5 - th2 / 24.0, 2.0 * np.sin(0.5 * th) ** 2 / safe)
+            X[0, 0], X[0, 1], X[0, 2] = cb * (p0 * p0 - th2), -ca * p2 + cb * p0 * p1, \
+                ca * p1 + cb * p0 * p2
+            X[1, 0], X[1, 1], X[1, 2] = ca * p2 + cb * p0 * p1, cb * (p1 * p1 - th2), \
+                -ca * p0 + cb * p1 * p2
+            X[2, 0], X[2, 1], X[2, 2] = -ca * p1 + cb * p0 * p2, ca * p0 + cb * p1 * p2, \
+                cb * (p2 * p2 - th2)
+        # R_{k+1} = R + R X; v_{k+1} = v − (h f/m) R_{k+1} e3 + h g e3 (+ h F_ext/m);
+        # b_{k+1} = b + h v
+        add(R, np.einsum('ikn,kjn->ijn', R, X, out=ws.m('RX')), out=Rn)
+        t = ws.s('t')
+        mul(h, f, out=t)
+        t /= m
+        sub(v, mul(t, Rn[:, 2], out=vn), out=vn)
+        vn[2] += h * self.g
         if force_ext_ned is not None:
-            acc += (h / self.mass) * self._batch_array(force_ext_ned, 'force_ext_ned', (3,), n)
-        Q = P + (np.einsum('nji,nj->ni', X, P) + h * T)  # F_kᵀ Π_k + h τ_k
+            vn += (h / m) * np.reshape(force_ext_ned, (3, -1))
+        mul(h, v, out=bn)
+        add(b, bn, out=bn)
+        # Π_{k+1} = p + (Xᵀp + h τ), then Ω_{k+1} = J⁻¹Π by the elimination constants
+        q = np.einsum('kjn,kn->jn', X, p, out=ws.v('q'))
+        q += mul(h, tau, out=ws.v('htau'))
+        add(p, q, out=q)
         l10, l20, l21, u01, u02, u11, u12, u22, u00 = self._ldl
-        y1 = Q[:, 1] - l10 * Q[:, 0]
-        Wn = np.empty_like(Q)
-        Wn[:, 2] = (Q[:, 2] - l20 * Q[:, 0] - l21 * y1) / u22
-        Wn[:, 1] = (y1 - u12 * Wn[:, 2]) / u11
-        Wn[:, 0] = (Q[:, 0] - u01 * Wn[:, 1] - u02 * Wn[:, 2]) / u00
-        return Rn, b + h * v, v + acc, Wn
-
-    # -- batch helpers ---------------------------------------------------------------
-
-    @staticmethod
-    def _batch_array(x, name, tail, n=None):
-        try:
-            a = np.asarray(x, dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f'{name} must be a numeric array') from None
-        if a.ndim != 1 + len(tail) or a.shape[1:] != tail or (n is not None and a.shape[0] != n):
-            want = ('N',) + tail if n is None else (n,) + tail
-            raise ValueError(f'{name} must have shape {want}, got {a.shape}')
-        if not np.all(np.isfinite(a)):
-            bad = np.flatnonzero(~np.all(np.isfinite(a.reshape(a.shape[0], -1)), axis=1))
-            raise ValueError(f'{name} must be finite (non-finite rows {bad[:10].tolist()})')
-        return a
-
-    def _newton_batch(self, A, Fv):
-        """Vectorised :func:`_newton_cayley`: A = hΠ (N, 3), initial Cayley vectors Fv."""
-        J = self.J
-        tol = self.newton_tol * np.max(np.abs(A), axis=1)
-        eye = np.eye(3)
-        Ahat = np.zeros(A.shape + (3,))
-        Ahat[:, 0, 1], Ahat[:, 0, 2] = -A[:, 2], A[:, 1]
-        Ahat[:, 1, 0], Ahat[:, 1, 2] = A[:, 2], -A[:, 0]
-        Ahat[:, 2, 0], Ahat[:, 2, 1] = -A[:, 1], A[:, 0]
-        base = Ahat - 2.0 * J
-        it = 0
-        while True:
-            s = np.sum(Fv * A, axis=1)
-            G = A + np.cross(A, Fv) + Fv * s[:, None] - 2.0 * (Fv @ J)
-            res = np.max(np.abs(G), axis=1)
-            if np.all(res <= tol):
-                self.last_newton_iterations = it
-                return Fv
-            if it >= self.newton_max_iter or not np.all(np.isfinite(res)):
-                worst = int(np.argmax(np.where(np.isfinite(res), res, np.inf)))
-                raise RuntimeError(
-                    f'LGVI batch Newton solve for F did not converge after {it} iterations: '
-                    f'max residual {res[worst]:.3e} (vehicle {worst}) > tolerance '
-                    f'{tol[worst]:.3e}; reduce h or check J')
-            D = base + s[:, None, None] * eye + Fv[:, :, None] * A[:, None, :]
-            Fv = Fv - np.linalg.solve(D, G[:, :, None])[:, :, 0]
-            it += 1
-
-    @staticmethod
-    def _cayley_increment_batch(Fv):
-        """X = F − I = 2 (f^ + f^ f^)/(1 + fᵀf) per row of Fv (N, 3) → (N, 3, 3)."""
-        t2 = np.sum(Fv * Fv, axis=1)
-        S = Fv[:, :, None] * Fv[:, None, :] - t2[:, None, None] * np.eye(3)
-        S[:, 0, 1] -= Fv[:, 2]
-        S[:, 0, 2] += Fv[:, 1]
-        S[:, 1, 0] += Fv[:, 2]
-        S[:, 1, 2] -= Fv[:, 0]
-        S[:, 2, 0] -= Fv[:, 1]
-        S[:, 2, 1] += Fv[:, 0]
-        return (2.0 / (1.0 + t2))[:, None, None] * S
-
-    @staticmethod
-    def _rodrigues_increment_batch(Pv):
-        """X = exp(p^) − I = a p^ + b p^ p^ per row of Pv (N, 3) → (N, 3, 3)."""
-        th2 = np.sum(Pv * Pv, axis=1)
-        small = th2 < 1e-12
-        safe = np.where(small, 1.0, th2)
-        th = np.sqrt(safe)
-        a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
-        bb = np.where(small, 0.5 - th2 / 24.0, 2.0 * np.sin(0.5 * th) ** 2 / safe)
-        K = np.zeros(Pv.shape + (3,))
-        K[:, 0, 1], K[:, 0, 2] = -Pv[:, 2], Pv[:, 1]
-        K[:, 1, 0], K[:, 1, 2] = Pv[:, 2], -Pv[:, 0]
-        K[:, 2, 0], K[:, 2, 1] = -Pv[:, 1], Pv[:, 0]
-        K2 = Pv[:, :, None] * Pv[:, None, :] - th2[:, None, None] * np.eye(3)
-        return a[:, None, None] * K + bb[:, None, None] * K2
+        y1, u = ws.s('y1'), ws.s('u')
+        sub(q[1], mul(l10, q[0], out=u), out=y1)
+        # Wn[2] = (q2 − l20 q0 − l21 y1)/u22, Wn[1] = (y1 − u12 Wn[2])/u11,
+        # Wn[0] = (q0 − u01 Wn[1] − u02 Wn[2])/u00
+        sub(q[2], mul(l20, q[0], out=u), out=Wn[2])
+        Wn[2] -= mul(l21, y1, out=u)
+        Wn[2] /= u22
+        sub(y1, mul(u12, Wn[2], out=u), out=Wn[1])
+        Wn[1] /= u11
+        sub(q[0], mul(u01, Wn[1], out=u), out=Wn[0])
+        Wn[0] -= mul(u02, Wn[2], out=u)
+        Wn[0] /= u00
+        return failed
