@@ -17,8 +17,17 @@ Keys (exactly as DESIGN.md §8 defines them):
   applied to the command, before saturation; negative means infeasible).
 * ``steps``, ``h_s``, ``T_s``.
 
-Extra keys: applied (post-mixer) thrust/torque extremes, saturated fraction, RMS/max
-attitude and angular-velocity errors.
+Extra keys: applied thrust/torque extremes (what the plant's actuators produced: the
+command itself with ideal actuators), RMS/max attitude and angular-velocity errors, and the
+mixer's feasibility:
+
+* ``infeasible_mix_fraction`` / ``infeasible_mix_fraction_after_transient`` — fraction of
+  samples (all; t ≥ ``transient_s``) whose eq. (44) command K⁻¹[f, τ] leaves the rotors'
+  band [ω_min², ω_max²]: what the mixer had to change. With ``vehicle.actuators: rotors``
+  the rotors got the changed command; with ``ideal`` nothing was clipped, this counts what
+  real rotors could not have flown.
+* ``saturated_fraction`` — the same samples under their rotor-side name;
+  ``infeasible_rotor_fraction`` — those asking for some ω̄² < 0 (a rotor turning backwards).
 """
 from __future__ import annotations
 
@@ -85,7 +94,10 @@ def compute_metrics(t, pos_err, Phi, f_cmd, tau_cmd, omega_sq_unsat, h, steps,
     if tau_applied is not None:
         m['max_torque_applied_Nm'] = float(np.max(np.linalg.norm(tau_applied, axis=1)))
     if saturated is not None:
-        m['saturated_fraction'] = float(np.mean(saturated))
+        sat = np.asarray(saturated, dtype=float)
+        m['saturated_fraction'] = float(np.mean(sat))
+        m['infeasible_mix_fraction'] = m['saturated_fraction']
+        m['infeasible_mix_fraction_after_transient'] = float(np.mean(sat[after]))
     if omega_err is not None:
         oe = np.linalg.norm(np.asarray(omega_err, dtype=float), axis=1)
         m['max_angular_velocity_error_after_transient_rad_s'] = float(np.max(oe[after]))
