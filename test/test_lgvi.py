@@ -359,8 +359,8 @@ def _soa_step(lg, R, b, v, W, f, tau, fe=None, te=None):
     return np.transpose(Rn, (2, 0, 1)), bn.T, vn.T, Wn.T, failed
 
 
-@pytest.mark.parametrize('method', ['implicit', 'explicit'])
-@pytest.mark.parametrize('J_kind', ['paper', 'full'])
+@pytest.mark.parametrize('method, J_kind', [('implicit', 'paper'), ('explicit', 'paper'),
+                                            ('explicit', 'full')])
 def test_batch_equals_single_step(method, J_kind):
     """Every vehicle of the SoA kernel equals LGVI.step to round-off: the same operations,
     summed in another order in places (einsum's R X, gravity after the thrust term), so a
@@ -391,6 +391,14 @@ def test_batch_equals_single_step(method, J_kind):
             assert np.max(np.abs(got - want)) < 1e-12
     assert it_batch == max(its)
     assert np.max(np.abs(np.einsum('nji,njk->nik', Rb, Rb) - np.eye(3))) < 1e-14
+
+
+def test_batch_implicit_solve_needs_a_diagonal_inertia():
+    """Every scenario's J is diagonal (vehicle.inertia_diag); a full J is the scalar step's."""
+    lg = LGVI(MASS, _full_inertia(np.random.default_rng(1)), 0.01)
+    z = np.zeros((2, 3))
+    with pytest.raises(ValueError, match='diagonal J'):
+        _soa_step(lg, np.repeat(np.eye(3)[None], 2, axis=0), z, z, z, np.ones(2), z)
 
 
 def test_batch_marks_the_vehicles_whose_solve_fails():

@@ -496,23 +496,27 @@ class LGVI:
         iteration runs until every vehicle has converged, the ones that have stay put, and
         :attr:`last_newton_iterations` is that common count.
 
-        The operations are those of :meth:`step`, component by component; a diagonal J
-        (every scenario: ``vehicle.inertia_diag``) takes the Newton iteration without its
-        zero products, in ``ws`` with ``out=``; any other J the written-out formulas on
-        numpy temporaries. The translational rows add gravity after the thrust term, so
-        v agrees with :meth:`step` to round-off rather than bit for bit (tested).
+        The operations are those of :meth:`step`, component by component, in ``ws`` with
+        ``out=``. The implicit solve is written for a diagonal J — every scenario's
+        (``vehicle.inertia_diag``), so the zero products are left out; a full J is the
+        scalar step's (ValueError here). The explicit F_k takes any J. The sums are formed
+        in another order in places (einsum's R X, gravity after the thrust term), so the
+        result agrees with :meth:`step` to round-off rather than bit for bit (tested).
         """
         h, m = self.h, self.mass
         mul, add, sub = np.multiply, np.add, np.subtract
         n = W.shape[1]
         Rn, bn, vn, Wn = out
         diag = self._jdiag is not None
+        if self._implicit and not diag:
+            raise ValueError('LGVI.step_batch: the implicit solve needs a diagonal J '
+                             f'(vehicle.inertia_diag), got {self.J.tolist()}; use step()')
         p = mul(self._jdiag, W, out=ws.v('p')) if diag else self.J @ W
         if torque_ext_frd is not None:
             tau = add(tau, np.reshape(torque_ext_frd, (3, -1)), out=ws.v('tau_ext'))
         failed = np.zeros(n, dtype=bool)
         X = ws.m('X')
-        if self._implicit and diag:
+        if self._implicit:
             # G and its Jacobian without the zero products; the nine products f_i a_j of
             # the residual are the ones the Jacobian needs (f_i a_j = a_j f_i)
             m00, _, _, m11, _, m22 = self._2j
@@ -633,60 +637,6 @@ class LGVI:
                      (q22, sub, t2))):
                 op(x, y, out=X[i, j])
                 X[i, j] *= k2
-        elif self._implicit:
-            # any J: _newton_cayley written out on numpy temporaries
-            m00, m01, m02, m11, m12, m22 = self._2j
-            a0, a1, a2 = h * p
-            f0, f1, f2 = 0.5 * h * W
-            tol = self.newton_tol * np.maximum(np.maximum(np.abs(a0), np.abs(a1)), np.abs(a2))
-            active = np.ones(n, dtype=bool)
-            it = 0
-            while True:
-                s = f0 * a0 + f1 * a1 + f2 * a2
-                g0 = a0 + a1 * f2 - a2 * f1 + f0 * s - (m00 * f0 + m01 * f1 + m02 * f2)
-                g1 = a1 + a2 * f0 - a0 * f2 + f1 * s - (m01 * f0 + m11 * f1 + m12 * f2)
-                g2 = a2 + a0 * f1 - a1 * f0 + f2 * s - (m02 * f0 + m12 * f1 + m22 * f2)
-                gmax = np.abs(g0)
-                np.maximum(gmax, np.abs(g1), out=gmax)
-                np.maximum(gmax, np.abs(g2), out=gmax)
-                active &= ~(gmax <= tol)
-                if not active.any():
-                    break
-                if it >= self.newton_max_iter:
-                    failed = active.copy()
-                    break
-                d00 = s + f0 * a0 - m00
-                d11 = s + f1 * a1 - m11
-                d22 = s + f2 * a2 - m22
-                d01 = f0 * a1 - a2 - m01
-                d02 = f0 * a2 + a1 - m02
-                d10 = f1 * a0 + a2 - m01
-                d12 = f1 * a2 - a0 - m12
-                d20 = f2 * a0 - a1 - m02
-                d21 = f2 * a1 + a0 - m12
-                c00 = d11 * d22 - d12 * d21
-                c01 = d02 * d21 - d01 * d22
-                c02 = d01 * d12 - d02 * d11
-                det = d00 * c00 + d10 * c01 + d20 * c02
-                with np.errstate(divide='ignore', invalid='ignore'):
-                    k = np.where(active, -1.0 / det, 0.0)  # converged vehicles stay put
-                n0 = f0 + k * (c00 * g0 + c01 * g1 + c02 * g2)
-                n1 = f1 + k * ((d12 * d20 - d10 * d22) * g0 + (d00 * d22 - d02 * d20) * g1
-                               + (d02 * d10 - d00 * d12) * g2)
-                n2 = f2 + k * ((d10 * d21 - d11 * d20) * g0 + (d01 * d20 - d00 * d21) * g1
-                               + (d00 * d11 - d01 * d10) * g2)
-                f0, f1, f2 = n0, n1, n2
-                it += 1
-            self.last_newton_iterations = it
-            q00, q11, q22 = f0 * f0, f1 * f1, f2 * f2
-            t2 = q00 + q11 + q22
-            k2 = 2.0 / (1.0 + t2)
-            s01, s02, s12 = f0 * f1, f0 * f2, f1 * f2
-            for (i, j), val in zip(((0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2), (2, 0),
-                                    (2, 1), (2, 2)),
-                                   (q00 - t2, s01 - f2, s02 + f1, s01 + f2, q11 - t2, s12 - f0,
-                                    s02 - f1, s12 + f0, q22 - t2)):
-                np.multiply(k2, val, out=X[i, j])
         else:
             # the paper's F_k = exp(hΩ^): _rodrigues_increment, component-wise
             self.last_newton_iterations = 0
