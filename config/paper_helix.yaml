@@ -1,4 +1,6 @@
-# The paper's §6.2 simulation, as literally as the paper allows.
+# The paper's §6.2 simulation, as literally as the paper allows: its plant (eqs. 41-45) takes
+# the thrust f and torque tau directly, so the actuators are ideal. The same run with real
+# rotor limits: config/paper_helix_rotors.yaml.
 # A ROS 2 parameter file: `qgc-sim config/paper_helix.yaml` reads it offline, and every
 # node takes it with `--ros-args --params-file`. Core frame: NED inertial (e3 down), FRD
 # body, SI units. Values the paper leaves open or gets wrong are marked [OPEN] / [ERRATUM].
@@ -10,9 +12,12 @@
       mass: 4.34                              # §6.2: m = 4.34 kg
       inertia_diag: [0.0820, 0.0845, 0.1377]  # [ERRATUM] printed 0.820; Lee et al. 2010 give 0.0820 (NOTES 1)
       gravity: 9.81
+      actuators: ideal                        # §6.1 eqs. (41)-(45): (f, tau) drive the body; nothing is clipped
       # [OPEN] eq. (44) rotor constants are not given. Lee et al.: D = 0.315 m,
       # c_tauf = 8.004e-4 m. k_f and the speed limits are ours: 25 N per rotor at
-      # 1000 rad/s (thrust/weight 2.35), idle 100 rad/s (0.25 N per rotor).
+      # 1000 rad/s (thrust/weight 2.35), idle 100 rad/s (0.25 N per rotor). With ideal
+      # actuators the mixer still runs on them and reports the samples these rotors could
+      # not fly (metrics infeasible_mix_fraction, figure mixer_feasibility.png).
       arm_length: 0.315
       c_tauf: 8.004e-4
       k_f: 2.5e-5

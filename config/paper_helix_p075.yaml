@@ -18,6 +18,7 @@
       k_f: 2.5e-5
       rotor_speed_min: 100.0
       rotor_speed_max: 1000.0
+      motor_time_constant: 0.0                # instantaneous rotors, as config/paper_helix_rotors.yaml
 
 /**/guidance:
   ros__parameters:

@@ -14,6 +14,7 @@
       k_f: 2.5e-5
       rotor_speed_min: 100.0
       rotor_speed_max: 1000.0
+      motor_time_constant: 0.0                # instantaneous rotors: the gains are tuned without motor lag
 
 /**/guidance:
   ros__parameters:

@@ -2,8 +2,13 @@
 
 Asserted, each from a measured run with a small margin (numbers in docs/tuning.md):
 
-* the paper scenario (config/paper_helix.yaml) converges in position, peaks at ≈ 50 N of
-  thrust (NOTES.md item 11) and stays within the bounds the reproduction achieves; its
+* the paper scenario as printed (config/paper_helix.yaml, ideal actuators: the plant of
+  eqs. 41–45 takes f and τ): nothing is clipped, the thrust peaks at about 50 N (NOTES.md
+  item 11), the attitude error converges to the discrete floor (~1°, NOTES 16) and the
+  position error follows the thrust-direction error; the mixer still reports that rotors
+  could not fly ~87 % of the samples after 1 s (NOTES 14);
+* the same run with rotor limits (config/paper_helix_rotors.yaml) converges in position,
+  peaks at ≈ 50 N of thrust and stays within the bounds the reproduction achieves; its
   attitude error does not settle because yaw saturates (NOTES.md item 14): eq. (44) asks
   for a negative ω̄² in nearly every sample after 1 s, none with c_τf = 0.016 m;
 * the paper-literal options (finite-difference Ω_d, explicit F_k) against the better
@@ -23,13 +28,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from quad_geometric_control.core.closed_loop import build_stages, run_closed_loop
+from quad_geometric_control.core.closed_loop import build_stages, initial_state, run_closed_loop
 from quad_geometric_control.core.mixer import Mixer
+from quad_geometric_control.core.plant.lgvi import LGVI
 from quad_geometric_control.core.params import (
     load_scenario, read_param_file, scenario_from_flat, validated_groups)
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
 PAPER = CONFIG / 'paper_helix.yaml'
+PAPER_ROTORS = CONFIG / 'paper_helix_rotors.yaml'
 TUNED = CONFIG / 'helix_tuned.yaml'
 P075 = CONFIG / 'paper_helix_p075.yaml'
 
@@ -87,15 +94,93 @@ def paper_run():
 
 
 @pytest.fixture(scope='module')
+def rotors_run():
+    sc = load_scenario(PAPER_ROTORS)
+    log, metrics = run_closed_loop(sc)
+    return sc, log, metrics, _summary(sc, log, metrics)
+
+
+@pytest.fixture(scope='module')
 def tuned_run():
     sc = load_scenario(TUNED)
     log, metrics = run_closed_loop(sc)
     return sc, log, metrics, _summary(sc, log, metrics)
 
 
-# ------------------------------------------------------------------ paper scenario
-def test_paper_scenario_converges_with_the_papers_thrust(paper_run):
+# ------------------------------------------------------------------ the paper as printed
+def test_paper_scenario_applies_the_commanded_wrench_exactly(paper_run):
+    """vehicle.actuators: ideal — the plant of eqs. (41)–(45): the applied wrench is the
+    command in every sample, and integrating the logged commands with the LGVI alone gives
+    back the logged states bit for bit (nothing between the law and the rigid body)."""
     sc, log, metrics, s = paper_run
+    assert sc.vehicle.actuators == 'ideal'
+    assert np.array_equal(log['f_applied'], log['f_cmd'])
+    assert np.array_equal(log['tau_applied'], log['tau_cmd'])
+    assert np.all(np.isnan(log['rotor_speed_plant']))          # no rotor is simulated
+    lg = LGVI(sc.vehicle.mass, sc.vehicle.J, sc.sim.h, g=sc.vehicle.g,
+              method=sc.sim.integrator)
+    state = initial_state(sc)
+    for k in range(sc.sim.steps):
+        state = lg.step(state, log['f_cmd'][k], log['tau_cmd'][k], t_next=(k + 1) * sc.sim.h)
+    assert np.array_equal(state.b, log['b'][-1]) and np.array_equal(state.R, log['R'][-1])
+
+
+def test_paper_scenario_thrust_peaks_at_about_50_N(paper_run):
+    """NOTES.md item 11 / Fig. 5: the feedforward m|g e3 − a_d| of the helix peaks at
+    m √(g² + (0.6 π²)²) = 49.73 N; at that instant the feedback of eq. (17) moves |φ̄_c|,
+    and so f = e3ᵀRᵀφ̄_c ≤ |φ̄_c|, by at most |P b̃ + L_v ṽ|. "About 50 N" is the paper's
+    "less than 50 N": within ±1 % of 50 N. The thrust stays well above zero."""
+    sc, log, metrics, s = paper_run
+    m, g = sc.vehicle.mass, sc.vehicle.g
+    f_ff = m * math.hypot(g, 0.6 * math.pi ** 2)
+    k = int(np.argmax(log['f_cmd']))
+    fb = (sc.position.P[0, 0] * np.linalg.norm(log['pos_err'][k])
+          + sc.position.L_v[0, 0] * np.linalg.norm(log['vel_err'][k]))
+    assert abs(s['f_max'] - f_ff) <= fb                         # 50.20 − 49.73 ≤ 2.6 N
+    assert 49.5 < s['f_max'] < 50.5                             # measured 50.20 N
+    assert s['f_min'] > 30.0                                    # 32.6 N at t = 0
+
+
+def test_paper_scenario_attitude_error_converges(paper_run):
+    """Fig. 3: Φ converges — its maximum over each second after the first falls by at
+    least 10 % a second (measured 3.08°, 1.45°, 1.22°, 0.86°) to the discrete floor of
+    the law at h = 0.01 (NOTES 16: ~1°; chatter of the non-Lipschitz terms)."""
+    sc, log, metrics, s = paper_run
+    t, Phi = log['t'], np.degrees(log['Phi'])
+    peaks = [Phi[(t >= a - 1e-9) & (t < a + 1 - 1e-9)].max() for a in range(1, 5)]
+    assert all(b < 0.9 * a for a, b in zip(peaks, peaks[1:])), peaks
+    assert peaks[-1] < 1.0
+    assert peaks[0] < 0.25 * 19.8     # the rotor-limited run: 19.8° (test below)
+
+
+def test_paper_scenario_position_error_follows_the_thrust_direction(paper_run):
+    """Fig. 4: the position converges to the level the thrust-direction error δ leaves: a
+    lateral force of m g sin δ against the spring P gives |b̃| ≤ m g sin δ_max / P over the
+    last second (δ ≤ 0.85° there: 16.6 mm); measured 9.5 mm at t = 5 s, below 1 cm for
+    good from 4.8 s."""
+    sc, log, metrics, s = paper_run
+    t = log['t']
+    tilt_last = float(np.max(s['tilt'][t >= 4.0 - 1e-9]))
+    bound = sc.vehicle.mass * sc.vehicle.g * math.sin(tilt_last) / sc.position.P[0, 0]
+    assert s['pos_final'] < bound
+    assert metrics['t_position_1cm_s'] is not None
+
+
+def test_paper_scenario_mixer_reports_what_rotors_could_not_fly(paper_run):
+    """The mixer still runs with ideal actuators: with c_τf = 8.004e-4 m the yaw torque the
+    law asks (feedforward alone ~0.3 N m) is ~8× what four rotors give (~0.04 N m), so
+    eq. (44) is infeasible in ~87 % of the samples after 1 s (NOTES 14) — counted, not
+    clipped: the applied yaw torque is the commanded one."""
+    sc, log, metrics, s = paper_run
+    assert metrics['infeasible_mix_fraction_after_transient'] > 0.8    # measured 0.870
+    assert metrics['infeasible_mix_fraction'] == pytest.approx(np.mean(log['saturated']))
+    assert s['yaw_applied_max_after1'] > 5.0 * 0.04                    # 0.31 N m applied
+    assert s['yaw_ff_max_after1'] > 5.0 * 0.04
+
+
+# ------------------------------------------------------------------ with rotor limits
+def test_paper_scenario_converges_with_the_papers_thrust(rotors_run):
+    sc, log, metrics, s = rotors_run
     err = np.linalg.norm(log['pos_err'], axis=1)
     assert err[0] == pytest.approx(math.hypot(1.0, 0.6), rel=1e-12)   # b(0) − b_d(0)
     assert s['pos_final'] < 0.011                    # measured 9.7 mm
@@ -109,11 +194,11 @@ def test_paper_scenario_converges_with_the_papers_thrust(paper_run):
     assert s['f_applied_max'] <= rotor.thrust_max and s['tau_applied_max'] < 9.0
 
 
-def test_paper_scenario_attitude_is_limited_by_yaw_authority(paper_run):
+def test_paper_scenario_attitude_is_limited_by_yaw_authority(rotors_run):
     """NOTES.md item 14: with c_τf = 8.004e-4 m the law's yaw demand is infeasible after
     1 s in nearly every sample, the mixer keeps roll/pitch and thrust, and Φ (which
     includes yaw) stays at degrees; the thrust direction is tracked to ~2°."""
-    sc, log, metrics, s = paper_run
+    sc, log, metrics, s = rotors_run
     assert s['infeasible_after1'] > 0.95             # measured 0.985 (NOTES says ~87 %)
     assert s['rp_changed_after1'] == 0.0 and s['f_changed_after1'] == 0.0
     assert s['yaw_applied_max_after1'] < 0.04        # all the yaw the rotors have
@@ -122,7 +207,7 @@ def test_paper_scenario_attitude_is_limited_by_yaw_authority(paper_run):
     assert s['phi_after3'] < 13.5                    # 12.7°
     assert s['tilt_after1'] < 2.3                    # 2.08°
     # the cause: with 20× the rotor drag (c_τf = 0.016 m) nothing is infeasible after 1 s
-    sc2 = _scenario(PAPER, shared={'vehicle.c_tauf': 0.016})
+    sc2 = _scenario(PAPER_ROTORS, shared={'vehicle.c_tauf': 0.016})
     log2, metrics2 = run_closed_loop(sc2)
     s2 = _summary(sc2, log2, metrics2)
     assert s2['infeasible_after1'] == 0.0
@@ -134,7 +219,7 @@ def option_runs():
     out = {}
     for integ in ('explicit', 'implicit'):
         for om in ('finite_difference', 'analytic'):
-            sc = _scenario(PAPER, position_control={'omega_d.method': om},
+            sc = _scenario(PAPER_ROTORS, position_control={'omega_d.method': om},
                            simulator={'integrator': integ})
             log, metrics = run_closed_loop(sc)
             out[integ, om] = _summary(sc, log, metrics)
@@ -227,17 +312,36 @@ def test_a_fixed_heading_misses_the_attitude_target_because_of_yaw():
     assert metrics2['t_attitude_0p1deg_s'] is not None and metrics2['t_attitude_0p1deg_s'] < 3.0
 
 
-def test_tuned_set_improves_on_the_paper_set(paper_run, tuned_run):
-    p, t = paper_run[3], tuned_run[3]
+def test_tuned_set_improves_on_the_paper_set(rotors_run, tuned_run):
+    p, t = rotors_run[3], tuned_run[3]
     assert t['pos_final'] < 0.1 * p['pos_final']          # 0.63 vs 9.7 mm
     assert t['tilt_after1'] < 0.02 * p['tilt_after1']     # 0.016° vs 2.08°
     assert t['phi_after3'] < 0.01 * p['phi_after3']       # 0.016° vs 12.7°
     assert t['f_max'] == pytest.approx(p['f_max'], abs=0.5)
 
 
+def test_motor_lag_in_the_loop_follows_the_exact_lag_and_costs_tracking():
+    """The rotor-limited paper run with τ_m = 20 and 50 ms (core/plant): the logged rotor
+    speeds obey the exact discretisation ω_{k+1} = c_k + (ω_k − c_k) e^{−h/τ_m} (c_k the
+    mixer's command; to round-off), the vehicle stays within 0.1 m of the helix after 2 s,
+    and the lag costs tracking monotonically (final error 9.7 → 39 → 86 mm, measured)."""
+    finals = []
+    for tau_m in (0.0, 0.02, 0.05):
+        sc = _scenario(PAPER_ROTORS, shared={'vehicle.motor_time_constant': tau_m})
+        log, metrics = run_closed_loop(sc)
+        if tau_m > 0.0:
+            E = math.exp(-sc.sim.h / tau_m)
+            w, c = log['rotor_speed_plant'], log['rotor_speed']
+            np.testing.assert_allclose(w[1:], c[:-1] + (w[:-1] - c[:-1]) * E, rtol=1e-13)
+        err = np.linalg.norm(log['pos_err'], axis=1)
+        assert np.max(err[log['t'] >= 2.0]) < 0.1
+        finals.append(metrics['final_position_error_m'])
+    assert finals[0] < finals[1] < finals[2]
+
+
 # ------------------------------------------------------------------ the loop itself
-def test_closed_loop_is_deterministic_and_logs_consistent_signals(paper_run):
-    sc, log, metrics, _ = paper_run
+def test_closed_loop_is_deterministic_and_logs_consistent_signals(rotors_run):
+    sc, log, metrics, _ = rotors_run
     log2, metrics2 = run_closed_loop(sc, stages=build_stages(sc))
     for k in ('b', 'R', 'tau_cmd', 'rotor_speed'):
         np.testing.assert_array_equal(log[k], log2[k])
@@ -248,8 +352,10 @@ def test_closed_loop_is_deterministic_and_logs_consistent_signals(paper_run):
     # R stays on SO(3) through 500 steps without re-projection
     RtR = np.einsum('kji,kjl->kil', log['R'], log['R'])
     assert np.max(np.abs(RtR - np.eye(3))) < 1e-12
-    # the mixer's output is the wrench the plant received: K ω̄² = (f, τ) applied
+    # the mixer's output is the wrench the plant received: K ω̄² = (f, τ) applied, and with
+    # instantaneous rotors their speed at t_k is the command of t_(k-1)
     mixer = Mixer(sc.vehicle.rotor)
     u = log['rotor_speed'] ** 2 @ mixer.K.T
     np.testing.assert_allclose(u[:, 0], log['f_applied'], rtol=1e-12)
     np.testing.assert_allclose(u[:, 1:], log['tau_applied'], atol=1e-10)
+    assert np.array_equal(log['rotor_speed_plant'][1:], log['rotor_speed'][:-1])

@@ -76,8 +76,8 @@ def test_every_core_module_imports_and_runs_without_ros():
     prefix = 'quad_geometric_control.core.'
     modules = sorted(m.name[len(prefix):] for m in pkgutil.walk_packages(core.__path__, prefix))
     assert {'so3', 'attitude_control', 'position_control', 'mixer', 'params', 'metrics',
-            'closed_loop', 'plant', 'plant.lgvi', 'plant.rotors', 'plant.vehicle', 'trajectory', 'guidance',
-            'types'} <= set(modules)
+            'closed_loop', 'plant', 'plant.lgvi', 'plant.rotors', 'plant.vehicle', 'trajectory',
+            'guidance', 'types'} <= set(modules)
     r = _run(f'''
         import importlib
         import quad_geometric_control.core

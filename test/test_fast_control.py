@@ -167,8 +167,11 @@ def _log_reference(sc):
     N, h = sc.sim.steps, sc.sim.h
     log = {k: np.zeros((N + 1,) + s) for k, s in LOG_FIELDS.items()}
     state = initial_state(sc)
-    # instantaneous rotors: their speed at t_k is the command of t_(k-1); hover at t_0
-    rotor = np.full(4, math.sqrt(sc.vehicle.mass * sc.vehicle.g / (4 * sc.vehicle.rotor.k_f)))
+    # ideal actuators apply (f, τ) and simulate no rotor; instantaneous rotors apply the
+    # mixer's K ω̄², their speed at t_k is the command of t_(k-1) (hover at t_0)
+    ideal = sc.vehicle.actuators == 'ideal'
+    rotor = np.full(4, np.nan if ideal else
+                    math.sqrt(sc.vehicle.mass * sc.vehicle.g / (4 * sc.vehicle.rotor.k_f)))
     for k in range(N + 1):
         state = replace(state, t=k * h)
         ref, target, f, tau, mix = st.control(state)
@@ -176,7 +179,8 @@ def _log_reference(sc):
         row = {'t': state.t, 'b': state.b, 'v': state.v, 'R': state.R, 'Omega': state.Omega,
                'b_d': ref.b, 'v_d': ref.v, 'a_d': ref.a, 'yaw_d': ref.yaw, 'R_d': target.R_d,
                'Omega_d': target.Omega_d, 'dOmega_d': target.dOmega_d, 'phi_c': target.phi_c,
-               'f_cmd': f, 'tau_cmd': tau, 'f_applied': mix.f, 'tau_applied': mix.tau,
+               'f_cmd': f, 'tau_cmd': tau, 'f_applied': f if ideal else mix.f,
+               'tau_applied': tau if ideal else mix.tau,
                'rotor_speed': mix.omega, 'omega_sq_unsat': mix.omega_sq_unsat,
                'saturated': float(mix.saturated), 'Phi': principal_angle(Q),
                'omega_err': omega, 'pos_err': state.b - ref.b, 'vel_err': state.v - ref.v,
@@ -185,8 +189,8 @@ def _log_reference(sc):
             log[name][k] = val
         if k == N:
             break
-        state = st.plant.step(state, mix.f, mix.tau)
-        rotor = mix.omega
+        state = st.plant.step(state, *((f, tau) if ideal else (mix.f, mix.tau)))
+        rotor = rotor if ideal else mix.omega
         assert np.all(np.isfinite(state.b)) and np.all(np.isfinite(state.R))
     return log
 
@@ -200,7 +204,7 @@ def test_run_closed_loop_log_is_unchanged(cfg):
     assert set(log) == set(ref)
     for name in LOG_FIELDS:
         assert log[name].shape == ref[name].shape
-        assert np.array_equal(log[name], ref[name]), name
+        assert np.array_equal(log[name], ref[name], equal_nan=True), name  # NaN: no rotors
 
 
 def test_run_closed_loop_still_stops_on_divergence():

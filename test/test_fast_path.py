@@ -11,7 +11,7 @@ bit — the reference's numpy products use BLAS, whose fused multiply-adds round
   τ from a state (Q, ω recomputed) is compared where the law is well conditioned: within
   round-off of s_K = 0 or ψ = 0 it is not (a test below shows one ulp of R moving the
   reference's τ by > 1e-6), and there τ is compared from the same Q, ω;
-* whole closed-loop runs of config/paper_helix.yaml and config/helix_tuned.yaml: every
+* whole closed-loop runs of config/paper_helix_rotors.yaml and config/helix_tuned.yaml: every
   logged signal agrees to 1e-10 of its peak magnitude. (On the tuned set that is near the
   floor: the loop itself amplifies round-off ~1e6 over 5 s — one ulp in b(0) moves the
   reference by ~1e-10 — so the bound there is the larger of 1e-10 and twice that.)
@@ -292,7 +292,9 @@ def test_build_stages_selects_the_implementation():
     assert type(ref.mixer) is Mixer
 
 
-@pytest.mark.parametrize('name', ['paper_helix', 'helix_tuned'])
+# the paper's gains on the rotor-limited plant: with ideal actuators (paper_helix.yaml) the
+# unsaturated yaw chatter of the ε = 0 law amplifies round-off chaotically within seconds
+@pytest.mark.parametrize('name', ['paper_helix_rotors', 'helix_tuned'])
 def test_closed_loop_fast_equals_reference(name):
     sc = load_scenario(CONFIG / f'{name}.yaml')
     ref, m_ref = run_closed_loop(sc, stages=build_stages(sc, fast=False))

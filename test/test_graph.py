@@ -1,6 +1,8 @@
 """Graph tests: the five nodes as separate processes over real DDS (one domain per test).
 
-* the paper's helix in lockstep equals the offline core run to 1e-6 m at every step;
+* the paper's helix in lockstep equals the offline core run to 1e-6 m at every step — as
+  printed (ideal actuators: the simulator takes wrench_cmd) and with rotor limits, a 50 ms
+  motor lag and a rate limit (the simulator takes rotor_cmd; core/plant's motor model);
 * a waypoint flight (4 waypoints published on the topic after start-up) passes every
   waypoint; a replan mid-flight keeps the reference continuous; an invalid Path is
   rejected and the flight continues;
@@ -15,6 +17,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import rclpy
+import yaml
 from nav_msgs.msg import Odometry
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -74,9 +77,20 @@ def domain():
     return fresh_domain_id()
 
 
-def test_helix_lockstep_equals_offline(tmp_path, domain):
+# the rotor-limited helix with motor dynamics: the lag and the rate limit are both active
+MOTOR_LAG = {'motor_time_constant': 0.05, 'rotor_accel_max': 8000.0}
+
+
+@pytest.mark.parametrize('case', ['ideal', 'rotors_motor_lag'])
+def test_helix_lockstep_equals_offline(tmp_path, domain, case):
     scen = CONFIG / 'paper_helix.yaml'
+    if case == 'rotors_motor_lag':
+        doc = yaml.safe_load((CONFIG / 'paper_helix_rotors.yaml').read_text())
+        doc['/**']['ros__parameters']['vehicle'].update(MOTOR_LAG)
+        scen = tmp_path / 'paper_helix_rotors_lag.yaml'
+        scen.write_text(yaml.safe_dump(doc))
     sc = load_scenario(scen)
+    assert sc.vehicle.actuators == ('ideal' if case == 'ideal' else 'rotors')
     duration = 2.0
     sc = replace(sc, sim=replace(sc.sim, T=duration))
     log, _ = run_closed_loop(sc)
@@ -107,6 +121,9 @@ def test_helix_lockstep_equals_offline(tmp_path, domain):
     assert err < 1e-6, f'graph and offline differ by {err:.3e} m'
     # and the run actually did something: it converged toward the helix
     assert np.linalg.norm(log['pos_err'][-1]) < 0.2 < np.linalg.norm(log['pos_err'][0])
+    if case == 'rotors_motor_lag':   # ... with the rotors lagging their command
+        lag = np.abs(log['rotor_speed_plant'][1:] - log['rotor_speed'][:-1])
+        assert np.max(lag) > 10.0
 
 
 WAYPOINTS_ENU = [(1.0, 0.0, 1.5), (1.0, 1.0, 2.0), (0.0, 1.0, 1.5), (0.0, 0.0, 1.0)]

@@ -211,6 +211,36 @@ def test_rates_mode_tracks_the_commanded_rates():
     assert (yaw1 - yaw0) % (2 * math.pi) == pytest.approx(0.8 * 1.0, abs=0.15)
 
 
+def _takeoff_time(veh, comp, f):
+    _fly_offboard(veh, comp, lambda: sp_attitude(veh, f=f), 0.0)
+    t_arm = veh.t
+    while veh.landed and veh.t < t_arm + 2.0:
+        stream(veh, comp, veh.h, lambda: sp_attitude(veh, f=f))
+    return veh.t - t_arm
+
+
+def test_rotors_with_motor_lag_delay_the_takeoff_as_the_lag_predicts():
+    """actuators='rotors', τ_m = 50 ms (core/plant): from idle (ω_min) the rotors follow the
+    climb command c (k_f c² = 1.2 m g/4) as c − (c − ω_min) e^{−t/τ_m}; the vehicle leaves
+    the ground when 4 k_f ω² passes its weight, τ_m ln((c − ω_min)/(c − ω_hover)) ≈ 0.11 s
+    later than with ideal actuators (to the step 1/250 s, twice for the two detections)."""
+    tau_m, f = 0.05, 1.2 * MASS * G
+    t_ideal = _takeoff_time(*make(), f)
+    veh, comp = make(actuators='rotors', motor_time_constant=tau_m)
+    t_rotors = _takeoff_time(veh, comp, f)
+    k_f, w0 = veh.config.rotor.k_f, veh.config.rotor.omega_min
+    c, w_hover = math.sqrt(f / (4 * k_f)), math.sqrt(MASS * G / (4 * k_f))
+    delay = tau_m * math.log((c - w0) / (c - w_hover))
+    assert t_rotors - t_ideal == pytest.approx(delay, abs=2 * veh.h)
+    # and it flies: roll and pitch attitude set-points are tracked through the mixer and the
+    # lag (yaw is not asked: c_tauf = 8e-4 m leaves the rotors ~0.04 N m of it)
+    R_d = Rotation.from_euler('ZYX', [0.0, 8.0, -5.0], degrees=True).as_matrix()
+    stream(veh, comp, 1.0, lambda: sp_attitude(veh, f=1.1 * MASS * G))
+    stream(veh, comp, 3.0, lambda: sp_attitude(veh, R=R_d, f=MASS * G / R_d[2, 2]))
+    assert math.degrees(Rotation.from_matrix(R_d.T @ veh.state.R).magnitude()) < 1.0
+    assert all(w0 <= w <= veh.config.rotor.omega_max for w in veh.plant.rotor_speed)
+
+
 def test_disarmed_vehicle_rests_on_the_ground():
     veh, comp = make()
     veh.run_for(3.0)

@@ -164,6 +164,56 @@ def test_mixer_node_equals_core(ctx):
         h.close()
 
 
+@pytest.mark.parametrize('case', ['ideal', 'rotors_motor_lag'])
+def test_simulator_node_steps_the_core_plant(ctx, case):
+    """The simulator node is core/plant's Plant behind topics: with ideal actuators it
+    steps on wrench_cmd and applies (f, τ); with rotors on rotor_cmd through the rotor
+    model (here with a 50 ms lag). Three lockstep steps equal Plant.step on the converted
+    commands (to the conversions' round-off, ~1e-15 on states of size ~1)."""
+    from quad_geometric_control.core.params import read_param_file, scenario_from_flat, \
+        validated_groups
+    from quad_geometric_control.core.plant.vehicle import Plant
+    from quad_geometric_control.ros.simulator_node import SimulatorNode
+    if case == 'ideal':
+        sc = load_scenario(SCEN)
+    else:
+        raw = read_param_file(CONFIG / 'paper_helix_rotors.yaml')
+        raw['shared']['vehicle.motor_time_constant'] = 0.05
+        sc = scenario_from_flat(validated_groups(raw))
+    node = SimulatorNode(context=ctx, parameter_overrides=_overrides(sc, 'simulator'))
+    h = Harness(ctx, node, 'odom', Odometry)
+    plant = Plant.from_scenario(sc)
+    ideal = sc.vehicle.actuators == 'ideal'
+    try:
+        topic, mtype = ('wrench_cmd', WrenchStamped) if ideal else ('rotor_cmd', JointState)
+        p = h.pub(topic, mtype)
+        h.wait_matched([p])
+        h.spin_for_output()                                  # odom t_0 (re-published)
+        for k in range(3):
+            t_ns = 10_000_000 * k
+            if ideal:
+                msg = cv.wrench_msg(48.0 + k, np.array([0.3, -0.2, 0.05 * k]), t_ns)
+                f, tau = cv.wrench_from_msg(msg)
+                plant.step(f, tau)
+            else:
+                msg = cv.rotor_msg(np.array([700.0, 650.0 + 10 * k, 720.0, 600.0]), t_ns)
+                plant.step(None, None, cv.rotor_speeds_from_msg(msg) ** 2)
+            p.publish(msg)
+            want = 10_000_000 * (k + 1)
+            assert spin_until(h.ex, lambda: any(cv.stamp_ns(m.header.stamp) == want
+                                                for m in h.got), 10.0)
+        got = cv.state_from_odom(next(m for m in h.got
+                                      if cv.stamp_ns(m.header.stamp) == 30_000_000))
+        np.testing.assert_allclose(got.b, plant.state.b, atol=1e-12)
+        np.testing.assert_allclose(got.v, plant.state.v, atol=1e-12)
+        np.testing.assert_allclose(got.R, plant.state.R, atol=1e-12)
+        np.testing.assert_allclose(got.Omega, plant.state.Omega, atol=1e-12)
+        assert np.linalg.norm(plant.state.v - sc.sim.v0) > 1e-3   # the commands moved it
+        assert node.plant.k == 3 and node.plant.rotor_speed == plant.rotor_speed
+    finally:
+        h.close()
+
+
 def test_guidance_node_equals_core_and_rejects_bad_path(ctx):
     from quad_geometric_control.ros.guidance_node import GuidanceNode
     sc = load_scenario(SCEN)

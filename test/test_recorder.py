@@ -29,6 +29,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
 from graph_util import CONFIG, Graph, fresh_domain_id, graph_env
+from quad_geometric_control.core.params import load_scenario
 from quad_geometric_control.ros import conversions as cv
 from quad_geometric_control.ros.recorder_node import (DEFAULT_TOPICS, GRAPH_TOPICS,
                                                       clock_ns_from_cdr, message_class)
@@ -189,7 +190,10 @@ def fly(tmp: Path, domain: int, recorders: dict, duration: float, namespace: str
                                           for t in STAGE_TOPICS)))
     assert wait_for(matched, 60.0, probe), {n: log_of(tmp, n) for n in procs}
     readers = len(procs) + (probe is not None)
-    gate = {'odom': 3, 'reference': 1, 'attitude_target': 1, 'wrench_cmd': 1, 'rotor_cmd': 1}
+    # the stages' own readers; the simulator reads wrench_cmd with ideal actuators
+    ideal = load_scenario(SCENARIO).vehicle.actuators == 'ideal'
+    gate = {'odom': 3, 'reference': 1, 'attitude_target': 1, 'wrench_cmd': 1 + ideal,
+            'rotor_cmd': 0 + (not ideal)}
     g.start('simulator', 'simulator_node', duration=duration, stats_file=str(
         tmp / 'sim_stats.json'), start_gate=','.join(f'{t}:{k + readers}' for t, k in
                                                      gate.items()),

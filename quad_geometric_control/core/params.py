@@ -58,7 +58,7 @@ class ParamSpec:
 
 #: Default ``vehicle.motor_time_constant`` (s): PX4 SIH's SIH_T_TAU
 #: (src/modules/simulation/simulator_sih/sih_params.yaml), the PX4 reference plant.
-MOTOR_TIME_CONSTANT_S = 0.0
+MOTOR_TIME_CONSTANT_S = 0.05
 
 _S = ParamSpec
 # Groups: 'shared' lives under /** (every node reads it); the others under one node each.
@@ -416,9 +416,9 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
                              k_p=ac['k_p'], kappa=ac['kappa'], p=ac['p'], eps=ac['eps'])
     if attitude.kappa <= 0.0 or attitude.k_p <= 0.0:
         raise ParameterError('kappa, k_p: must be positive')
-    for name in ('disturbance.seed', 'odom_noise.delay_steps'):
-        if float(sm[name]) != int(sm[name]):
-            raise ParameterError(f'{name}: must be a whole number, got {sm[name]}')
+    for key in ('disturbance.seed', 'odom_noise.delay_steps'):
+        if float(sm[key]) != int(sm[key]):
+            raise ParameterError(f'{key}: must be a whole number, got {sm[key]}')
     q0 = np.asarray(sm['initial.quat_wxyz'], dtype=float)
     if not np.linalg.norm(q0) > 0.0:
         raise ParameterError('initial.quat_wxyz: must be a non-zero quaternion')

@@ -226,7 +226,8 @@ class SimulatorNode(QgcNode):
         if waited > self.warn_after_s and not self._late_warned:
             self._late_warned = True
             self.get_logger().warning(
-                f'lockstep: no {self._cmd_topic} for t = {cv.ns_to_s(self.t_ns(self.k)):.3f} s after '
+                f'lockstep: no {self._cmd_topic} for t = '
+                f'{cv.ns_to_s(self.t_ns(self.k)):.3f} s after '
                 f'{waited:.1f} s; holding (is the controller chain running?)')
 
     # -- free running -------------------------------------------------------------------

@@ -90,13 +90,14 @@ def rotorpy_figures(scenario: str, steps: int = 500) -> dict:
 def batch_figures(n: int = 10000, steps: int = 50, repeats: int = 2) -> dict:
     """Vehicle-steps per second of BatchClosedLoop at N = ``n`` (best of ``repeats`` runs of
     ``steps`` steps; random initial attitudes within ~0.3 rad, seed 0) on the paper helix
-    and the tuned helix (implicit LGVI, analytic Ω_d, body s_d)."""
+    with rotor limits (config/paper_helix_rotors.yaml: the plant's rotor path) and the tuned
+    helix (implicit LGVI, analytic Ω_d, body s_d)."""
     from ..core.batch import BatchClosedLoop, BatchState
     from ..core.params import load_scenario
     from ..core.so3 import exp_so3
     cfg = Path(__file__).resolve().parents[2] / 'config'
     out = {}
-    for name, f in (('paper', 'paper_helix.yaml'), ('tuned', 'helix_tuned.yaml')):
+    for name, f in (('paper', 'paper_helix_rotors.yaml'), ('tuned', 'helix_tuned.yaml')):
         sc = load_scenario(str(cfg / f))
         rng = np.random.default_rng(0)
         st = BatchState.from_scenario(sc, n)
@@ -230,7 +231,10 @@ def main(argv=None) -> int:
     ap.add_argument('--json', action='store_true', help='one JSON object on the last line')
     ap.add_argument('--no-ros', action='store_true', help='core figures only')
     ap.add_argument('--scenario', default=str(Path(__file__).resolve().parents[2] / 'config'
-                                              / 'paper_helix.yaml'))
+                                              / 'paper_helix_rotors.yaml'),
+                    help='scenario of the single-vehicle and graph figures (default: the '
+                         "paper's helix with rotor limits, so the chain runs through the "
+                         'mixer to the simulator)')
     ap.add_argument('--repeats', type=int, default=3,
                     help='bring-ups per graph figure; the median is reported (default 3)')
     ap.add_argument('--domain-id', type=int, default=None,

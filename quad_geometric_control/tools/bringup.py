@@ -216,7 +216,8 @@ def mavlink_bridge_params(args, sc, out: Path) -> dict:
 def vehicle_command(port: int, sc, scenario_path) -> list:
     """The PX4-like test vehicle (sim/vehicle_endpoint.py) sending to our port, with
     the mass and the thrust model the scenario gives the bridge (so that the bridge's
-    normalised thrust means the same force to the vehicle)."""
+    normalised thrust means the same force to the vehicle), and the scenario's actuators
+    (``vehicle.actuators``, rotor constants and limits, motor time constant, rate limit)."""
     from ..core.params import read_param_file
     from ..ros.mavlink_bridge_node import PARAMETERS
     bridge = {n: d for n, d, _, _ in PARAMETERS}
@@ -224,8 +225,14 @@ def vehicle_command(port: int, sc, scenario_path) -> list:
     m, g = float(sc.vehicle.mass), float(sc.vehicle.g)
     hover = (float(bridge['hover_thrust']) if bridge['thrust_model'] == 'hover'
              else m * g / float(bridge['thrust_max_N']))
+    v, r = sc.vehicle, sc.vehicle.rotor
     return [sys.executable, '-m', VEHICLE_MODULE, '--url', f'udpout:127.0.0.1:{port}',
-            '--mass', repr(m), '--hover-thrust', repr(hover)]
+            '--mass', repr(m), '--hover-thrust', repr(hover), '--actuators', v.actuators,
+            '--motor-time-constant', repr(float(v.motor_time_constant)),
+            '--rotor-accel-max', repr(float(v.rotor_accel_max)), '--k-f', repr(float(r.k_f)),
+            '--c-tauf', repr(float(r.c_tauf)), '--arm-length', repr(float(r.D)),
+            '--rotor-speed-min', repr(float(r.omega_min)),
+            '--rotor-speed-max', repr(float(r.omega_max))]
 
 
 def main(argv=None) -> int:
@@ -277,10 +284,13 @@ def main(argv=None) -> int:
         sim_params['mode'] = args.mode
     if args.duration is not None:
         sim_params['duration'] = float(args.duration)
-    # Leave t_0 only when every stage (and the recorder) subscribes to its inputs.
+    # Leave t_0 only when every stage (and the recorder) subscribes to its inputs. The
+    # simulator's own input: rotor_cmd, or wrench_cmd with ideal actuators (core/plant).
     rec = 0 if args.no_record else 1
-    sim_params['start_gate'] = (f'odom:{3 + rec + args.extra_odom_subscribers},reference:{1 + rec},attitude_target:{1 + rec},'
-                                f'wrench_cmd:{1 + rec},rotor_cmd:{1 + rec}')
+    ideal = sc.vehicle.actuators == 'ideal'
+    sim_params['start_gate'] = (f'odom:{3 + rec + args.extra_odom_subscribers},'
+                                f'reference:{1 + rec},attitude_target:{1 + rec},'
+                                f'wrench_cmd:{1 + rec + ideal},rotor_cmd:{rec + (not ideal)}')
     sim_params['start_settle_s'] = 1.0 if rec else 0.0
     if args.plant == 'sim':
         names = ['guidance', 'position_control', 'attitude_control', 'mixer', 'simulator']

@@ -102,7 +102,8 @@ def write_figures(log: dict, out_dir, title: str = '', waypoints_ned=None,
                     label=f'rotor {i + 1} simulated')
     ax.set_ylabel('rotor speed [rad/s]')
     ax.set_xlabel('t [s]')
-    ax.set_title(f'Rotor speeds (eq. 44, saturated{"" if simulated else "; not simulated: ideal actuators"}) {title}')
+    note = '' if simulated else '; not simulated: ideal actuators'
+    ax.set_title(f'Rotor speeds (eq. 44, saturated{note}) {title}')
     ax.legend(ncol=2, fontsize=8)
     ax.grid(True, alpha=0.3)
     paths.append(_save(fig, out / FIGURES[4], plt))
@@ -124,9 +125,12 @@ def _feasibility_figure(log, path: Path, plt, title: str, rotor_band, clipped: b
         lo, hi = rotor_band
         axs[0].axhspan(lo * lo, hi * hi, color='0.85', label=r'rotor band $[\bar\omega_{min}^2,'
                        r' \bar\omega_{max}^2]$')
+        # linear inside the band, logarithmic beyond: the band stays readable next to
+        # commands two orders of magnitude outside it
+        axs[0].set_yscale('symlog', linthresh=hi * hi)
     axs[0].axhline(0.0, color='k', lw=0.6)
-    for i in range(4):
-        axs[0].plot(t, w2[:, i], color=f'C{i}', lw=0.9, label=f'rotor {i + 1}')
+    for i, style in enumerate(('-', '-', '--', '--')):
+        axs[0].plot(t, w2[:, i], style, color=f'C{i}', lw=0.9, label=f'rotor {i + 1}')
     axs[0].set_ylabel(r'$\bar\omega_i^2 = K^{-1}[f, \tau]$ [rad$^2$/s$^2$]')
     axs[0].set_title('Mixer feasibility (eq. 44 unclipped; '
                      + ('the rotors got the saturated command' if clipped

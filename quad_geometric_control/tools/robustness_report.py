@@ -2,9 +2,10 @@
 
 Runs every case of :data:`CASES` (wind, gusts, torque disturbance, ±20 % mass and inertia
 error, odometry noise and delay, tight rotor limits, a combination) on the paper's helix
-with the tuned gains (config/helix_tuned.yaml), with the paper's gains
-(config/paper_helix.yaml) and on a waypoint course (config/waypoint_flight.yaml flying the
-square of config/waypoints_square.yaml), for our finite-time law and — when
+with the tuned gains (config/helix_tuned.yaml), with the paper's gains on the
+rotor-limited plant (config/paper_helix_rotors.yaml; the report's ``paper_helix``) and on
+a waypoint course (config/waypoint_flight.yaml flying the square of
+config/waypoints_square.yaml), for our finite-time law and — when
 ``core/lee_control.py`` is present — the Lee et al. baseline with its nominal gains.
 Cases are scenario parameter overrides (``core/params.py`` SCHEMA, ``simulator`` group;
 see core/plant/disturbances.py), so any of them can be flown through the ROS graph too.
@@ -96,8 +97,10 @@ def base_groups(name: str, cfg_dir: Path | None = None) -> dict:
     from ..core.params import read_param_file, validated_groups
     from ..core.trajectory import WaypointTrajectory
     d = cfg_dir or config_dir()
-    if name in ('helix_tuned', 'paper_helix'):
-        return validated_groups(read_param_file(d / f'{name}.yaml'))
+    if name == 'helix_tuned':
+        return validated_groups(read_param_file(d / 'helix_tuned.yaml'))
+    if name == 'paper_helix':  # the paper's gains on rotors: the cases limit the rotors
+        return validated_groups(read_param_file(d / 'paper_helix_rotors.yaml'))
     if name != 'waypoints':
         raise ValueError(f'unknown report scenario {name!r}')
     raw = read_param_file(d / 'waypoint_flight.yaml')

@@ -15,7 +15,8 @@ the reference, and time each step with ``perf_counter_ns`` (medians):
   Hummingbird parameters (0.5 kg). rotorpy's world frame has z up and quaternions
   [x, y, z, w]; the helix is the paper's, b_d(t) = [0.4 sin πt, 0.6 cos πt, 1 + 0.4 t] m
   (climbing), heading 0, its derivatives exact (written here in rotorpy's flat-output keys).
-* **ours**: the paper's helix scenario (config/paper_helix.yaml: m = 4.34 kg, NED, from its
+* **ours**: the paper's helix scenario with rotor limits (config/paper_helix_rotors.yaml:
+  m = 4.34 kg, NED, from its
   initial state 1.2 m off the reference, as in the paper) with the implicit LGVI,
   ``Stages.control`` (guidance sample + eq. 17–21 + eq. 32 + eq. 44, fast path) and
   ``Plant.step`` (core/plant: the scenario's actuators, then the LGVI step, eq. 45).
@@ -105,7 +106,8 @@ def ours_step_cost(steps: int, scenario: str | None = None) -> dict:
     from ..core.closed_loop import build_stages, initial_state
     from ..core.params import load_scenario
     from ..core.plant.vehicle import Plant
-    path = scenario or str(Path(__file__).resolve().parents[2] / 'config' / 'paper_helix.yaml')
+    path = scenario or str(Path(__file__).resolve().parents[2] / 'config'
+                           / 'paper_helix_rotors.yaml')
     sc = load_scenario(path)
     sc = replace(sc, sim=replace(sc.sim, h=H, integrator='implicit'))
     st = build_stages(sc)
