@@ -32,14 +32,22 @@ MASS, J, H, G = 4.34, np.diag([0.0820, 0.0845, 0.1377]), 0.01, 9.81
 
 
 def _lag_reference(w0, c, h, tau_m, a_max):
-    """solve_ivp of τ ω̇ = c − ω with |ω̇| ≤ a (and ∫ω²), tight tolerances."""
+    """solve_ivp of τ ω̇ = c − ω with |ω̇| ≤ a (and ∫ω²), tight tolerances. Without a lag
+    (τ = 0) the ramp ends where ω reaches c (an event), and ω = c holds from there."""
     def rhs(_, y):
         rate = (c - y[0]) / tau_m if tau_m > 0 else math.copysign(a_max, c - y[0])
         rate = max(-a_max, min(a_max, rate))
         return [rate, y[0] * y[0]]
+
+    def reached(_, y):
+        return y[0] - c
+    reached.terminal = True
     sol = solve_ivp(rhs, (0.0, h), [w0, 0.0], method='DOP853', rtol=1e-12, atol=1e-12,
-                    max_step=h / 200)
-    return sol.y[0, -1], sol.y[1, -1]
+                    max_step=h / 200, events=reached if tau_m == 0 else None)
+    w, integral = sol.y[0, -1], sol.y[1, -1]
+    if tau_m == 0 and sol.t[-1] < h:
+        w, integral = c, integral + c * c * (h - sol.t[-1])
+    return w, integral
 
 
 # ----------------------------------------------------------------- the exact motor lag
