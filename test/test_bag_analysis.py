@@ -25,7 +25,9 @@ from rclpy.serialization import serialize_message
 from graph_util import CONFIG, fresh_domain_id
 from quad_geometric_control.core.closed_loop import LOG_FIELDS, metrics_from_log, \
     run_closed_loop
-from quad_geometric_control.core.params import load_scenario
+from quad_geometric_control.core.mixer import Mixer
+from quad_geometric_control.core.params import (load_scenario, read_param_file, scenario_from_flat,
+                                               validated_groups)
 from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidBodyState
 from quad_geometric_control.ros import conversions as cv
 from quad_geometric_control.ros.recorder_node import GRAPH_TOPICS, BagSink
@@ -107,6 +109,9 @@ def test_bag_of_the_offline_run_gives_back_its_log_and_metrics(tmp_path, storage
             assert np.all(np.isnan(got[name]))     # not on the wire
             continue
         want = log[name][:N]
+        if np.all(np.isnan(want)):                 # rotor_speed_plant: ideal actuators
+            assert np.all(np.isnan(got[name])), name
+            continue
         scale = max(1.0, float(np.max(np.abs(want))))
         err = float(np.max(np.abs(got[name] - want)))
         assert err <= 1e-12 * scale, (name, err)
@@ -116,6 +121,27 @@ def test_bag_of_the_offline_run_gives_back_its_log_and_metrics(tmp_path, storage
     for k, v in m_off.items():
         assert (v is None and m_bag[k] is None) or math.isclose(m_bag[k], v, rel_tol=1e-9,
                                                                 abs_tol=1e-9), k
+
+
+def test_bag_replays_the_rotor_model_of_the_simulated_vehicle(tmp_path):
+    """With rotors and a 50 ms motor lag the applied wrench is not K ω̄²_cmd: the analysis
+    replays the plant's rotor model over the recorded rotor_cmd (from the same hover start)
+    and gives back the offline run's rotor speeds and applied wrench to round-off (the
+    rotor_cmd velocities are the offline ω̄ to the last bit; squaring them again costs an
+    ulp of ω̄² ~ 1e6, so 1e-12 relative)."""
+    raw = read_param_file(CONFIG / 'paper_helix_rotors.yaml')
+    raw['shared']['vehicle.motor_time_constant'] = 0.05
+    sc = scenario_from_flat(validated_groups(raw))
+    sc = replace(sc, sim=replace(sc.sim, T=0.3))
+    log, msgs = _messages_of_offline_run(sc)
+    _write_bag(tmp_path / 'b', 'mcap', msgs)
+    got, info = log_from_bag(read_bag(tmp_path / 'b'), sc)
+    assert info['rows'] == sc.sim.steps + 1
+    lag = np.abs(log['f_applied'] - log['rotor_speed'] ** 2 @ Mixer(sc.vehicle.rotor).K[0])
+    assert np.max(lag) > 1.0                          # the lag is visible in the thrust (N)
+    for name in ('rotor_speed_plant', 'f_applied', 'tau_applied'):
+        scale = max(1.0, float(np.max(np.abs(log[name]))))
+        assert np.max(np.abs(got[name] - log[name])) <= 1e-12 * scale, name
 
 
 def test_missing_topics_and_ambiguous_namespaces_are_named(tmp_path):
