@@ -128,7 +128,9 @@ def test_respawned_node_resumes_without_a_jump(tmp_path):
     from quad_geometric_control.core.params import load_scenario
     domain = fresh_domain_id()
     import yaml
-    doc = yaml.safe_load((CONFIG / 'paper_helix.yaml').read_text())
+    # the rotor-limited helix: with ideal actuators the unregularised law (ε = 0) amplifies
+    # the messages' round-off near convergence (NOTES 13) past 1e-6 m within 3 s
+    doc = yaml.safe_load((CONFIG / 'paper_helix_rotors.yaml').read_text())
     doc['/**/position_control']['ros__parameters']['omega_d']['method'] = 'analytic'
     scen = tmp_path / 'helix_analytic.yaml'  # the helix, Ω_d without history
     scen.write_text(yaml.safe_dump(doc))

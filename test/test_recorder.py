@@ -36,7 +36,8 @@ from quad_geometric_control.ros.recorder_node import (DEFAULT_TOPICS, GRAPH_TOPI
 from quad_geometric_control.tools.bag_analysis import read_bag, recover_bag
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-SCENARIO = CONFIG / 'paper_helix.yaml'
+# the rotor-limited helix: the simulator waits for the last stage (rotor_cmd) of the chain
+SCENARIO = CONFIG / 'paper_helix_rotors.yaml'
 H_NS = 10_000_000
 CHAIN = ('odom', 'reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
 STAGE_TOPICS = ('reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')

@@ -27,8 +27,9 @@ DISTURBED = {
     'odom_noise.delay_steps': 1.0,
 }
 
-# subscribers per topic: the stages, plus the probe on odom and reference
-GATE = 'odom:4,reference:2,attitude_target:1,wrench_cmd:1,rotor_cmd:1'
+# subscribers per topic: the stages (the simulator reads wrench_cmd: the paper's helix has
+# ideal actuators), plus the probe on odom and reference
+GATE = 'odom:4,reference:2,attitude_target:1,wrench_cmd:2'
 
 
 def test_disturbed_helix_graph_equals_offline(tmp_path):
@@ -37,6 +38,7 @@ def test_disturbed_helix_graph_equals_offline(tmp_path):
     scen = CONFIG / 'paper_helix.yaml'
     groups = validated_groups(read_param_file(scen))
     sc = case_scenario(groups, {**DISTURBED, 'duration': duration})
+    assert sc.vehicle.actuators == 'ideal'
     log, _ = run_closed_loop(sc)
     N = sc.sim.steps
     # what odom carries: the offline true states through the same measurement model

@@ -213,11 +213,13 @@ def mavlink_bridge_params(args, sc, out: Path) -> dict:
     return params
 
 
-def vehicle_command(port: int, sc, scenario_path) -> list:
+def vehicle_command(port: int, sc, scenario_path, actuators: str = 'ideal') -> list:
     """The PX4-like test vehicle (sim/vehicle_endpoint.py) sending to our port, with
     the mass and the thrust model the scenario gives the bridge (so that the bridge's
-    normalised thrust means the same force to the vehicle), and the scenario's actuators
-    (``vehicle.actuators``, rotor constants and limits, motor time constant, rate limit)."""
+    normalised thrust means the same force to the vehicle). ``actuators``: ``'ideal'``
+    (the vehicle's default: its PX4-like inner loop's wrench is applied exactly) or
+    ``'scenario'`` (the scenario's ``vehicle.actuators``, rotor constants and limits, motor
+    time constant and rate limit: the core mixer and rotor model inside the vehicle)."""
     from ..core.params import read_param_file
     from ..ros.mavlink_bridge_node import PARAMETERS
     bridge = {n: d for n, d, _, _ in PARAMETERS}
@@ -225,14 +227,17 @@ def vehicle_command(port: int, sc, scenario_path) -> list:
     m, g = float(sc.vehicle.mass), float(sc.vehicle.g)
     hover = (float(bridge['hover_thrust']) if bridge['thrust_model'] == 'hover'
              else m * g / float(bridge['thrust_max_N']))
+    cmd = [sys.executable, '-m', VEHICLE_MODULE, '--url', f'udpout:127.0.0.1:{port}',
+           '--mass', repr(m), '--hover-thrust', repr(hover)]
+    if actuators == 'ideal':
+        return cmd
     v, r = sc.vehicle, sc.vehicle.rotor
-    return [sys.executable, '-m', VEHICLE_MODULE, '--url', f'udpout:127.0.0.1:{port}',
-            '--mass', repr(m), '--hover-thrust', repr(hover), '--actuators', v.actuators,
-            '--motor-time-constant', repr(float(v.motor_time_constant)),
-            '--rotor-accel-max', repr(float(v.rotor_accel_max)), '--k-f', repr(float(r.k_f)),
-            '--c-tauf', repr(float(r.c_tauf)), '--arm-length', repr(float(r.D)),
-            '--rotor-speed-min', repr(float(r.omega_min)),
-            '--rotor-speed-max', repr(float(r.omega_max))]
+    return cmd + ['--actuators', v.actuators,
+                  '--motor-time-constant', repr(float(v.motor_time_constant)),
+                  '--rotor-accel-max', repr(float(v.rotor_accel_max)),
+                  '--k-f', repr(float(r.k_f)), '--c-tauf', repr(float(r.c_tauf)),
+                  '--arm-length', repr(float(r.D)), '--rotor-speed-min', repr(float(r.omega_min)),
+                  '--rotor-speed-max', repr(float(r.omega_max))]
 
 
 def main(argv=None) -> int:
@@ -254,6 +259,10 @@ def main(argv=None) -> int:
                          '(default 14540, PX4 SITL\'s)')
     ap.add_argument('--external-vehicle', action='store_true',
                     help='--plant mavlink: do not start the test vehicle (fly a PX4 SITL)')
+    ap.add_argument('--vehicle-actuators', choices=('ideal', 'scenario'), default='ideal',
+                    help="--plant mavlink: the test vehicle's actuators: ideal (its PX4-like "
+                         "inner loop's wrench applied exactly; default) or the scenario's "
+                         '(vehicle.actuators, rotor limits, motor lag: core/plant)')
     ap.add_argument('--bridge-mode', choices=('attitude', 'body_rates'), default=None,
                     help='--plant mavlink: setpoint kind (default: the scenario\'s)')
     ap.add_argument('--extra-odom-subscribers', type=int, default=0,
@@ -317,7 +326,8 @@ def main(argv=None) -> int:
                                           override_dir=out / 'params'),
                           out / 'logs' / f'{n}.log', env))
     if args.plant == 'mavlink' and not args.external_vehicle:
-        procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc, args.scenario),
+        procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc, args.scenario,
+                                                     args.vehicle_actuators),
                           out / 'logs' / 'vehicle.log', env))
 
     if args.plant == 'mavlink':
