@@ -222,7 +222,8 @@ def test_analyze_a_recorded_flight_equals_the_offline_run(tmp_path, fast_discove
     try:
         g, procs = fly(tmp_path, domain, {
             'rec': dict(output_dir=str(bag)),
-            'rec_sql': dict(output_dir=str(bag_sql), storage='sqlite3')}, duration)
+            'rec_sql': dict(output_dir=str(bag_sql), storage='sqlite3')}, duration,
+            scenario=SCENARIO)
         sim = g.procs['simulator']
         assert wait_for(lambda: sim.poll() is not None, 60.0), g.log('simulator')
         assert sim.returncode == 0, g.log('simulator')

@@ -164,7 +164,7 @@ def odom_stamp(raw: bytes) -> int:
 
 
 def fly(tmp: Path, domain: int, recorders: dict, duration: float, namespace: str = '',
-        probe: RawProbe | None = None):
+        probe: RawProbe | None = None, scenario: Path = SCENARIO):
     """A lockstep flight whose every reader has matched every publisher before t_1.
 
     A volatile reader that matches a publisher late misses what went before (for
@@ -173,9 +173,9 @@ def fly(tmp: Path, domain: int, recorders: dict, duration: float, namespace: str
     and the probe subscribed to the chain topics, plus a settle time for the others to
     find each other; meanwhile it re-sends t_0 (the copies of t_0 reach each reader from
     its match on, so their number differs between readers; t_1 .. t_N are exact).
-    ``recorders``: name → params. Returns (graph, recorder processes); the caller stops
-    them (in a finally)."""
-    g = Graph(domain, SCENARIO, tmp, namespace=namespace)
+    ``recorders``: name → params; ``scenario``: the parameter file of the graph. Returns
+    (graph, recorder processes); the caller stops them (in a finally)."""
+    g = Graph(domain, scenario, tmp, namespace=namespace)
     procs = {n: start_recorder(tmp, domain, n, namespace, **p) for n, p in recorders.items()}
     g.procs.update({f'rec:{n}': p for n, p in procs.items()})  # close() stops them too
     g.start_controllers()
@@ -192,7 +192,7 @@ def fly(tmp: Path, domain: int, recorders: dict, duration: float, namespace: str
     assert wait_for(matched, 60.0, probe), {n: log_of(tmp, n) for n in procs}
     readers = len(procs) + (probe is not None)
     # the stages' own readers; the simulator reads wrench_cmd with ideal actuators
-    ideal = load_scenario(SCENARIO).vehicle.actuators == 'ideal'
+    ideal = load_scenario(scenario).vehicle.actuators == 'ideal'
     gate = {'odom': 3, 'reference': 1, 'attitude_target': 1, 'wrench_cmd': 1 + ideal,
             'rotor_cmd': 0 + (not ideal)}
     g.start('simulator', 'simulator_node', duration=duration, stats_file=str(
