@@ -8,15 +8,17 @@ set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$here"
 bash scripts/setup.sh
+# QGC_ROS_DISTRO=jazzy: the Jazzy venv (scripts/setup.sh)
+venv=.venv; [ "${QGC_ROS_DISTRO:-kilted}" = jazzy ] && venv=.venv-jazzy
 out="${1:-out/helix}"
 rm -rf "$out"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 for run in ideal:paper_helix rotors:paper_helix_rotors; do
   name="${run%%:*}"; cfg="config/${run#*:}.yaml"
-  .venv/bin/qgc-bringup "$cfg" --out "$out/$name" --timeout 600
-  .venv/bin/qgc-sim "$cfg" --out "$out/$name/offline"
+  "$venv/bin/qgc-bringup" "$cfg" --out "$out/$name" --timeout 600
+  "$venv/bin/qgc-sim" "$cfg" --out "$out/$name/offline"
 done
-.venv/bin/python -m quad_geometric_control.tools.side_by_side "$out/ideal" "$out/rotors" \
+"$venv/bin/python" -m quad_geometric_control.tools.side_by_side "$out/ideal" "$out/rotors" \
   --labels "paper as printed (ideal actuators)" "with rotor limits" --out "$out"
 echo "main job done: $out/ideal and $out/rotors (bag/, figures, metrics.json; offline run in" \
      "offline/), side by side in $out/side_by_side.png and $out/side_by_side.md"

@@ -75,9 +75,10 @@ def test_blocker_really_blocks_ros():
 def test_every_core_module_imports_and_runs_without_ros():
     prefix = 'quad_geometric_control.core.'
     modules = sorted(m.name[len(prefix):] for m in pkgutil.walk_packages(core.__path__, prefix))
-    assert {'so3', 'attitude_control', 'position_control', 'mixer', 'params', 'metrics',
-            'closed_loop', 'plant', 'plant.lgvi', 'plant.rotors', 'plant.vehicle', 'trajectory',
-            'guidance', 'types'} <= set(modules)
+    assert {'so3', 'laws.attitude', 'laws.position', 'laws.mixer', 'laws.lee', 'params',
+            'metrics', 'closed_loop', 'fleet', 'plant', 'plant.lgvi', 'plant.rotors',
+            'plant.vehicle', 'plant.disturbances', 'trajectory', 'guidance',
+            'types'} <= set(modules)
     r = _run(f'''
         import importlib
         import quad_geometric_control.core
@@ -100,7 +101,7 @@ def test_every_core_module_imports_and_runs_without_ros():
 def _ros_imports(tree, depth: int = 0):
     """ROS imports in a module's AST: import/from-import of a ROS package, importlib /
     __import__ calls with a literal ROS name, and relative imports leaving core/ (for a
-    file ``depth`` packages below core/, e.g. 1 for core/plant/x.py)."""
+    file ``depth`` packages below core/, e.g. 1 for core/plant/x.py or core/laws/x.py)."""
     found = []
     for node in ast.walk(tree):
         names = []
@@ -135,6 +136,6 @@ def test_static_check_would_catch_an_offender():
            'from .so3 import hat\n')
     assert _ros_imports(ast.parse(src)) == ['rclpy', 'geometry_msgs.msg', '..ros',
                                             'std_msgs.msg']
-    # one package down (core/plant/): '..' is still core, '...' leaves it
-    assert _ros_imports(ast.parse('from ..so3 import hat\nfrom ...ros import qos\n'),
-                        depth=1) == ['...ros']
+    # from core/laws/: ..so3 stays in core, ...ros leaves it
+    nested = 'from ..so3 import hat\nfrom ...ros import qos\n'
+    assert _ros_imports(ast.parse(nested), depth=1) == ['...ros']

@@ -15,7 +15,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.spatial.transform import Rotation
 
-from quad_geometric_control.core.batch import _Scratch
+from quad_geometric_control.core.soa import Scratch
 from quad_geometric_control.core.plant.lgvi import (
     LGVI, cayley_so3, lgvi_residual, rigid_body_energy, solve_F_explicit,
     solve_F_implicit, spatial_angular_momentum)
@@ -347,7 +347,7 @@ def test_step_matches_eq45_in_body_velocity_form(method):
 def _soa_step(lg, R, b, v, W, f, tau, fe=None, te=None):
     """LGVI.step_batch on (N, ...) inputs: (R, b, v, W) (N, ...) and the failed mask."""
     n = len(f)
-    ws = _Scratch(n)
+    ws = Scratch(n)
     out = (np.empty((3, 3, n)), np.empty((3, n)), np.empty((3, n)), np.empty((3, n)))
     failed = lg.step_batch(np.ascontiguousarray(np.transpose(R, (1, 2, 0))),
                            np.ascontiguousarray(b.T), np.ascontiguousarray(v.T),
@@ -481,7 +481,7 @@ def test_batch_long_run_keeps_invariants():
     W = np.vstack([OMEGA0, rng.normal(size=(N - 1, 3)) * 2.0])
     E0 = 0.5 * np.einsum('ni,ij,nj->n', W, J_PAPER, W)
     pi0 = np.einsum('nij,jk,nk->ni', R, J_PAPER, W)
-    ws = _Scratch(N)
+    ws = Scratch(N)
     state = [np.ascontiguousarray(np.transpose(R, (1, 2, 0))), np.zeros((3, N)),
              np.zeros((3, N)), np.ascontiguousarray(W.T)]
     spare = [np.empty_like(x) for x in state]

@@ -15,12 +15,11 @@ import numpy as np
 import pytest
 import yaml
 
-from quad_geometric_control.core.attitude_control import (
-    AttitudeGains, FiniteTimeAttitudeController)
 from quad_geometric_control.core.closed_loop import build_stages, initial_state
+from quad_geometric_control.core.laws.attitude import AttitudeGains, FiniteTimeAttitudeController
+from quad_geometric_control.core.laws.position import PositionController, PositionGains
 from quad_geometric_control.core.params import (
     SCHEMA, ParameterError, load_scenario, read_param_file, validate_value)
-from quad_geometric_control.core.position_control import PositionController, PositionGains
 from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidBodyState
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
@@ -164,7 +163,7 @@ BAD = [
     ('attitude_control', 'K', [1.2, 1.2, 1.0], r'K: must satisfy k1 > k2 > k3 >= 1'),
     ('attitude_control', 'K', [1.2, 1.1, 0.9], r'K\[2\]: must be >= 1'),
     ('attitude_control', 'K', '1.2 1.1 1.0', r'K: must be a list'),
-    ('attitude_control', 'K', [1.2, 'x', 1.0], r'K\[1\]: must be a number'),
+    ('attitude_control', 'K', [1.2, 'x', 1.0], r'K: Sequence should be of same type'),  # rcl
     ('attitude_control', 'L_Omega_diag', [3.5, 3.5, 0.0], r'L_Omega_diag: gain must be positive definite'),
     ('attitude_control', 'kappa', 0.0, r'kappa, k_p: must be positive'),
     ('attitude_control', 'k_p', -1.0, r'k_p: must be >= 0'),
@@ -175,7 +174,7 @@ BAD = [
     ('attitude_control', 'P_diag', [1.0, 1.0, 1.0], r"P_diag: belongs to node 'position_control'"),
     ('simulator', 'integrator', 'rk4', r'integrator: must be one of'),
     ('simulator', 'duration', -1.0, r'duration: must be >= 0'),
-    ('simulator', 'initial.quat_wxyz', [0.0, 0.0, 0.0, 0.0], r'initial\.quat_wxyz: must be a non-zero'),
+    ('simulator', 'initial.quat_wxyz', [0.0, 0.0, 0.0, 0.0], r'initial\.quat_wxyz must be a finite non-zero quaternion'),
     ('simulator', 'initial.omega_frd', [0.0, 0.0], r'initial\.omega_frd: must have 3'),
     ('simulator', 'exit_at_end', 'yes', r'exit_at_end: must be true or false'),
     ('guidance', 'trajectory.type', 'spiral', r'trajectory\.type: must be one of'),
@@ -199,8 +198,8 @@ def test_validate_value_names_the_field():
 
 @pytest.mark.parametrize('text, message', [
     ('- just\n- a list\n', 'expected a mapping'),
-    ('/**:\n  h: 0.01\n', "must contain ros__parameters"),
-    ('/**: {ros__parameters: {h: [0.01}\n', 'cannot read parameter file'),
+    ('/**:\n  h: 0.01\n', "Cannot have a value before ros__parameters"),
+    ('/**: {ros__parameters: {h: [0.01}\n', 'not YAML'),
 ])
 def test_malformed_files_are_rejected(tmp_path, text, message):
     p = tmp_path / 'bad.yaml'

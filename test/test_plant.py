@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from quad_geometric_control.core.batch import _Scratch
-from quad_geometric_control.core.mixer import Mixer, RotorParams, mixer_matrix
+from quad_geometric_control.core.soa import Scratch
+from quad_geometric_control.core.laws.mixer import Mixer, RotorParams, mixer_matrix
 from quad_geometric_control.core.params import (
     read_param_file, scenario_from_flat, validated_groups)
 from quad_geometric_control.core.plant import disturbances as dist
@@ -136,7 +136,7 @@ def test_rotor_wrench_is_eq44_and_instantaneous_rotors_reproduce_the_mixer():
     wrench K ω̄² bit for bit (both sum rotor by rotor), for saturated commands too."""
     rm = RotorModel(ROTOR, H)
     assert np.array_equal(rm.K, mixer_matrix(ROTOR.k_f, ROTOR.k_tau, ROTOR.D))
-    from quad_geometric_control.core.fast_control import FastMixer
+    from quad_geometric_control.core.laws.mixer import FastMixer
     mixer = FastMixer(ROTOR)
     rng = np.random.default_rng(4)
     for _ in range(200):
@@ -232,7 +232,7 @@ def test_batch_plant_equals_plant_vehicle_by_vehicle(params):
     b0, v0, W0 = (rng.normal(size=(n, 3)) for _ in range(3))
     singles = [Plant.from_scenario(sc, RigidBodyState(R=R0[i], b=b0[i], v=v0[i],
                                                       Omega=W0[i])) for i in range(n)]
-    bp = BatchPlant.from_scenario(sc, n, ws=_Scratch(n))
+    bp = BatchPlant.from_scenario(sc, n, ws=Scratch(n))
     R, b, v, W = (np.ascontiguousarray(x) for x in (np.transpose(R0, (1, 2, 0)), b0.T, v0.T,
                                                     W0.T))
     mixer = Mixer(sc.vehicle.rotor)

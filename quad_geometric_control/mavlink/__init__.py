@@ -9,6 +9,8 @@ setpoints         SET_ATTITUDE_TARGET (attitude or body rates + thrust), ThrustM
 connection        MavlinkLink: non-blocking link (discovery, heartbeat, commands, TIMESYNC,
                   telemetry, signing).
 offboard          OffboardController: start-up and supervision state machine.
+health            PX4's readiness (SYS_STATUS, ESTIMATOR_STATUS, EXTENDED_SYS_STATE).
+thrust_calibration  hover-thrust calibration (MPC_THR_HOVER, online estimate).
 timesync, signing helpers.
 
 The PX4-like test vehicle and the in-memory transports for tests are fixtures, not

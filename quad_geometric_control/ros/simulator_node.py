@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 from collections import deque
-import time
 
 import numpy as np
 from geometry_msgs.msg import WrenchStamped

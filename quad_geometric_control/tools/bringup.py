@@ -106,16 +106,9 @@ def node_command(name: str, scenario: str, namespace: str, params: dict,
 
 def write_override_file(path: Path, node_name: str, params: dict) -> Path:
     """A ROS 2 parameter file holding ``params`` for ``/**/node_name``."""
-    import yaml
+    from ..core.param_yaml import dump_ros_params
     path.parent.mkdir(parents=True, exist_ok=True)
-    nested: dict = {}
-    for key, value in params.items():
-        d = nested
-        parts = key.split('.')
-        for part in parts[:-1]:
-            d = d.setdefault(part, {})
-        d[parts[-1]] = value
-    path.write_text(yaml.safe_dump({f'/**/{node_name}': {'ros__parameters': nested}}))
+    path.write_text(dump_ros_params({f'/**/{node_name}': params}))
     return path
 
 
@@ -193,6 +186,20 @@ class Supervisor:
                 p.popen.wait()
 
 
+def start_gate(record: bool, extra_odom: int = 0, ideal: bool = False) -> dict:
+    """The simulator's ``start_gate`` and ``start_settle_s`` for the sim-plant graph: it
+    leaves t_0 only when every stage (and the recorder, if ``record``) subscribes to its
+    inputs (odom: guidance, position_control, attitude_control; one reader of each other
+    chain topic, and the simulator's own input: rotor_cmd, or wrench_cmd with ``ideal``
+    actuators, core/plant), then waits ``start_settle_s`` for the rest of the discovery.
+    Used by bring-up and launch/helix.launch.py."""
+    rec = 1 if record else 0
+    sim_in = 1 if ideal else 0
+    gate = (f'odom:{3 + rec + extra_odom},reference:{1 + rec},attitude_target:{1 + rec},'
+            f'wrench_cmd:{1 + rec + sim_in},rotor_cmd:{rec + 1 - sim_in}')
+    return {'start_gate': gate, 'start_settle_s': 1.0 if rec else 0.0}
+
+
 def graph_env(domain_id: int | None = None) -> dict:
     env = dict(os.environ)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -205,6 +212,8 @@ def graph_env(domain_id: int | None = None) -> dict:
 def mavlink_bridge_params(args, sc, out: Path) -> dict:
     """The bridge's overrides for a bring-up: link, flight duration, stats file."""
     params = {'url': f'udpin:127.0.0.1:{args.mavlink_port}',
+              # a flight: the plan on the vehicle's clock, the hover thrust estimated
+              'odom_clock': 'vehicle', 'hover_thrust_estimate': True,
               'duration': float(args.duration if args.duration is not None else sc.sim.T),
               'stats_file': str((out / 'bridge_stats.json').resolve()),
               'vehicle.mass': float(sc.vehicle.mass), 'vehicle.gravity': float(sc.vehicle.g)}
@@ -270,7 +279,9 @@ def main(argv=None) -> int:
                          'tool of yours) before leaving t_0')
     args = ap.parse_args(argv)
 
+    from ..configs import resolve_scenario
     from ..core.params import ParameterError, load_scenario
+    args.scenario = str(resolve_scenario(args.scenario))
     try:
         sc = load_scenario(args.scenario)
     except ParameterError as exc:
@@ -293,14 +304,10 @@ def main(argv=None) -> int:
         sim_params['mode'] = args.mode
     if args.duration is not None:
         sim_params['duration'] = float(args.duration)
-    # Leave t_0 only when every stage (and the recorder) subscribes to its inputs. The
-    # simulator's own input: rotor_cmd, or wrench_cmd with ideal actuators (core/plant).
-    rec = 0 if args.no_record else 1
-    ideal = sc.vehicle.actuators == 'ideal'
-    sim_params['start_gate'] = (f'odom:{3 + rec + args.extra_odom_subscribers},'
-                                f'reference:{1 + rec},attitude_target:{1 + rec},'
-                                f'wrench_cmd:{1 + rec + ideal},rotor_cmd:{rec + (not ideal)}')
-    sim_params['start_settle_s'] = 1.0 if rec else 0.0
+    # Leave t_0 only when every stage (and the recorder) subscribes to its inputs.
+    sim_params.update(start_gate(record=not args.no_record,
+                                 extra_odom=args.extra_odom_subscribers,
+                                 ideal=sc.vehicle.actuators == 'ideal'))
     if args.plant == 'sim':
         names = ['guidance', 'position_control', 'attitude_control', 'mixer', 'simulator']
         end_node = 'simulator'
@@ -309,6 +316,12 @@ def main(argv=None) -> int:
         end_node = 'mavlink_bridge'
     if not args.no_record:
         names.insert(0, 'recorder')
+    from ..ros.entry import OPTIONAL, missing_dependency
+    for n in names:
+        message = missing_dependency(n) if n in OPTIONAL else None
+        if message:
+            print(f'qgc-bringup: {message}', file=sys.stderr)
+            return 2
     procs = []
     for n in names:
         params = {}
@@ -318,8 +331,8 @@ def main(argv=None) -> int:
             params = {'output_dir': str(bag_dir.resolve()), 'storage': args.storage}
         if args.plant == 'mavlink':
             params['use_sim_time'] = False     # no /clock: PX4 runs in real time
-            if n == 'guidance':                # an analytic plan starts at the first odom
-                params['trajectory.start'] = 'first_odometry'
+            if n == 'guidance':      # take off from where the vehicle is, join the plan
+                params['trajectory.start'] = 'takeoff'
         if n == 'mavlink_bridge':
             params.update(mavlink_bridge_params(args, sc, out))
         procs.append(Proc(n, node_command(n, args.scenario, args.namespace, params,

@@ -32,9 +32,10 @@ import math
 import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
+
+from ..configs import config_path
 
 __all__ = ['rotorpy_available', 'helix_flat_output', 'rotorpy_step_cost', 'ours_step_cost',
            'compare']
@@ -106,8 +107,7 @@ def ours_step_cost(steps: int, scenario: str | None = None) -> dict:
     from ..core.closed_loop import build_stages, initial_state
     from ..core.params import load_scenario
     from ..core.plant.vehicle import Plant
-    path = scenario or str(Path(__file__).resolve().parents[2] / 'config'
-                           / 'paper_helix_rotors.yaml')
+    path = scenario or config_path('paper_helix_rotors.yaml')
     sc = load_scenario(path)
     sc = replace(sc, sim=replace(sc.sim, h=H, integrator='implicit'))
     st = build_stages(sc)

@@ -27,7 +27,7 @@ Pieces (all OFF by default; parameters in ``core/params.py`` SCHEMA, group ``sim
   know about): it lowers the top of the simulated rotors' speed band (core/plant/rotors.py,
   ``vehicle.plant_rotor_params``); it needs ``vehicle.actuators: rotors``.
   Rotor limits *known* to the controller are ``vehicle.rotor_speed_min/max`` (the mixer
-  saturates by priority, core/mixer.py); a scenario overrides them there.
+  saturates by priority, core/laws/mixer.py); a scenario overrides them there.
 * **Odometry noise** ``odom_noise.{position,velocity,attitude,rate}_std`` (m, m/s, rad,
   rad/s; white, Gaussian, per axis): b + n_b, v + n_v, R exp(n_θ^) (body-frame rotation
   noise — stays on SO(3)), Ω + n_Ω. ``odom_noise.delay_steps`` (whole steps d): the

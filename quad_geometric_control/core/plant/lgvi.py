@@ -488,7 +488,7 @@ class LGVI:
         N·m; force_ext_ned (3,) or (3, N) N, torque_ext_frd (3,) or (3, N) N·m, optional,
         as in :meth:`step`. ``ws``: the caller's work arrays — an object whose ``s(name)``,
         ``v(name)``, ``m(name)`` return a reused (N,), (3, N), (3, 3, N) float64 buffer
-        (core/batch.py ``_Scratch``, 64-byte aligned); ``out``: (R, b, v, W) arrays of the
+        (core/soa.py ``Scratch``, 64-byte aligned); ``out``: (R, b, v, W) arrays of the
         input shapes the new state is written to (they must not alias the inputs).
 
         Returns a (N,) bool mask of the vehicles whose implicit Newton solve did not

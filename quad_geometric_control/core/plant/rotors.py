@@ -1,7 +1,7 @@
 """Rotors: speed limits, first-order motor dynamics, rotor speeds → wrench (eq. 44 forward).
 
 The wrench of four rotors spinning at ω̄_i is u = [f, τ1, τ2, τ3]ᵀ = K [ω̄1², …, ω̄4²]ᵀ with K
-the matrix of eq. (44) — imported from the mixer law (``core/mixer.py``, ``mixer_matrix``),
+the matrix of eq. (44) — imported from the mixer law (``core/laws/mixer.py``, ``mixer_matrix``),
 so that the plant and the mixer cannot disagree on rotor layout or signs.
 
 Motor dynamics (not in the paper, whose plant takes f and τ directly; DESIGN §5). Each rotor
@@ -38,7 +38,7 @@ import math
 
 import numpy as np
 
-from ..mixer import RotorParams, mixer_matrix
+from ..laws.mixer import RotorParams, mixer_matrix
 
 __all__ = ['RotorModel', 'lag_step']
 

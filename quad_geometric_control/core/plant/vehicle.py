@@ -2,7 +2,7 @@
 
 Every plant of the project is this code: the offline loop (``core/closed_loop.py``), the
 simulator node (``ros/simulator_node.py``) and the PX4-like test vehicle
-(``sim/vehicle_endpoint.py``) step a :class:`Plant`; the batch fleet (``core/batch.py``)
+(``sim/vehicle_endpoint.py``) step a :class:`Plant`; the batch fleet (``core/fleet.py``)
 steps its batched twin :class:`BatchPlant`, block by block. "Lockstep equals offline"
 holds because it is the same code.
 
@@ -41,8 +41,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..mixer import RotorParams
+from ..laws.mixer import RotorParams
 from ..so3 import matrix_from_quat_wxyz
+from ..soa import Scratch
 from ..types import RigidBodyState
 from . import disturbances as dist
 from .lgvi import LGVI
@@ -229,7 +230,7 @@ class BatchPlant:
     rejected with a clear error.
 
     Parameters as :class:`Plant` (``n`` vehicles), plus ``ws``: the caller's aligned work
-    arrays (core/batch.py ``_Scratch``; a fresh one if None).
+    arrays (core/soa.py ``Scratch``; a fresh one if None).
     """
 
     def __init__(self, n: int, mass, J, h, *, g: float = 9.81, integrator: str = 'implicit',
@@ -249,8 +250,7 @@ class BatchPlant:
         self.wrench_disturbance = (dist.WrenchDisturbance(cfg, dist.make_generators(cfg.seed))
                                    if cfg.has_wrench else None)
         if ws is None:
-            from ..batch import _Scratch  # the fleet's allocator (core/batch.py imports this)
-            ws = _Scratch(self.n)
+            ws = Scratch(self.n)
         self._ws = ws
         self.k = 0
         self._parity = 0
