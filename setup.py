@@ -40,7 +40,7 @@ CLI = [
     ('qgc-doa', 'quad_geometric_control.tools.experiments.doa_study:main'),
     ('qgc-compare', 'quad_geometric_control.tools.experiments.compare_laws:main'),
     ('qgc-px4-compare', 'quad_geometric_control.tools.px4_compare:main'),
-    ('qgc-vehicle', 'quad_geometric_control.mavlink.vehicle_endpoint:main'),
+    ('qgc-vehicle', 'quad_geometric_control.sim.vehicle_endpoint:main'),
 ]
 
 # The numpy/scipy range we support and test: the oldest end in CI's Jazzy run

@@ -25,8 +25,7 @@ from launch.actions import (DeclareLaunchArgument, EmitEvent, ExecuteProcess, Op
 from launch.conditions import IfCondition
 from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
-from launch.substitutions import (AndSubstitution, EqualsSubstitution, LaunchConfiguration,
-                                  PythonExpression)
+from launch.substitutions import AndSubstitution, EqualsSubstitution, LaunchConfiguration
 from launch_ros.actions import Node
 
 from quad_geometric_control.tools.bringup import start_gate, vehicle_command
@@ -64,29 +63,38 @@ def _test_vehicle(context):
                            name='vehicle', output='screen')]
 
 
+def _simulator(context):
+    """plant:=sim: the simulator, its start gate for the scenario's actuators (its input is
+    rotor_cmd, or wrench_cmd with ideal actuators) and whether the recorder runs; its exit
+    ends the launch."""
+    from quad_geometric_control.core.params import load_scenario
+    ideal = load_scenario(LaunchConfiguration('scenario').perform(context)).vehicle.actuators
+    gate = start_gate(record=LaunchConfiguration('record').perform(context) == 'true',
+                      ideal=ideal == 'ideal')
+    simulator = _node('simulator', None,   # the OpaqueFunction's condition: plant:=sim
+                      {'mode': LaunchConfiguration('mode').perform(context),
+                       'start_gate': gate['start_gate'],
+                       'start_settle_s': gate['start_settle_s']})
+    return [simulator, _shutdown_on_exit('simulator', simulator)]
+
+
+def _shutdown_on_exit(who, action):
+    return RegisterEventHandler(OnProcessExit(
+        target_action=action, on_exit=[EmitEvent(event=Shutdown(reason=f'{who} finished the '
+                                                             'run'))]))
+
+
 def generate_launch_description():
     arg = {name: LaunchConfiguration(name) for name in ARGUMENTS}
     sim = IfCondition(EqualsSubstitution(arg['plant'], 'sim'))
     mavlink = IfCondition(EqualsSubstitution(arg['plant'], 'mavlink'))
-    gate_on, gate_off = start_gate(record=True), start_gate(record=False)
-    recording = EqualsSubstitution(arg['record'], 'true')
-
-    def when_recording(on, off):
-        return PythonExpression([repr(on), ' if ', "'", arg['record'], "' == 'true' else ",
-                                 repr(off)])
-
-    simulator = _node('simulator', sim, {
-        'mode': arg['mode'],
-        'start_gate': when_recording(gate_on['start_gate'], gate_off['start_gate']),
-        'start_settle_s': when_recording(gate_on['start_settle_s'],
-                                         gate_off['start_settle_s'])})
     wall_clock = {'use_sim_time': False}           # PX4 runs in real time: no /clock
     bridge = _node('mavlink_bridge', mavlink, wall_clock)
     actions = [DeclareLaunchArgument(name, default_value=default, description=text,
                                      **({'choices': choices} if choices else {}))
                for name, (default, text, choices) in ARGUMENTS.items()]
     actions += [
-        _node('recorder', IfCondition(recording),
+        _node('recorder', IfCondition(EqualsSubstitution(arg['record'], 'true')),
               {'output_dir': arg['bag_dir'], 'storage': arg['storage']}),
         _node('guidance', sim),
         _node('guidance', mavlink, wall_clock, {'trajectory.start': 'first_odometry'}),
@@ -94,14 +102,11 @@ def generate_launch_description():
         _node('position_control', mavlink, wall_clock),
         _node('attitude_control', sim),
         _node('mixer', sim),
-        simulator,
+        OpaqueFunction(function=_simulator, condition=sim),
         bridge,
         OpaqueFunction(function=_test_vehicle, condition=IfCondition(AndSubstitution(
             EqualsSubstitution(arg['plant'], 'mavlink'), arg['test_vehicle']))),
     ]
     # the end of the run ends the launch (the recorder closes its bag on SIGINT)
-    actions += [RegisterEventHandler(OnProcessExit(
-        target_action=end, on_exit=[EmitEvent(event=Shutdown(reason=f'{who} finished the '
-                                                             'run'))]))
-        for who, end in (('simulator', simulator), ('mavlink_bridge', bridge))]
+    actions.append(_shutdown_on_exit('mavlink_bridge', bridge))
     return LaunchDescription(actions)

@@ -33,6 +33,7 @@ from quad_geometric_control.core.laws.position import (
     thrust_magnitude, transverse_vector, unit_vector_derivs)
 from quad_geometric_control.core.laws.attitude import attitude_errors
 from quad_geometric_control.core.laws.lee import LeeAttitudeController
+from quad_geometric_control.core.plant.vehicle import Plant
 from quad_geometric_control.core.so3 import cross, principal_angle
 from quad_geometric_control.core.types import (
     AttitudeTarget, RigidBodyState, resolve_heading, with_heading)
@@ -415,7 +416,7 @@ def principal_angle_error(e_Q: float) -> float:
 
 # ------------------------------------------------------------------ LGVI step, eq. (45)
 def lgvi_step_errors(plant, state, nxt, f: float, tau) -> dict:
-    """Errors (per form) of one LGVI step (core/lgvi.py) from ``state`` with the wrench
+    """Errors (per form) of one LGVI step (core/plant/lgvi.py) from ``state`` with the wrench
     (f, τ) (identical inputs); ``nxt`` the step's result (its sizes).
 
     Implicit: the Newton solve stops when ‖G(f)‖_∞ ≤ newton_tol ‖a‖_∞ (a = hJΩ); G is
@@ -449,6 +450,24 @@ def lgvi_step_errors(plant, state, nxt, f: float, tau) -> dict:
     return {'R': e_R, 'v': e_v, 'b': e_b, 'Omega': e_W}
 
 
+# ------------------------------------------------------------------------ rotor model
+def rotor_model_errors(rotors, omega, omega_sq_cmd, e_c: float):
+    """Bounds on the wrench K⟨ω²⟩ and on ω_{k+1} of one :meth:`RotorModel.step` from rotor
+    speeds ``omega`` and the squared command, whose speeds c = √ω̄² err by ``e_c``.
+
+    ω_{k+1} and ⟨ω²⟩ are convex combinations of ω_k, c (and ω_k², c ω_k, c²) with weights in
+    [0, 1] (the exact lag over the step, a ramp phase likewise), so an error e_c of c moves
+    ω_{k+1} by ≤ e_c and ⟨ω²⟩ by ≤ 2 s e_c, s = max(|ω_k|, c); the formula's own round-off
+    is ≤ ~16 u s² (a dozen operations on terms ≤ s², exp and the weights to a few u). K adds
+    4-term sums of |K| ⟨ω²⟩."""
+    s = max(float(np.max(np.abs(omega))), math.sqrt(max(float(np.max(omega_sq_cmd)), 0.0)),
+            rotors.hi)
+    e_msq = 2.0 * s * e_c + 16.0 * U * s * s
+    Kabs = np.abs(rotors.K)
+    e_u = float(np.max(Kabs.sum(axis=1) * e_msq + 3.0 * U * (Kabs @ np.full(4, s * s))))
+    return e_u, e_c + 8.0 * U * s
+
+
 # -------------------------------------------------------------------- closed-loop replay
 def _close(got, want, tol, what):
     d = float(np.max(np.abs(np.asarray(got, float) - np.asarray(want, float))))
@@ -460,8 +479,10 @@ def replay_log(sc, log: dict, st, what: str = '') -> int:
     closed_loop.LOG_FIELDS) replayed through the stages ``st`` (closed_loop.Stages) step
     by step: each stage gets the log's own inputs at t_k — the position stage the logged
     state (its s_d and finite-difference history fed the logged states), the attitude
-    stage that state and the logged target, the mixer the logged (f, τ), the plant step
-    the state and the logged applied wrench — and must give the logged outputs to within
+    stage that state and the logged target, the mixer the logged (f, τ), the actuators
+    (core/plant: ideal, or the rotor model from the logged rotor state
+    ``rotor_speed_plant``) the mixer's output, the plant step the state and the logged
+    applied wrench — and must give the logged outputs to within
     the first-order round-off bound of that one stage. A difference cannot grow (each step
     starts from the logged state), so the bounds hold on any CPU and over any horizon,
     however the closed loop amplifies round-off. Decisions (s_d branch, saturation) must
@@ -475,6 +496,12 @@ def replay_log(sc, log: dict, st, what: str = '') -> int:
     skipped = 0
     steps = len(log['b']) - 1
     row = lambda name, k: log[name][k]  # noqa: E731
+    rotors = Plant.from_scenario(sc).rotors  # the simulated rotors (None: ideal actuators)
+    mixer_band = rotors is not None and rotors.instant and (
+        (rotors.lo, rotors.hi) == (st.mixer.rotor.omega_min, st.mixer.rotor.omega_max))
+    w_plant = None
+    if rotors is not None and not mixer_band:
+        w_plant = tuple(float(x) for x in row('rotor_speed_plant', 0))
     for k in range(steps + 1):
         at = f'{what} k = {k}'
         state = RigidBodyState(R=row('R', k), b=row('b', k), v=row('v', k),
@@ -520,10 +547,27 @@ def replay_log(sc, log: dict, st, what: str = '') -> int:
         bm = mixer_bounds(f, tau, st.mixer)
         if bm['band_margin'] > 2.0 * SAFETY * bm['omega_sq_unsat'].e:
             assert row('saturated', k) == float(mix.saturated), at
-        for name, key in (('rotor_speed', 'omega'), ('f_applied', 'f'), ('tau_applied', 'tau')):
-            _close(row(name, k), getattr(mix, key), 2.0 * SAFETY * bm[key].e, f'{at}: {name}')
+        _close(row('rotor_speed', k), mix.omega, 2.0 * SAFETY * bm['omega'].e,
+               f'{at}: rotor_speed')
+        # the actuators (core/plant): the wrench applied over [t_k, t_k+1]
+        if rotors is None:  # ideal: (f, τ) as commanded, the same numbers
+            assert float(row('f_applied', k)) == f, at
+            assert np.array_equal(row('tau_applied', k), tau), at
+        elif mixer_band:  # instantaneous rotors in the mixer's band: the mixer's K ω̄²
+            for name, key in (('f_applied', 'f'), ('tau_applied', 'tau')):
+                _close(row(name, k), getattr(mix, key), 2.0 * SAFETY * bm[key].e,
+                       f'{at}: {name}')
+        else:  # the rotor model from the logged rotor state and the mixer's ω̄²
+            e_u, e_nxt = rotor_model_errors(rotors, w_plant, mix.omega_sq, bm['omega'].e)
+            nxt_w, msq = rotors.step(w_plant, *mix.omega_sq.tolist())
+            fa, *ta = rotors.wrench(*msq)
+            _close(row('f_applied', k), fa, 2.0 * SAFETY * e_u, f'{at}: f_applied')
+            _close(row('tau_applied', k), ta, 2.0 * SAFETY * e_u, f'{at}: tau_applied')
         if k == steps:
             break
+        if rotors is not None and not mixer_band:
+            w_plant = tuple(float(x) for x in row('rotor_speed_plant', k + 1))
+            _close(w_plant, nxt_w, 2.0 * SAFETY * e_nxt, f'{at}: next rotor_speed_plant')
         # eq. (45) from this state with the logged applied wrench
         fa, taua = float(row('f_applied', k)), row('tau_applied', k)
         nxt = st.plant.step(state, fa, taua)

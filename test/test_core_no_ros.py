@@ -76,7 +76,8 @@ def test_every_core_module_imports_and_runs_without_ros():
     prefix = 'quad_geometric_control.core.'
     modules = sorted(m.name[len(prefix):] for m in pkgutil.walk_packages(core.__path__, prefix))
     assert {'so3', 'laws.attitude', 'laws.position', 'laws.mixer', 'laws.lee', 'params',
-            'metrics', 'closed_loop', 'fleet', 'lgvi', 'trajectory', 'guidance',
+            'metrics', 'closed_loop', 'fleet', 'plant', 'plant.lgvi', 'plant.rotors',
+            'plant.vehicle', 'plant.disturbances', 'trajectory', 'guidance',
             'types'} <= set(modules)
     r = _run(f'''
         import importlib
@@ -99,8 +100,8 @@ def test_every_core_module_imports_and_runs_without_ros():
 
 def _ros_imports(tree, depth: int = 0):
     """ROS imports in a module's AST: import/from-import of a ROS package, importlib /
-    __import__ calls with a literal ROS name, and relative imports leaving core/ (from a
-    file ``depth`` packages below core/)."""
+    __import__ calls with a literal ROS name, and relative imports leaving core/ (for a
+    file ``depth`` packages below core/, e.g. 1 for core/plant/x.py or core/laws/x.py)."""
     found = []
     for node in ast.walk(tree):
         names = []

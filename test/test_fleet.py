@@ -6,7 +6,8 @@ t_k the position stage gets the fleet's state of that vehicle and must give the 
 φ̄_c, f, R_d, Ω_d, Ω̇_d and s_d branch (and b − b_d, v − v_d); the attitude stage, given
 that state and the fleet's target, the fleet's τ and Φ; the mixer, given the fleet's
 (f, τ), its rotor speeds, wrench and saturation flag; and the plant step from that state
-with the fleet's applied wrench, the fleet's next state — for each s_d
+with the fleet's applied wrench, the fleet's next state (the actuators from the fleet's
+rotor state: ideal, instantaneous, lagged and rate-limited rotors) — for each s_d
 method (with hysteresis switches actually happening), both Ω_d methods, both LGVI methods,
 both attitude laws (Lee with per-vehicle gains too), with the mixer saturating and with
 several blocks per fleet.
@@ -19,8 +20,8 @@ grow: each step starts from the same state, and the allowed difference is the fi
 round-off bound of that one stage (test/roundoff.py) for those inputs. Decisions (s_d
 branch, saturation, thrust clamps) must be equal except where the deciding quantity is
 within its round-off bound of the threshold.
-The SoA kernels' own paths (principal angle, rotation log, the LGVI step) are checked
-against the scalar core functions at the end.
+The SoA kernels' own paths (principal angle, rotation log, the plant's LGVI step
+``LGVI.step_batch``) are checked against the scalar core functions at the end.
 """
 from pathlib import Path
 
@@ -31,17 +32,17 @@ import roundoff
 from quad_geometric_control.core.closed_loop import build_stages
 from quad_geometric_control.core.fleet import BatchClosedLoop, BatchState
 from quad_geometric_control.core.laws.lee import LEE_NOMINAL, LeeAttitudeController, LeeGains
-from quad_geometric_control.core.lgvi import LGVI
+from quad_geometric_control.core.plant.lgvi import LGVI
 from quad_geometric_control.core.params import (
     read_param_file, scenario_from_flat, validated_groups)
 from quad_geometric_control.core.so3 import exp_so3, log_so3, principal_angle
-from quad_geometric_control.core.soa import principal_angle_soa, rotation_log_soa
+from quad_geometric_control.core.soa import Scratch, principal_angle_soa, rotation_log_soa
 from quad_geometric_control.core.types import RigidBodyState
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
 FIELDS = ('b', 'v', 'R', 'Omega', 'R_d', 'Omega_d', 'dOmega_d', 'phi_c', 'f_cmd', 'tau_cmd',
           'f_applied', 'tau_applied', 'rotor_speed', 'Phi', 'pos_err', 'vel_err',
-          's_d_branch', 'saturated')
+          's_d_branch', 'saturated', 'rotor_speed_plant')
 TWO_SAFETY = 2.0 * roundoff.SAFETY
 
 
@@ -86,6 +87,13 @@ CASES = {
         {'pos': 0.5}, {}),
     'saturating mixer (large attitude errors)': (
         'waypoint_flight.yaml', {}, 'finite_time', 120, {'att': 2.5, 'rate': 2.0}, {}),
+    # the rotor model in the loop: lagged speeds, a rate limit, a top speed the mixer does
+    # not know (the paper's helix is the ideal-actuator case above)
+    'motor lag, rate limit and rotor top speed, blocks of 2': (
+        'waypoint_flight.yaml',
+        {'shared': {'vehicle.motor_time_constant': 0.03, 'vehicle.rotor_accel_max': 5000.0},
+         'simulator': {'model_error.rotor_speed_max': 950.0}},
+        'finite_time', 150, {'att': 1.5, 'rate': 1.0}, {'block': 2}),
 }
 
 
@@ -111,6 +119,14 @@ def test_fleet_equals_single_vehicle_step_by_step(case):
         assert res.switches.sum() > 0, 'the case must exercise the s_d hysteresis'
     if 'saturating' in case:
         assert res.log['saturated'].mean() > 0.2
+    w = res.log['rotor_speed_plant']
+    if sc.vehicle.actuators == 'ideal':
+        assert np.isnan(w).all()
+    elif 'motor lag' in case:
+        # the lag and the rate limit act: the rotors trail their command, ≤ a_max h a step
+        assert np.max(np.abs(w[1:] - res.log['rotor_speed'][:-1])) > 10.0
+        assert np.max(np.abs(np.diff(w, axis=0))) <= 5000.0 * sc.sim.h * (1 + 1e-12)
+        assert w.max() <= 950.0
 
 
 def test_fleet_with_per_vehicle_lee_gains_equals_single_vehicles():
@@ -152,11 +168,13 @@ def test_soa_lgvi_step_equals_scalar_step(method):
     st = _states(sc, rng, n, rate=3.0)
     f = rng.uniform(0.0, 100.0, n)
     tau = rng.normal(size=(n, 3)) * 2.0
-    loop = BatchClosedLoop(sc, n)
-    R, b, v, W, failed = loop._lgvi(np.transpose(st.R, (1, 2, 0)).copy(), st.b.T.copy(),
-                                    st.v.T.copy(), st.Omega.T.copy(), f, tau.T.copy())
-    assert not failed.any()
     plant = LGVI(sc.vehicle.mass, sc.vehicle.J, sc.sim.h, g=sc.vehicle.g, method=method)
+    out = (np.empty((3, 3, n)), np.empty((3, n)), np.empty((3, n)), np.empty((3, n)))
+    failed = plant.step_batch(np.transpose(st.R, (1, 2, 0)).copy(), st.b.T.copy(),
+                              st.v.T.copy(), st.Omega.T.copy(), f, tau.T.copy(), Scratch(n),
+                              out)
+    R, b, v, W = out
+    assert not failed.any()
     for i in range(n):
         s0 = RigidBodyState(R=st.R[i], b=st.b[i], v=st.v[i], Omega=st.Omega[i])
         s1 = plant.step(s0, f[i], tau[i])

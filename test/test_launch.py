@@ -87,8 +87,12 @@ def test_each_plant_starts_the_nodes_bringup_starts():
     for exe, cond, _ in calls:
         if cond in plant:
             plant[cond].add(exe)
+        elif exe == 'simulator':  # made by _simulator, an OpaqueFunction under plant:=sim
+            assert cond == 'None'
+            assert 'OpaqueFunction(function=_simulator, condition=sim)' in LAUNCH.read_text()
+            plant['sim'].add(exe)
         else:
-            assert exe == 'recorder' and cond.startswith('IfCondition(recording')
+            assert exe == 'recorder' and cond.startswith("IfCondition(EqualsSubstitution(arg['record']")
             plant['sim'].add(exe)
             plant['mavlink'].add(exe)
     assert plant['sim'] == SIM_GRAPH
@@ -112,7 +116,9 @@ def test_every_parameter_passed_is_declared_by_its_node():
 def test_start_gate_is_bringups():
     src = LAUNCH.read_text()
     assert 'from quad_geometric_control.tools.bringup import start_gate' in src
-    assert 'start_gate(record=True), start_gate(record=False)' in src
+    # the launch's gate: the scenario's actuators and whether the recorder runs
+    assert ("start_gate(record=LaunchConfiguration('record').perform(context) == 'true', "
+            "ideal=ideal == 'ideal')") in ' '.join(src.split())
     # the gate counts every reader of the chain: 3 stages read odom, one reads each other
     # topic, and the recorder reads them all
     assert start_gate(True)['start_gate'] == ('odom:4,reference:2,attitude_target:2,'
@@ -120,6 +126,12 @@ def test_start_gate_is_bringups():
     assert start_gate(False) == {'start_gate': 'odom:3,reference:1,attitude_target:1,'
                                                'wrench_cmd:1,rotor_cmd:1',
                                  'start_settle_s': 0.0}
+    # ideal actuators: the simulator reads wrench_cmd (beside the mixer), nobody but the
+    # recorder rotor_cmd
+    assert start_gate(True, ideal=True)['start_gate'] == (
+        'odom:4,reference:2,attitude_target:2,wrench_cmd:3,rotor_cmd:1')
+    assert start_gate(False, ideal=True)['start_gate'] == (
+        'odom:3,reference:1,attitude_target:1,wrench_cmd:2,rotor_cmd:0')
 
 
 def test_the_end_of_the_run_shuts_the_launch_down():
@@ -127,10 +139,11 @@ def test_the_end_of_the_run_shuts_the_launch_down():
                 and getattr(n.func, 'id', '') == 'OnProcessExit']
     assert len(handlers) == 1
     text = ast.unparse(handlers[0])
-    assert 'target_action=end' in text and 'Shutdown(' in text
-    loop = ast.unparse([n for n in ast.walk(TREE) if isinstance(n, ast.ListComp)
-                        and 'OnProcessExit' in ast.unparse(n)][0])
-    assert "('simulator', simulator)" in loop and "('mavlink_bridge', bridge)" in loop
+    assert 'target_action=action' in text and 'Shutdown(' in text
+    calls = {ast.unparse(n) for n in ast.walk(TREE) if isinstance(n, ast.Call)
+             and getattr(n.func, 'id', '') == '_shutdown_on_exit'}
+    assert calls == {"_shutdown_on_exit('simulator', simulator)",
+                     "_shutdown_on_exit('mavlink_bridge', bridge)"}
 
 
 def test_launch_description_where_launch_ros_is_installed():

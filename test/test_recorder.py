@@ -29,13 +29,15 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
 from graph_util import CONFIG, Graph, fresh_domain_id, graph_env
+from quad_geometric_control.core.params import load_scenario
 from quad_geometric_control.ros import conversions as cv
 from quad_geometric_control.ros.recorder_node import (DEFAULT_TOPICS, GRAPH_TOPICS,
                                                       clock_ns_from_cdr, message_class)
 from quad_geometric_control.tools.bag_analysis import read_bag, recover_bag
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-SCENARIO = CONFIG / 'paper_helix.yaml'
+# the rotor-limited helix: the simulator waits for the last stage (rotor_cmd) of the chain
+SCENARIO = CONFIG / 'paper_helix_rotors.yaml'
 H_NS = 10_000_000
 CHAIN = ('odom', 'reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
 STAGE_TOPICS = ('reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
@@ -174,7 +176,7 @@ def odom_stamp(raw: bytes) -> int:
 
 
 def fly(tmp: Path, domain: int, recorders: dict, duration: float, namespace: str = '',
-        probe: RawProbe | None = None):
+        probe: RawProbe | None = None, scenario: Path = SCENARIO):
     """A lockstep flight whose every reader has matched every publisher before t_1.
 
     A volatile reader that matches a publisher late misses what went before (for
@@ -183,9 +185,9 @@ def fly(tmp: Path, domain: int, recorders: dict, duration: float, namespace: str
     and the probe subscribed to the chain topics, plus a settle time for the others to
     find each other; meanwhile it re-sends t_0 (the copies of t_0 reach each reader from
     its match on, so their number differs between readers; t_1 .. t_N are exact).
-    ``recorders``: name → params. Returns (graph, recorder processes); the caller stops
-    them (in a finally)."""
-    g = Graph(domain, SCENARIO, tmp, namespace=namespace)
+    ``recorders``: name → params; ``scenario``: the parameter file of the graph. Returns
+    (graph, recorder processes); the caller stops them (in a finally)."""
+    g = Graph(domain, scenario, tmp, namespace=namespace)
     procs = {n: start_recorder(tmp, domain, n, namespace, **p) for n, p in recorders.items()}
     g.procs.update({f'rec:{n}': p for n, p in procs.items()})  # close() stops them too
     g.start_controllers()
@@ -201,7 +203,10 @@ def fly(tmp: Path, domain: int, recorders: dict, duration: float, namespace: str
                                           for t in STAGE_TOPICS)))
     assert wait_for(matched, 60.0, probe), {n: log_of(tmp, n) for n in procs}
     readers = len(procs) + (probe is not None)
-    gate = {'odom': 3, 'reference': 1, 'attitude_target': 1, 'wrench_cmd': 1, 'rotor_cmd': 1}
+    # the stages' own readers; the simulator reads wrench_cmd with ideal actuators
+    ideal = load_scenario(scenario).vehicle.actuators == 'ideal'
+    gate = {'odom': 3, 'reference': 1, 'attitude_target': 1, 'wrench_cmd': 1 + ideal,
+            'rotor_cmd': 0 + (not ideal)}
     g.start('simulator', 'simulator_node', duration=duration, stats_file=str(
         tmp / 'sim_stats.json'), start_gate=','.join(f'{t}:{k + readers}' for t, k in
                                                      gate.items()),

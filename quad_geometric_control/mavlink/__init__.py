@@ -9,10 +9,12 @@ setpoints         SET_ATTITUDE_TARGET (attitude or body rates + thrust), ThrustM
 connection        MavlinkLink: non-blocking link (discovery, heartbeat, commands, TIMESYNC,
                   telemetry, signing).
 offboard          OffboardController: start-up and supervision state machine.
+health            PX4's readiness (SYS_STATUS, ESTIMATOR_STATUS, EXTENDED_SYS_STATE).
+thrust_calibration  hover-thrust calibration (MPC_THR_HOVER, online estimate).
 timesync, signing helpers.
-vehicle_endpoint  VehicleEndpoint: a PX4-like test vehicle around the LGVI plant (a fixture,
-                  not PX4); ``python -m quad_geometric_control.mavlink.vehicle_endpoint``.
-testing           in-memory transports and free-port helper for tests.
+
+The PX4-like test vehicle and the in-memory transports for tests are fixtures, not
+protocol code: they live in :mod:`quad_geometric_control.sim`.
 
 Submodules are imported explicitly (``from quad_geometric_control.mavlink.connection
 import MavlinkLink``); importing this package imports nothing else.

@@ -56,7 +56,7 @@ def _section(title: str, fig: dict, keys) -> None:
 
 def core_figures(scenario: str) -> dict:
     from ..core.closed_loop import build_stages, initial_state, run_closed_loop
-    from ..core.lgvi import LGVI
+    from ..core.plant.lgvi import LGVI
     from ..core.params import load_scenario
     sc = load_scenario(scenario)
     st = build_stages(sc)
@@ -92,12 +92,13 @@ def rotorpy_figures(scenario: str, steps: int = 500) -> dict:
 def batch_figures(n: int = 10000, steps: int = 50, repeats: int = 2) -> dict:
     """Vehicle-steps per second of BatchClosedLoop at N = ``n`` (best of ``repeats`` runs of
     ``steps`` steps; random initial attitudes within ~0.3 rad, seed 0) on the paper helix
-    and the tuned helix (implicit LGVI, analytic Ω_d, body s_d)."""
+    with rotor limits (config/paper_helix_rotors.yaml: the plant's rotor path) and the tuned
+    helix (implicit LGVI, analytic Ω_d, body s_d)."""
     from ..core.fleet import BatchClosedLoop, BatchState
     from ..core.params import load_scenario
     from ..core.so3 import exp_so3
     out = {}
-    for name, f in (('paper', 'paper_helix.yaml'), ('tuned', 'helix_tuned.yaml')):
+    for name, f in (('paper', 'paper_helix_rotors.yaml'), ('tuned', 'helix_tuned.yaml')):
         sc = load_scenario(config_path(f))
         rng = np.random.default_rng(0)
         st = BatchState.from_scenario(sc, n)
@@ -231,7 +232,9 @@ def main(argv=None) -> int:
     ap.add_argument('--json', action='store_true', help='one JSON object on the last line')
     ap.add_argument('--no-ros', action='store_true', help='core figures only')
     ap.add_argument('--scenario', default=None,
-                    help='scenario of the graph figures (default: config/paper_helix.yaml)')
+                    help='scenario of the single-vehicle and graph figures (default: '
+                         "config/paper_helix_rotors.yaml, the paper's helix with rotor limits, "
+                         'so the chain runs through the mixer to the simulator)')
     ap.add_argument('--repeats', type=int, default=3,
                     help='bring-ups per graph figure; the median is reported (default 3)')
     ap.add_argument('--domain-id', type=int, default=None,
@@ -245,7 +248,7 @@ def main(argv=None) -> int:
                     help='vehicles of the batch figure (default 10000)')
     args = ap.parse_args(argv)
     if args.scenario is None:
-        args.scenario = str(config_path('paper_helix.yaml'))
+        args.scenario = str(config_path('paper_helix_rotors.yaml'))
     fig = core_figures(args.scenario)
     single = ['controller_step_us', 'controller_step_median_us', 'lgvi_step_us',
               'lgvi_explicit_step_us', 'closed_loop_step_median_us', 'closed_loop_step_us',

@@ -44,7 +44,7 @@ NODE_MODULES = {
     'recorder': 'quad_geometric_control.ros.recorder_node',
     'mavlink_bridge': 'quad_geometric_control.ros.mavlink_bridge_node',
 }
-VEHICLE_MODULE = 'quad_geometric_control.mavlink.vehicle_endpoint'
+VEHICLE_MODULE = 'quad_geometric_control.sim.vehicle_endpoint'
 STOP_GRACE_S = 10.0
 POLL_S = 0.05
 
@@ -186,15 +186,17 @@ class Supervisor:
                 p.popen.wait()
 
 
-def start_gate(record: bool, extra_odom: int = 0) -> dict:
+def start_gate(record: bool, extra_odom: int = 0, ideal: bool = False) -> dict:
     """The simulator's ``start_gate`` and ``start_settle_s`` for the sim-plant graph: it
     leaves t_0 only when every stage (and the recorder, if ``record``) subscribes to its
     inputs (odom: guidance, position_control, attitude_control; one reader of each other
-    chain topic), then waits ``start_settle_s`` for the rest of the discovery. Used by
-    bring-up and launch/helix.launch.py."""
+    chain topic, and the simulator's own input: rotor_cmd, or wrench_cmd with ``ideal``
+    actuators, core/plant), then waits ``start_settle_s`` for the rest of the discovery.
+    Used by bring-up and launch/helix.launch.py."""
     rec = 1 if record else 0
+    sim_in = 1 if ideal else 0
     gate = (f'odom:{3 + rec + extra_odom},reference:{1 + rec},attitude_target:{1 + rec},'
-            f'wrench_cmd:{1 + rec},rotor_cmd:{1 + rec}')
+            f'wrench_cmd:{1 + rec + sim_in},rotor_cmd:{rec + 1 - sim_in}')
     return {'start_gate': gate, 'start_settle_s': 1.0 if rec else 0.0}
 
 
@@ -220,10 +222,13 @@ def mavlink_bridge_params(args, sc, out: Path) -> dict:
     return params
 
 
-def vehicle_command(port: int, sc, scenario_path) -> list:
-    """The PX4-like test vehicle (mavlink/vehicle_endpoint.py) sending to our port, with
+def vehicle_command(port: int, sc, scenario_path, actuators: str = 'ideal') -> list:
+    """The PX4-like test vehicle (sim/vehicle_endpoint.py) sending to our port, with
     the mass and the thrust model the scenario gives the bridge (so that the bridge's
-    normalised thrust means the same force to the vehicle)."""
+    normalised thrust means the same force to the vehicle). ``actuators``: ``'ideal'``
+    (the vehicle's default: its PX4-like inner loop's wrench is applied exactly) or
+    ``'scenario'`` (the scenario's ``vehicle.actuators``, rotor constants and limits, motor
+    time constant and rate limit: the core mixer and rotor model inside the vehicle)."""
     from ..core.params import read_param_file
     from ..ros.mavlink_bridge_node import PARAMETERS
     bridge = {n: d for n, d, _, _ in PARAMETERS}
@@ -231,8 +236,17 @@ def vehicle_command(port: int, sc, scenario_path) -> list:
     m, g = float(sc.vehicle.mass), float(sc.vehicle.g)
     hover = (float(bridge['hover_thrust']) if bridge['thrust_model'] == 'hover'
              else m * g / float(bridge['thrust_max_N']))
-    return [sys.executable, '-m', VEHICLE_MODULE, '--url', f'udpout:127.0.0.1:{port}',
-            '--mass', repr(m), '--hover-thrust', repr(hover)]
+    cmd = [sys.executable, '-m', VEHICLE_MODULE, '--url', f'udpout:127.0.0.1:{port}',
+           '--mass', repr(m), '--hover-thrust', repr(hover)]
+    if actuators == 'ideal':
+        return cmd
+    v, r = sc.vehicle, sc.vehicle.rotor
+    return cmd + ['--actuators', v.actuators,
+                  '--motor-time-constant', repr(float(v.motor_time_constant)),
+                  '--rotor-accel-max', repr(float(v.rotor_accel_max)),
+                  '--k-f', repr(float(r.k_f)), '--c-tauf', repr(float(r.c_tauf)),
+                  '--arm-length', repr(float(r.D)), '--rotor-speed-min', repr(float(r.omega_min)),
+                  '--rotor-speed-max', repr(float(r.omega_max))]
 
 
 def main(argv=None) -> int:
@@ -254,6 +268,10 @@ def main(argv=None) -> int:
                          '(default 14540, PX4 SITL\'s)')
     ap.add_argument('--external-vehicle', action='store_true',
                     help='--plant mavlink: do not start the test vehicle (fly a PX4 SITL)')
+    ap.add_argument('--vehicle-actuators', choices=('ideal', 'scenario'), default='ideal',
+                    help="--plant mavlink: the test vehicle's actuators: ideal (its PX4-like "
+                         "inner loop's wrench applied exactly; default) or the scenario's "
+                         '(vehicle.actuators, rotor limits, motor lag: core/plant)')
     ap.add_argument('--bridge-mode', choices=('attitude', 'body_rates', 'position'),
                     default=None,
                     help="--plant mavlink: setpoint kind (default: the scenario's); "
@@ -291,7 +309,8 @@ def main(argv=None) -> int:
         sim_params['duration'] = float(args.duration)
     # Leave t_0 only when every stage (and the recorder) subscribes to its inputs.
     sim_params.update(start_gate(record=not args.no_record,
-                                 extra_odom=args.extra_odom_subscribers))
+                                 extra_odom=args.extra_odom_subscribers,
+                                 ideal=sc.vehicle.actuators == 'ideal'))
     if args.plant == 'sim':
         names = ['guidance', 'position_control', 'attitude_control', 'mixer', 'simulator']
         end_node = 'simulator'
@@ -323,7 +342,8 @@ def main(argv=None) -> int:
                                           override_dir=out / 'params'),
                           out / 'logs' / f'{n}.log', env))
     if args.plant == 'mavlink' and not args.external_vehicle:
-        procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc, args.scenario),
+        procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc, args.scenario,
+                                                     args.vehicle_actuators),
                           out / 'logs' / 'vehicle.log', env))
 
     if args.plant == 'mavlink':
