@@ -19,6 +19,7 @@ ROS_EXECUTABLES = [
     ('simulator', 'quad_geometric_control.ros.simulator_node:main'),
     ('recorder', 'quad_geometric_control.ros.recorder_node:main'),
     ('mavlink_bridge', 'quad_geometric_control.ros.mavlink_bridge_node:main'),
+    ('control_chain', 'quad_geometric_control.ros.control_chain:main'),   # composed mode
 ]
 CLI = [
     ('qgc-sim', 'quad_geometric_control.tools.sim_cli:main'),

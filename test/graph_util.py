@@ -50,18 +50,24 @@ class Graph:
         self.namespace = namespace
         self.procs: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, module: str, **params) -> subprocess.Popen:
+    def start(self, name: str, module: str, composed: list | None = None,
+              **params) -> subprocess.Popen:
         from quad_geometric_control.tools.bringup import NODE_MODULES, node_command
         assert NODE_MODULES[name].endswith(module)
         cmd = node_command(name, str(self.scenario), self.namespace, params,
-                           override_dir=self.tmp / 'params')
+                           override_dir=self.tmp / 'params', composed=composed)
         log = open(self.tmp / f'{name}{self.namespace.replace("/", "_")}.log', 'wb')
         p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                              env=graph_env(self.domain_id), start_new_session=True)
         self.procs[name] = p
         return p
 
-    def start_controllers(self) -> None:
+    def start_controllers(self, composed: bool = False) -> None:
+        """The four chain nodes, as four processes or composed in one (control_chain)."""
+        if composed:
+            from quad_geometric_control.tools.bringup import CHAIN_NODES
+            self.start('control_chain', 'control_chain', composed=list(CHAIN_NODES))
+            return
         for name, mod in (('guidance', 'guidance_node'),
                           ('position_control', 'position_control_node'),
                           ('attitude_control', 'attitude_control_node'),

@@ -27,8 +27,9 @@ from quad_geometric_control.core.closed_loop import LOG_FIELDS, metrics_from_log
     run_closed_loop
 from quad_geometric_control.core.params import load_scenario
 from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidBodyState
-from quad_geometric_control.ros import conversions as cv
-from quad_geometric_control.ros.recorder_node import GRAPH_TOPICS, BagSink
+from quad_geometric_control.ros.wire import conversions as cv
+from quad_geometric_control.ros.bag import BagSink
+from quad_geometric_control.ros.wire import topics as T
 from quad_geometric_control.tools.bag_analysis import (AnalysisError, log_from_bag,
                                                        read_bag, recover_bag)
 from quad_geometric_control.tools.plots import FIGURES
@@ -68,10 +69,8 @@ def _messages_of_offline_run(sc, ns: str = ''):
 
 def _write_bag(path, storage, msgs, ns=''):
     sink = BagSink(path, storage)
-    for name in ('odom', 'reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd',
-                 'waypoints'):
-        typ, offered = GRAPH_TOPICS[name]
-        sink.add_topic(f'{ns}/{name}', typ, [offered])
+    for t in T.CHAIN + (T.WAYPOINTS,):
+        sink.add_topic(f'{ns}/{t.name}', t.type_name, [t.qos])
     for i, (topic, msg) in enumerate(msgs):
         sink.write(topic, i, serialize_message(msg))
     sink.close()
@@ -124,9 +123,8 @@ def test_missing_topics_and_ambiguous_namespaces_are_named(tmp_path):
     _, msgs2 = _messages_of_offline_run(sc, '/b')
     sink = BagSink(tmp_path / 'two', 'mcap')
     for ns in ('', '/b'):
-        for name in ('odom', 'reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd'):
-            typ, offered = GRAPH_TOPICS[name]
-            sink.add_topic(f'{ns}/{name}', typ, [offered])
+        for t in T.CHAIN:
+            sink.add_topic(f'{ns}/{t.name}', t.type_name, [t.qos])
     for i, (topic, msg) in enumerate(msgs + msgs2):
         sink.write(topic, i, serialize_message(msg))
     sink.close()
@@ -145,12 +143,13 @@ def test_missing_topics_and_ambiguous_namespaces_are_named(tmp_path):
 KILLED_WRITER = r'''
 import sys, time
 from rclpy.serialization import serialize_message
-from quad_geometric_control.ros import conversions as cv
-from quad_geometric_control.ros.recorder_node import BagSink, GRAPH_TOPICS
+from quad_geometric_control.ros.wire import conversions as cv
+from quad_geometric_control.ros.bag import BagSink
+from quad_geometric_control.ros.wire.topics import ODOM
 from quad_geometric_control.core.types import RigidBodyState
 import numpy as np
 sink = BagSink(sys.argv[1], sys.argv[2])
-sink.add_topic('/odom', *[GRAPH_TOPICS['odom'][0]], [GRAPH_TOPICS['odom'][1]])
+sink.add_topic('/odom', ODOM.type_name, [ODOM.qos])
 s = RigidBodyState(R=np.eye(3), b=np.zeros(3), v=np.zeros(3), Omega=np.zeros(3))
 for k in range(3000):
     if k == 2000:

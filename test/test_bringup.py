@@ -15,8 +15,8 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 
 from graph_util import CONFIG, REPO, Graph, fresh_domain_id, graph_env, spin_until
-from quad_geometric_control.ros import conversions as cv
-from quad_geometric_control.ros import qos
+from quad_geometric_control.ros.wire import conversions as cv
+from quad_geometric_control.ros.wire import qos
 
 
 def _bringup(tmp_path, domain, *extra):

@@ -20,8 +20,8 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectory
 
 from quad_geometric_control.core.so3 import exp_so3
 from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidBodyState
-from quad_geometric_control.ros import cdr
-from quad_geometric_control.ros import conversions as cv
+from quad_geometric_control.ros.wire import cdr
+from quad_geometric_control.ros.wire import conversions as cv
 
 F = st.floats(allow_nan=False, allow_infinity=False, width=64)
 NAME = st.text(alphabet=st.characters(codec='utf-8', exclude_characters='\x00'), max_size=12)

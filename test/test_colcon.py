@@ -18,7 +18,7 @@ import pytest
 from graph_util import REPO, fresh_domain_id, graph_env
 
 EXECUTABLES = ('guidance', 'position_control', 'attitude_control', 'mixer', 'simulator',
-               'recorder', 'mavlink_bridge')
+               'recorder', 'mavlink_bridge', 'control_chain')
 
 
 @pytest.fixture(scope='module')

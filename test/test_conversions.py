@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from quad_geometric_control.core import frames
 from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidBodyState
-from quad_geometric_control.ros import conversions as cv
+from quad_geometric_control.ros.wire import conversions as cv
 
 
 def _random_state(rng):

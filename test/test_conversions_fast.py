@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from quad_geometric_control.core import frames
 from quad_geometric_control.core.so3 import matrix_from_quat_xyzw, quat_xyzw_from_matrix
 from quad_geometric_control.core.types import AttitudeTarget, RigidBodyState
-from quad_geometric_control.ros import conversions as cv
+from quad_geometric_control.ros.wire import conversions as cv
 
 
 def _rotations(rng, n):

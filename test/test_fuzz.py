@@ -192,7 +192,7 @@ def paths(draw):
 @FUZZ
 @given(msg=paths(), t_now=floats(0.0, 5.0))
 def test_waypoints_from_path_then_replan_never_raises_anything_else(msg, t_now):
-    from quad_geometric_control.ros import conversions as cv
+    from quad_geometric_control.ros.wire import conversions as cv
     g = Guidance(HoverTrajectory(HOVER), v_max=2.0, a_max=3.0, a_vehicle=9.0)
     try:
         pts, times, yaws = cv.waypoints_from_path(msg)

@@ -1,6 +1,7 @@
 """Graph tests: the five nodes as separate processes over real DDS (one domain per test).
 
-* the paper's helix in lockstep equals the offline core run to 1e-6 m at every step;
+* the paper's helix in lockstep equals the offline core run to 1e-6 m at every step, with
+  the stages as separate processes and composed in one process;
 * a waypoint flight (4 waypoints published on the topic after start-up) passes every
   waypoint; a replan mid-flight keeps the reference continuous; an invalid Path is
   rejected and the flight continues;
@@ -23,8 +24,8 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory
 from graph_util import CONFIG, Graph, fresh_domain_id, spin_until
 from quad_geometric_control.core.closed_loop import run_closed_loop
 from quad_geometric_control.core.params import load_scenario
-from quad_geometric_control.ros import conversions as cv
-from quad_geometric_control.ros import qos
+from quad_geometric_control.ros.wire import conversions as cv
+from quad_geometric_control.ros.wire import qos
 
 
 class Probe:
@@ -74,7 +75,10 @@ def domain():
     return fresh_domain_id()
 
 
-def test_helix_lockstep_equals_offline(tmp_path, domain):
+@pytest.mark.parametrize('composed', [False, True], ids=['processes', 'composed'])
+def test_helix_lockstep_equals_offline(tmp_path, domain, composed):
+    """Four stage processes, or the four stages composed in one process (one executor,
+    the same topics): the same run, to round-off, as the offline core loop."""
     scen = CONFIG / 'paper_helix.yaml'
     sc = load_scenario(scen)
     duration = 2.0
@@ -84,7 +88,7 @@ def test_helix_lockstep_equals_offline(tmp_path, domain):
     probe = Probe(domain)
     g = Graph(domain, scen, tmp_path)
     try:
-        g.start_controllers()
+        g.start_controllers(composed)
         g.start('simulator', 'simulator_node', duration=duration, start_gate=PROBE_GATE,
                 start_settle_s=PROBE_SETTLE_S)
         ok = probe.spin_until(lambda: N * 10_000_000 in probe.odom, 120.0)

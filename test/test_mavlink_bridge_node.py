@@ -23,8 +23,8 @@ from quad_geometric_control.mavlink import px4
 from quad_geometric_control.mavlink.offboard import OffboardState
 from quad_geometric_control.mavlink.testing import free_udp_port
 from quad_geometric_control.mavlink.vehicle_endpoint import VehicleConfig, VehicleEndpoint
-from quad_geometric_control.ros import conversions as cv
-from quad_geometric_control.ros import qos
+from quad_geometric_control.ros.wire import conversions as cv
+from quad_geometric_control.ros.wire import qos
 from quad_geometric_control.ros.mavlink_bridge_node import MavlinkBridgeNode
 
 MASS, G = 4.34, 9.81
@@ -105,17 +105,17 @@ def test_bridge_arms_offboard_publishes_enu_odom_and_holds_altitude(ctx, mode):
     t_start = time.monotonic()
     ex, veh, bridge, probe = _bridge_and_vehicle(ctx, mode=mode, thrust_model='hover',
                                                  kappa=2.0)
-    assert not bridge.link.is_open                         # no network I/O in the constructor
+    assert not bridge.run.link.is_open                         # no network I/O in the constructor
     veh.start()
     try:
         def spin_until(pred, timeout):
             return spin_for(ex, pred, timeout)
 
-        assert spin_until(lambda: bridge.ctl.state == OffboardState.ACTIVE, 8.0), \
-            (bridge.ctl.state, bridge.ctl.reason)
+        assert spin_until(lambda: bridge.run.ctl.state == OffboardState.ACTIVE, 8.0), \
+            (bridge.run.ctl.state, bridge.run.ctl.reason)
         t_active = time.monotonic() - t_start
         assert veh.armed and veh.mode == px4.OFFBOARD
-        assert bridge.link.vehicle.armed and bridge.link.vehicle.in_offboard
+        assert bridge.run.link.vehicle.armed and bridge.run.link.vehicle.in_offboard
 
         spin_until(lambda: False, 3.5)                     # climb to Z_UP and settle
         n0 = len(probe.odom)
@@ -133,16 +133,16 @@ def test_bridge_arms_offboard_publishes_enu_odom_and_holds_altitude(ctx, mode):
         err_veh = max(abs(z - Z_UP) for z in z_veh)
         print(f'\n[{mode}] active after {t_active:.2f} s; hold max|z-{Z_UP}| '
               f'odom {err_odom:.4f} m, vehicle {err_veh:.4f} m; '
-              f'setpoint rate {bridge.ctl.measured_rate_hz():.1f} Hz; '
+              f'setpoint rate {bridge.run.ctl.measured_rate_hz():.1f} Hz; '
               f'odom msgs {len(z_odom)} in 2 s')
         assert err_veh < HOLD_TOL_M and err_odom < HOLD_TOL_M
-        assert veh.mode == px4.OFFBOARD and bridge.ctl.state == OffboardState.ACTIVE
+        assert veh.mode == px4.OFFBOARD and bridge.run.ctl.state == OffboardState.ACTIVE
         # nominal 50 Hz; observed 49.4-50.0 Hz, once 40.6 Hz (executor stalls in this
         # one-process rig make the 50 Hz timer skip ticks); PX4 itself only needs > 2 Hz
-        assert bridge.ctl.measured_rate_hz() > 30.0
+        assert bridge.run.ctl.measured_rate_hz() > 30.0
     finally:
         tear_down(ex, veh, bridge, probe)
-    assert not bridge.link.is_open
+    assert not bridge.run.link.is_open
 
 
 def test_operator_services_start_resume_stop(ctx):
@@ -167,25 +167,25 @@ def test_operator_services_start_resume_stop(ctx):
 
     try:
         spin_until(lambda: False, 1.0)
-        assert bridge.ctl.state == OffboardState.IDLE and not veh.armed   # no autostart
+        assert bridge.run.ctl.state == OffboardState.IDLE and not veh.armed   # no autostart
         r = call('resume')
         assert not r.success and 'resume() in state idle' in r.message
         assert call('start').success
-        assert spin_until(lambda: bridge.ctl.state == OffboardState.ACTIVE, 8.0), \
-            bridge.ctl.reason
+        assert spin_until(lambda: bridge.run.ctl.state == OffboardState.ACTIVE, 8.0), \
+            bridge.run.ctl.reason
         veh.force_mode(px4.HOLD)                                    # the pilot takes over
-        assert spin_until(lambda: bridge.ctl.state == OffboardState.YIELDED, 4.0)
+        assert spin_until(lambda: bridge.run.ctl.state == OffboardState.YIELDED, 4.0)
         spin_until(lambda: False, 1.5)
-        assert veh.mode == px4.HOLD and bridge.ctl.state == OffboardState.YIELDED  # no fight
+        assert veh.mode == px4.HOLD and bridge.run.ctl.state == OffboardState.YIELDED  # no fight
         r = call('resume')
         assert r.success, r.message
-        assert spin_until(lambda: bridge.ctl.state == OffboardState.ACTIVE, 8.0), \
-            bridge.ctl.reason
+        assert spin_until(lambda: bridge.run.ctl.state == OffboardState.ACTIVE, 8.0), \
+            bridge.run.ctl.reason
         assert veh.mode == px4.OFFBOARD
-        assert call('stop').success and bridge.ctl.state == OffboardState.STOPPED
-        sent = bridge.ctl.setpoints_sent     # (targets kept coming until the stop was served)
+        assert call('stop').success and bridge.run.ctl.state == OffboardState.STOPPED
+        sent = bridge.run.ctl.setpoints_sent     # (targets kept coming until the stop was served)
         spin_until(lambda: False, 0.5)
-        assert bridge.ctl.setpoints_sent == sent                    # nothing streamed after
+        assert bridge.run.ctl.setpoints_sent == sent                    # nothing streamed after
         r = call('stop')
         assert not r.success and 'not streaming' in r.message
     finally:
@@ -198,13 +198,13 @@ def test_run_ends_without_a_mode_request_when_the_pilot_took_over(ctx):
     ex, veh, bridge, probe = _bridge_and_vehicle(ctx, duration=30.0, end_action='land')
     veh.start()
     try:
-        assert spin_for(ex, lambda: bridge.ctl.state == OffboardState.ACTIVE, 8.0)
+        assert spin_for(ex, lambda: bridge.run.ctl.state == OffboardState.ACTIVE, 8.0)
         veh.force_mode(px4.HOLD)
-        assert spin_for(ex, lambda: not ctx.ok(), 6.0), bridge.ctl.state
+        assert spin_for(ex, lambda: not ctx.ok(), 6.0), bridge.run.ctl.state
         assert bridge.exit_status == 3
         time.sleep(0.5)
         assert veh.mode == px4.HOLD                  # not LAND: no request was sent
-        assert bridge.active_s(time.monotonic()) < 30.0
+        assert bridge.run.active_s(time.monotonic()) < 30.0
     finally:
         tear_down(ex, veh, bridge, probe)
 
@@ -213,9 +213,9 @@ def test_run_ends_with_the_confirmed_end_action_after_its_active_time(ctx):
     ex, veh, bridge, probe = _bridge_and_vehicle(ctx, duration=1.5, end_action='hold')
     veh.start()
     try:
-        assert spin_for(ex, lambda: bridge.ctl.state == OffboardState.ACTIVE, 8.0)
+        assert spin_for(ex, lambda: bridge.run.ctl.state == OffboardState.ACTIVE, 8.0)
         t_active = time.monotonic()
-        assert spin_for(ex, lambda: not ctx.ok(), 10.0), bridge.ctl.state
+        assert spin_for(ex, lambda: not ctx.ok(), 10.0), bridge.run.ctl.state
         assert bridge.exit_status == 0 and veh.mode == px4.HOLD
         assert time.monotonic() - t_active >= 1.5    # the whole duration was flown
     finally:
@@ -232,7 +232,7 @@ def test_a_link_that_cannot_open_is_exit_status_2(ctx):
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(bridge)
         assert spin_for(ex, lambda: not ctx.ok(), 5.0)
-        assert bridge.exit_status == 2 and not bridge.link.is_open
+        assert bridge.exit_status == 2 and not bridge.run.link.is_open
         ex.remove_node(bridge)
         bridge.destroy_node()
         ex.shutdown()
@@ -244,7 +244,7 @@ def test_stale_or_future_targets_are_not_sent(ctx):
     ex, veh, bridge, probe = _bridge_and_vehicle(ctx, autostart=False)
     veh.start()
     try:
-        assert spin_for(ex, lambda: bridge.link.latest is not None, 5.0)
+        assert spin_for(ex, lambda: bridge.run.link.latest is not None, 5.0)
         tgt = AttitudeTarget(R_d=np.eye(3), Omega_d=np.zeros(3), dOmega_d=np.zeros(3),
                              phi_c=np.array([0.0, 0.0, MASS * G]), f=0.0, t=0.0)
         now = bridge.get_clock().now().nanoseconds
@@ -252,8 +252,8 @@ def test_stale_or_future_targets_are_not_sent(ctx):
             probe.pub.publish(cv.attitude_target_msg(tgt, np.zeros(3), MASS,
                                                      now + int(offset_s * 1e9)))
         # the probe's own 50 Hz targets are stamped now and accepted; exactly ours are not
-        assert spin_for(ex, lambda: bridge.targets_rejected >= 2, 3.0)
+        assert spin_for(ex, lambda: bridge.run.targets_rejected >= 2, 3.0)
         spin_for(ex, lambda: False, 0.3)
-        assert bridge.targets_rejected == 2 and bridge.ctl.command is not None
+        assert bridge.run.targets_rejected == 2 and bridge.run.ctl.command is not None
     finally:
         tear_down(ex, veh, bridge, probe)

@@ -26,8 +26,8 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory
 
 from graph_util import CONFIG, fresh_domain_id, graph_env
 from quad_geometric_control.mavlink.testing import free_udp_port
-from quad_geometric_control.ros import conversions as cv
-from quad_geometric_control.ros import qos
+from quad_geometric_control.ros.wire import conversions as cv
+from quad_geometric_control.ros.wire import qos
 from quad_geometric_control.tools.bag_analysis import read_bag
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'

@@ -21,8 +21,8 @@ from quad_geometric_control.core.params import load_scenario
 from quad_geometric_control.core.position_control import PositionController, thrust_magnitude
 from quad_geometric_control.core.so3 import exp_so3
 from quad_geometric_control.core.types import RigidBodyState
-from quad_geometric_control.ros import conversions as cv
-from quad_geometric_control.ros import qos
+from quad_geometric_control.ros.wire import conversions as cv
+from quad_geometric_control.ros.wire import qos
 
 SCEN = CONFIG / 'paper_helix.yaml'
 

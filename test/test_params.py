@@ -19,7 +19,8 @@ from quad_geometric_control.core.attitude_control import (
     AttitudeGains, FiniteTimeAttitudeController)
 from quad_geometric_control.core.closed_loop import build_stages, initial_state
 from quad_geometric_control.core.params import (
-    SCHEMA, ParameterError, load_scenario, read_param_file, validate_value)
+    NODE_PARAMETERS, SCENARIO_GROUPS, SCHEMA, ParameterError, load_scenario, node_specs,
+    read_param_file, validate_value)
 from quad_geometric_control.core.position_control import PositionController, PositionGains
 from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidBodyState
 
@@ -87,21 +88,14 @@ def test_paper_scenario_has_the_papers_values():
 def test_every_shipped_scenario_loads_and_writes_floats_as_floats(path):
     sc = load_scenario(path)
     assert sc.sim.steps > 0
-    specs = {s.name: s for group in SCHEMA.values() for s in group}
+    # a double given as 1 in a file fails to declare in a node: every value has its type
     for group, values in read_param_file(path).items():
-        if group == 'mavlink_bridge':   # its own table; a double given as 1 fails to declare
-            from quad_geometric_control.ros.mavlink_bridge_node import PARAMETERS
-            table = {n: d for n, d, _, _ in PARAMETERS}
-            for name, value in values.items():
-                assert name in table, f'{path.name}: mavlink_bridge has no parameter {name!r}'
-                assert type(value) is type(table[name]) or (
-                    isinstance(table[name], list) and all(isinstance(x, float) for x in value)), \
-                    f'{path.name}: mavlink_bridge {name} = {value!r}'
-            continue
+        specs = {s.name: ('', s) for g in SCENARIO_GROUPS for s in SCHEMA[g]}
+        specs.update(node_specs(group) if group in NODE_PARAMETERS else {})
         for name, value in values.items():
             if name == 'use_sim_time':
                 continue
-            spec = specs[name]
+            spec = specs[name][1]
             if isinstance(spec.default, float):
                 assert isinstance(value, float), f'{path.name}: {name} = {value!r} not a float'
             elif isinstance(spec.default, list) and spec.default and isinstance(

@@ -29,15 +29,15 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 
 from graph_util import CONFIG, Graph, fresh_domain_id, graph_env
-from quad_geometric_control.ros import conversions as cv
-from quad_geometric_control.ros.recorder_node import (DEFAULT_TOPICS, GRAPH_TOPICS,
-                                                      clock_ns_from_cdr, message_class)
+from quad_geometric_control.ros.wire import conversions as cv
+from quad_geometric_control.ros.wire import topics as T
+from quad_geometric_control.ros.wire.cdr import clock_ns_from_cdr
 from quad_geometric_control.tools.bag_analysis import read_bag, recover_bag
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 SCENARIO = CONFIG / 'paper_helix.yaml'
 H_NS = 10_000_000
-CHAIN = ('odom', 'reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
+CHAIN = tuple(t.name for t in T.CHAIN)
 STAGE_TOPICS = ('reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
 SETTLE_S = 1.0  # the simulator's wait after its start gate opens (as qgc-bringup)
 
@@ -124,11 +124,10 @@ class RawProbe:
         self.clock_wall: list[tuple[float, int]] = []
         self.subs = {}
         for t in CHAIN + ('/clock',):
-            ros_type, offered = GRAPH_TOPICS[t]
             sub_qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                                  durability=DurabilityPolicy.VOLATILE)
             self.subs[t] = self.node.create_subscription(
-                message_class(ros_type), t, lambda raw, t=t: self._on(t, raw), sub_qos,
+                T.BY_NAME[t].msg_type, t, lambda raw, t=t: self._on(t, raw), sub_qos,
                 raw=True)
 
     def _on(self, topic: str, raw: bytes) -> None:
@@ -154,7 +153,7 @@ class RawProbe:
 
 
 def header_stamp(topic_type: str, raw: bytes) -> int:
-    return cv.stamp_ns(deserialize_message(raw, message_class(topic_type)).header.stamp)
+    return cv.stamp_ns(deserialize_message(raw, T.message_class(topic_type)).header.stamp)
 
 
 def odom_stamp(raw: bytes) -> int:
@@ -202,7 +201,7 @@ def test_flight_recorded_to_mcap_and_sqlite3(tmp_path, fast_discovery):
     domain, ns, duration = fresh_domain_id(), '/uav1', 1.0
     N = int(round(duration / 0.01))
     bags = {'rec_mcap': tmp_path / 'bag_mcap', 'rec_sqlite': tmp_path / 'bag_sqlite'}
-    extra = list(DEFAULT_TOPICS) + ['chatter']   # std_msgs/String: type found at run time
+    extra = [t.name for t in T.GRAPH] + ['chatter']   # std_msgs/String: type found at run time
     probe = RawProbe(domain, ns)
     from std_msgs.msg import String
     chatter = probe.node.create_publisher(String, 'chatter', QoSProfile(
@@ -270,7 +269,7 @@ def test_flight_recorded_to_mcap_and_sqlite3(tmp_path, fast_discovery):
             ['hello 0', 'hello 1', 'hello 2']   # latched: published before it was found
         # every message deserialises with rclpy into its recorded type
         for m in c.messages:
-            deserialize_message(m.raw, message_class(c.topics[m.topic].msgtype))
+            deserialize_message(m.raw, T.message_class(c.topics[m.topic].msgtype))
         # timestamps are receive times in sim time (not wall time): within a step or two
         # of the stamp the simulator gave the message
         t_rx = np.array([m.t_ns for m in c.on(f'{ns}/odom')])
@@ -320,7 +319,7 @@ def test_flight_recorded_to_mcap_and_sqlite3(tmp_path, fast_discovery):
     odom_mcap = {cv.stamp_ns(m.ros_msg.header.stamp): m.ros_msg.pose.pose.position
                  for m in mc if m.channel.topic == f'{ns}/odom'}
     for m in contents['rec_mcap'].on(f'{ns}/odom'):
-        msg = deserialize_message(m.raw, message_class('nav_msgs/msg/Odometry'))
+        msg = deserialize_message(m.raw, T.message_class('nav_msgs/msg/Odometry'))
         p = odom_mcap[cv.stamp_ns(msg.header.stamp)]
         assert (p.x, p.y, p.z) == (msg.pose.pose.position.x, msg.pose.pose.position.y,
                                    msg.pose.pose.position.z)

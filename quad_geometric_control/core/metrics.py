@@ -90,3 +90,14 @@ def compute_metrics(t, pos_err, Phi, f_cmd, tau_cmd, omega_sq_unsat, h, steps,
         oe = np.linalg.norm(np.asarray(omega_err, dtype=float), axis=1)
         m['max_angular_velocity_error_after_transient_rad_s'] = float(np.max(oe[after]))
     return m
+
+
+def latency_stats(samples_ms) -> dict:
+    """``latency_median_ms``, ``latency_p99_ms`` and ``latency_max_ms`` of a sequence of
+    latencies in ms ({} when it is empty)."""
+    a = np.asarray(samples_ms, dtype=float)
+    if a.size == 0:
+        return {}
+    return {'latency_median_ms': float(np.median(a)),
+            'latency_p99_ms': float(np.percentile(a, 99)),
+            'latency_max_ms': float(a.max())}

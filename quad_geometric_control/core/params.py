@@ -14,13 +14,17 @@ A scenario file is a ROS 2 parameter file (``--ros-args --params-file``):
 Nested keys are the dotted ROS parameter names (``vehicle.mass``). :data:`SCHEMA` lists
 every parameter once — name, default, unit, description, whether it is read-only — and
 both the offline runner (:func:`load_scenario`) and the nodes (``ros/params.py``)
-declare and validate from it, so the two worlds cannot disagree.
+declare and validate from it, so the two worlds cannot disagree. The MAVLink bridge and
+the recorder have groups of their own; :data:`NODE_PARAMETERS` says which groups (or
+parts of groups) each node declares.
 
 All values are in the core frame (NED inertial, FRD body, SI); names say so (``_ned``).
 """
 from __future__ import annotations
 
+import array
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,8 +37,9 @@ from .mixer import RotorParams
 from .position_control import OMEGA_D_METHODS, S_D_METHODS, PositionGains
 
 __all__ = [
-    'ParamSpec', 'SCHEMA', 'NODE_GROUPS', 'VehicleParams', 'SimParams', 'Scenario',
+    'ParamSpec', 'SCHEMA', 'NODE_PARAMETERS', 'VehicleParams', 'SimParams', 'Scenario',
     'load_scenario', 'scenario_from_flat', 'flatten', 'read_param_file', 'ParameterError',
+    'node_specs', 'validate', 'validate_value', 'spec_kind',
 ]
 
 
@@ -44,6 +49,12 @@ class ParameterError(ValueError):
 
 @dataclass(frozen=True)
 class ParamSpec:
+    """One parameter. Its type is its default's (bool, str, int, float, a list of floats,
+    a list of strings) unless ``kind`` names it (see :func:`spec_kind`; an empty list
+    needs it to be a list of strings). ``read_only``: a physical constant or a value read
+    once at start; a node may declare more of its parameters read-only (those it does not
+    apply at run time, ``ros/params.py``)."""
+
     name: str
     default: Any
     description: str
@@ -53,6 +64,23 @@ class ParamSpec:
     max: float | None = None
     choices: tuple | None = None
     length: int | None = None
+    kind: str | None = None
+
+
+def spec_kind(spec: ParamSpec) -> str:
+    """'bool', 'str', 'int', 'float', 'floats' or 'strings': the type of ``spec``."""
+    if spec.kind is not None:
+        return spec.kind
+    d = spec.default
+    if isinstance(d, bool):
+        return 'bool'
+    if isinstance(d, str):
+        return 'str'
+    if isinstance(d, int):
+        return 'int'
+    if isinstance(d, (list, tuple)):
+        return 'strings' if d and isinstance(d[0], str) else 'floats'
+    return 'float'
 
 
 _S = ParamSpec
@@ -177,15 +205,85 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('odom_noise.delay_steps', 0.0, 'odometry delay in whole control steps (odom at '
            't_k carries the state of t_(k-d))', 'steps', min=0.0, max=1000.0),
     ),
+    # ROS-side nodes, not part of a closed-loop scenario (read once at start).
+    'mavlink_bridge': (
+        _S('url', 'udpin:127.0.0.1:14540', 'mavutil connection string of the vehicle link',
+           read_only=True),
+        _S('mode', 'attitude', "setpoint kind: attitude (R_d + thrust) or body_rates "
+           '(kinematic stage of eq. 32 + thrust)', read_only=True,
+           choices=('attitude', 'body_rates')),
+        _S('setpoint_rate_hz', 50.0, 'SET_ATTITUDE_TARGET stream rate', 'Hz', True, 0.1, 1000.0),
+        _S('thrust_model', 'hover', 'linear (thrust_max_N) or hover (hover_thrust)',
+           read_only=True, choices=('linear', 'hover')),
+        _S('thrust_max_N', 85.0, 'linear thrust model: force at normalised thrust 1', 'N',
+           True, 1e-6),
+        _S('hover_thrust', 0.5, 'hover thrust model: normalised thrust at hover, in (0, 1)',
+           '', True, 1e-3, 0.999),
+        _S('signing_key_file', '', 'file with the 32-byte MAVLink 2 signing key (empty: off)',
+           read_only=True),
+        _S('autostart', True, 'run the start sequence (pre-stream, OFFBOARD, arm)',
+           read_only=True),
+        _S('send_on_update', True, 'send each new attitude_target at once (the stream timer '
+           're-sends the last one after 1.25 periods without a send: at least 0.8 x '
+           'setpoint_rate_hz)', read_only=True),
+        _S('duration', 0.0, 'stop after this long ACTIVE in OFFBOARD and exit (0: run until '
+           'shut down)', 's', True, 0.0),
+        _S('end_action', 'hold', "after duration: hold (AUTO.LOITER), land or none (stop "
+           'streaming only: PX4 fails safe after COM_OF_LOSS_T)', read_only=True,
+           choices=('hold', 'land', 'none')),
+        _S('stats_file', '', 'JSON written at exit: setpoints, rate, telemetry-to-setpoint '
+           'latency (empty: none)', read_only=True),
+        _S('start_timeout_s', 60.0, 'with duration > 0: end the run (status 3) if not ACTIVE '
+           'in OFFBOARD this long after the link opened (0: wait forever)', 's', True, 0.0),
+    ),
+    'recorder': (
+        _S('topics', [], 'topics to record; relative names resolve in the node namespace '
+           '(empty: every topic of the graph)', read_only=True, kind='strings'),
+        _S('output_dir', '', 'bag directory to create (must not exist)', read_only=True),
+        _S('storage', 'mcap', 'storage plugin', read_only=True, choices=('mcap', 'sqlite3')),
+        _S('flush_period_s', 0.2, 'flush to disk every (wall); the loss bound on SIGKILL', 's',
+           True, 1e-3),
+        _S('fsync', False, 'fsync at every flush (survive power loss too)', read_only=True),
+        _S('queue_depth', 1000, 'history depth of each recording subscription', '', True, 1,
+           1_000_000),
+        _S('discovery_period_s', 0.5, 'look for publishers of not-yet-typed topics every '
+           '(wall)', 's', True, 1e-3),
+        _S('min_free_mb', 16.0, 'refuse to start with less free disk space', 'MB', True, 0.0),
+    ),
 }
 
-NODE_GROUPS = tuple(k for k in SCHEMA if k != 'shared')
+# The groups of a closed-loop scenario (scenario_from_flat); their names are unique.
+SCENARIO_GROUPS = ('shared', 'guidance', 'position_control', 'attitude_control', 'simulator')
+
+# The parameters each ROS node declares: whole groups, or (group, names) for part of one
+# (the bridge's body-rate mode runs the kinematic stage of the attitude law: K, kappa, p).
+NODE_PARAMETERS: dict[str, tuple] = {
+    'guidance': ('shared', 'guidance'),
+    'position_control': ('shared', 'position_control'),
+    'attitude_control': ('shared', 'attitude_control'),
+    'mixer': ('shared',),
+    'simulator': ('shared', 'simulator'),
+    'mavlink_bridge': ('shared', 'mavlink_bridge', ('attitude_control', ('K', 'kappa', 'p'))),
+    'recorder': ('recorder',),
+}
+
+
+def node_specs(node: str) -> dict[str, tuple[str, ParamSpec]]:
+    """name → (home group, spec) of every parameter ``node`` declares, in order."""
+    out: dict[str, tuple[str, ParamSpec]] = {}
+    for entry in NODE_PARAMETERS[node]:
+        group, names = (entry, None) if isinstance(entry, str) else entry
+        for s in SCHEMA[group]:
+            if names is None or s.name in names:
+                out[s.name] = (group, s)
+    return out
 
 
 def _spec_index() -> dict[str, tuple[str, ParamSpec]]:
     out = {}
-    for group, specs in SCHEMA.items():
-        for s in specs:
+    for group in SCENARIO_GROUPS:
+        for s in SCHEMA[group]:
+            assert s.name not in out, f'{s.name} is declared twice'
             out[s.name] = (group, s)
     return out
 
@@ -227,28 +325,42 @@ def read_param_file(path) -> dict[str, dict[str, Any]]:
     return out
 
 
-def validate_value(name: str, value: Any) -> Any:
-    """Check one parameter against its spec; return it normalised (lists of floats)."""
-    if name not in _INDEX:
+def validate_value(name: str, value: Any, node: str | None = None) -> Any:
+    """Check one parameter against its spec (of ``node``'s parameters, or of the
+    scenario's); return it normalised (floats, lists of floats). ParameterError names it."""
+    specs = node_specs(node) if node is not None else _INDEX
+    if name not in specs:
         raise ParameterError(f'unknown parameter {name!r}')
-    _, spec = _INDEX[name]
+    return validate(specs[name][1], value)
+
+
+def validate(spec: ParamSpec, value: Any) -> Any:
+    """Check ``value`` against ``spec``; return it normalised. Any sequence (a list, a
+    tuple, the ``array.array`` rclpy hands over) is accepted where a list is expected."""
+    name, kind = spec.name, spec_kind(spec)
     if spec.choices is not None:
         if value not in spec.choices:
             raise ParameterError(f'{name}: must be one of {list(spec.choices)}, got {value!r}')
         return value
-    if isinstance(spec.default, bool):
+    if kind == 'bool':
         if not isinstance(value, bool):
             raise ParameterError(f'{name}: must be true or false, got {value!r}')
         return value
-    if isinstance(spec.default, str):
+    if kind == 'str':
         if not isinstance(value, str):
             raise ParameterError(f'{name}: must be a string, got {value!r}')
         return value
-    if isinstance(spec.default, list):
-        if not isinstance(value, (list, tuple)):
-            raise ParameterError(f'{name}: must be a list of numbers, got {value!r}')
+    if kind in ('floats', 'strings'):
+        if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, array.array)):
+            raise ParameterError(f'{name}: must be a list of '
+                                 f'{"numbers" if kind == "floats" else "strings"}, got {value!r}')
         vals = []
         for i, x in enumerate(value):
+            if kind == 'strings':
+                if not isinstance(x, str):
+                    raise ParameterError(f'{name}[{i}]: must be a string, got {x!r}')
+                vals.append(x)
+                continue
             if isinstance(x, bool) or not isinstance(x, (int, float)):
                 raise ParameterError(f'{name}[{i}]: must be a number, got {x!r}')
             vals.append(_check_number(f'{name}[{i}]', float(x), spec))
@@ -257,6 +369,10 @@ def validate_value(name: str, value: Any) -> Any:
         return vals
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ParameterError(f'{name}: must be a number, got {value!r}')
+    if kind == 'int':
+        if not math.isfinite(value) or value != int(value):
+            raise ParameterError(f'{name}: must be a whole number, got {value!r}')
+        return int(_check_number(name, float(value), spec))
     return _check_number(name, float(value), spec)
 
 
@@ -330,23 +446,26 @@ def _pd_diag(name: str, diag) -> np.ndarray:
     return np.diag(d)
 
 
-# Nodes that declare and check their own parameters (ROS-side, not part of a closed-loop
-# scenario): their blocks in a scenario file are theirs, not the schema's.
-SELF_VALIDATING_NODES = frozenset({'mavlink_bridge', 'recorder'})
-
-
 def validated_groups(raw: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Defaults from SCHEMA overlaid with ``raw`` ({group: {name: value}}), validated.
 
     Shared parameters may appear in any block (ROS merges them); a parameter in the
-    wrong block, or one the schema does not know, is an error naming it.
+    wrong block, or one the schema does not know, is an error naming it. The blocks of
+    the bridge and the recorder are checked against what those nodes declare
+    (:data:`NODE_PARAMETERS`) and kept in their own group.
     """
     out = {g: {s.name: s.default for s in specs} for g, specs in SCHEMA.items()}
     for group, values in raw.items():
-        if group in SELF_VALIDATING_NODES:
-            continue
+        own = None if group in SCENARIO_GROUPS or group not in NODE_PARAMETERS \
+            else node_specs(group)
         for name, value in values.items():
             if name == 'use_sim_time':
+                continue
+            if own is not None:
+                if name not in own:
+                    raise ParameterError(f'{group}: unknown parameter {name!r}')
+                home, spec = own[name]
+                out['shared' if home == 'shared' else group][name] = validate(spec, value)
                 continue
             if name not in _INDEX:
                 raise ParameterError(f'{group}: unknown parameter {name!r}')

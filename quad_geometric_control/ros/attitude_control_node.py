@@ -6,23 +6,22 @@ torque = τ of eq. (32).
 """
 from __future__ import annotations
 
-from geometry_msgs.msg import WrenchStamped
-from trajectory_msgs.msg import MultiDOFJointTrajectory
-
 from ..core.fast_control import FastFiniteTimeAttitudeController as FiniteTimeAttitudeController
 from ..core.position_control import thrust_magnitude
-from . import cdr
-from . import conversions as cv
-from .node_base import StampedStage, run_node
+from .runtime import run_node
+from .stamp_join import StampedStage
+from .wire import cdr
+from .wire import conversions as cv
+from .wire import topics as T
 
 
 class AttitudeControlNode(StampedStage):
     def __init__(self, **kwargs):
-        super().__init__('attitude_control', 'attitude_control', reads_clock=False, **kwargs)
+        super().__init__('attitude_control', wall_clock=True, **kwargs)
         self._make_stage()
-        self.setup_inputs(MultiDOFJointTrajectory, 'attitude_target',
+        self.setup_inputs(T.ATTITUDE_TARGET,
                           lambda m: cv.target_from_attitude_msg(m, self.scenario.vehicle.mass),
-                          WrenchStamped, 'wrench_cmd')
+                          T.WRENCH_CMD)
 
     def _make_stage(self):
         sc = self.scenario

@@ -19,15 +19,17 @@ not ~1.7e9 s into it. The default ``zero`` keeps t = 0 of the graph's clock as t
 from __future__ import annotations
 
 import numpy as np
-from nav_msgs.msg import Odometry, Path
+from nav_msgs.msg import Path
 from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core.guidance import Guidance, PlanRejected, hover_plan, vehicle_accel_limit
 from ..core.trajectory import ANALYTIC_TYPES, trajectory_from_config
-from . import cdr
-from . import conversions as cv
-from . import qos
-from .node_base import QgcNode, StampCache, run_node
+from .params import QgcNode
+from .runtime import run_node, wall_now
+from .stamp_join import StampCache, start_watchdog, take
+from .wire import cdr
+from .wire import conversions as cv
+from .wire import topics as T
 
 PLANNED_PATH_SAMPLES = 200
 ANALYTIC_PREVIEW_S = 10.0  # how much of an endless analytic plan planned_path shows
@@ -35,19 +37,19 @@ ANALYTIC_PREVIEW_S = 10.0  # how much of an endless analytic plan planned_path s
 
 class GuidanceNode(QgcNode):
     def __init__(self, **kwargs):
-        super().__init__('guidance', 'guidance', reads_clock=False, **kwargs)
+        super().__init__('guidance', wall_clock=True, **kwargs)
         self.guidance = self._make_guidance()
         self._cache = StampCache()
         self._last_odom_ns: int | None = None
         self._last_odom_wall: float | None = None
         self._pending_path: Path | None = None   # waypoints that came before any odom
-        self.pub_ref = self.create_publisher(cv.MultiDOFJointTrajectory, 'reference', qos.STATE)
-        self.pub_path = self.create_publisher(Path, 'planned_path', qos.LATCHED)
-        self.pub_markers = self.create_publisher(MarkerArray, 'waypoint_markers', qos.LATCHED)
-        self.create_subscription(Odometry, 'odom', self._on_odom, qos.STATE,
-                                 raw=True)   # CDR in and out: ros/cdr.py
-        self.create_subscription(Path, 'waypoints', self._on_waypoints, qos.LATCHED)
-        self.start_watchdog(2.0, lambda: self._last_odom_wall, 'odom')
+        self.pub_ref = T.publisher(self, T.REFERENCE)
+        self.pub_path = T.publisher(self, T.PLANNED_PATH)
+        self.pub_markers = T.publisher(self, T.WAYPOINT_MARKERS)
+        self._decode_odom = T.ODOM.decode
+        T.subscription(self, T.ODOM, self._on_odom, raw=True)  # CDR in and out: wire/cdr.py
+        T.subscription(self, T.WAYPOINTS, self._on_waypoints)
+        start_watchdog(self, 2.0, lambda: self._last_odom_wall, T.ODOM.name)
         self._publish_plan(t0=0.0)
         self.get_logger().info(f'guidance ready: plan {self.scenario.trajectory["type"]}')
 
@@ -70,11 +72,12 @@ class GuidanceNode(QgcNode):
 
     # -- callbacks ----------------------------------------------------------------------
     def _on_odom(self, raw: bytes) -> None:
-        got = self.take(raw, cdr.odometry, lambda m: None, 'odom')  # the plan is open loop:
-        if got is None:                                             # only the stamp counts
+        got = take(self, raw, self._decode_odom, lambda m: None,   # the plan is open loop:
+                   T.ODOM.name)                                     # only the stamp counts
+        if got is None:
             return
         t_ns = got[0]
-        self._last_odom_wall = self.wall_now()
+        self._last_odom_wall = wall_now()
         cached = self._cache.hit(t_ns)
         if self._last_odom_ns is None and self.guidance.plans == 1 \
                 and self.scenario.guidance['trajectory.start'] == 'first_odometry' \

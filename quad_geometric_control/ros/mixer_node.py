@@ -6,28 +6,27 @@ k_f ω̄_i² N) with the same stamp. Logs (throttled) when the command had to be
 """
 from __future__ import annotations
 
-from geometry_msgs.msg import WrenchStamped
-from sensor_msgs.msg import JointState
-
 from ..core.fast_control import FastMixer as Mixer
-from . import cdr
-from . import conversions as cv
-from . import qos
-from .node_base import LogThrottle, QgcNode, run_node
+from .params import QgcNode
+from .runtime import LogThrottle, run_node
+from .stamp_join import take
+from .wire import cdr
+from .wire import conversions as cv
+from .wire import topics as T
 
 
 class MixerNode(QgcNode):
     def __init__(self, **kwargs):
-        super().__init__('mixer', None, reads_clock=False, **kwargs)
+        super().__init__('mixer', wall_clock=True, **kwargs)
         self.mixer = Mixer(self.scenario.vehicle.rotor)
         self.saturated_count = 0
         self._saturation_log = LogThrottle(2.0)
-        self.pub = self.create_publisher(JointState, 'rotor_cmd', qos.STATE)
-        self.create_subscription(WrenchStamped, 'wrench_cmd', self._on_wrench, qos.STATE,
-                                 raw=True)   # CDR in and out: ros/cdr.py
+        self.pub = T.publisher(self, T.ROTOR_CMD)
+        self._decode = T.WRENCH_CMD.decode
+        T.subscription(self, T.WRENCH_CMD, self._on_wrench, raw=True)  # CDR in and out
 
     def _on_wrench(self, raw: bytes) -> None:
-        got = self.take(raw, cdr.wrench_stamped, cv.wrench_from_msg, 'wrench_cmd')
+        got = take(self, raw, self._decode, cv.wrench_from_msg, T.WRENCH_CMD.name)
         if got is None:
             return
         t_ns, (f, tau) = got

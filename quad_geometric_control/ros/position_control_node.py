@@ -7,20 +7,19 @@ odometry and a reference for that very stamp, so stale inputs never produce comm
 """
 from __future__ import annotations
 
-from trajectory_msgs.msg import MultiDOFJointTrajectory
-
 from ..core.fast_control import FastPositionController as PositionController
-from . import cdr
-from . import conversions as cv
-from .node_base import StampedStage, run_node
+from .runtime import run_node
+from .stamp_join import StampedStage
+from .wire import cdr
+from .wire import conversions as cv
+from .wire import topics as T
 
 
 class PositionControlNode(StampedStage):
     def __init__(self, **kwargs):
-        super().__init__('position_control', 'position_control', reads_clock=False, **kwargs)
+        super().__init__('position_control', wall_clock=True, **kwargs)
         self._make_stage()
-        self.setup_inputs(MultiDOFJointTrajectory, 'reference', cv.flat_from_reference,
-                          MultiDOFJointTrajectory, 'attitude_target')
+        self.setup_inputs(T.REFERENCE, cv.flat_from_reference, T.ATTITUDE_TARGET)
 
     def _make_stage(self):
         sc = self.scenario

@@ -23,34 +23,32 @@ from __future__ import annotations
 
 import json
 from collections import deque
-import time
 from dataclasses import replace
 
 import numpy as np
-from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rosgraph_msgs.msg import Clock as ClockMsg
-from sensor_msgs.msg import JointState
 
 from ..core import disturbances as dist
 from ..core.closed_loop import initial_state
 from ..core.lgvi import LGVI
+from ..core.metrics import latency_stats
 from ..core.mixer import Mixer
-from . import cdr
-from . import conversions as cv
-from . import qos
-from .node_base import QgcNode, run_node
-
+from .params import QgcNode
+from .runtime import run_node, wall_now
+from .stamp_join import take
+from .start_gate import StartGate
+from .wire import cdr
+from .wire import conversions as cv
+from .wire import topics as T
 
 LATENCY_WINDOW_STEPS = 200  # odom publish times kept for matching rotor_cmd answers
-
-
-LATENCY_SAMPLES = 100_000  # statistics window (newest samples)
+LATENCY_SAMPLES = 100_000   # statistics window (newest samples)
 
 
 class SimulatorNode(QgcNode):
     def __init__(self, **kwargs):
-        super().__init__('simulator', 'simulator', reads_clock=False, **kwargs)
+        super().__init__('simulator', wall_clock=True, **kwargs)
         sc = self.scenario
         sm = sc.flat['simulator']
         self.mode = sm['mode']
@@ -70,9 +68,6 @@ class SimulatorNode(QgcNode):
         self.warn_after_s = sm['warn_after_s']
         self.exit_at_end = sm['exit_at_end']
         self.linger_s = sm['linger_s']
-        self._gate = self._parse_gate(sm['start_gate'])
-        self._settle_s = sm['start_settle_s']
-        self._gate_open_wall = None if (self._gate or self._settle_s > 0) else 0.0
         self.stats_file = sm['stats_file']
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._published_wall = {}   # k -> wall time odom k was first published
@@ -83,10 +78,11 @@ class SimulatorNode(QgcNode):
         self._t_start_wall = None
         self._t_end_wall = None
 
-        self.pub_clock = self.create_publisher(ClockMsg, '/clock', qos.CLOCK)
-        self.pub_odom = self.create_publisher(Odometry, 'odom', qos.STATE)
-        self.create_subscription(JointState, 'rotor_cmd', self._on_rotor_cmd, qos.STATE,
-                                 raw=True)   # CDR in and out: ros/cdr.py
+        self.pub_clock = T.publisher(self, T.CLOCK)
+        self.pub_odom = T.publisher(self, T.ODOM)
+        self._gate = StartGate(self, self.pub_odom, sm['start_gate'], sm['start_settle_s'])
+        self._decode = T.ROTOR_CMD.decode
+        T.subscription(self, T.ROTOR_CMD, self._on_rotor_cmd, raw=True)  # CDR in and out
         if self.mode == 'lockstep':
             self.create_timer(self.retry_s, self._retry, clock=self._steady)
             self._publish_state()
@@ -100,16 +96,11 @@ class SimulatorNode(QgcNode):
     def t_ns(self, k: int) -> int:
         return k * self.h_ns
 
-    def _wall(self) -> float:
-        return self._steady.now().nanoseconds * 1e-9
-
     def _publish_state(self) -> None:
         t_ns = self.t_ns(self.k)
-        clock = ClockMsg()
-        clock.clock = cv.time_msg(t_ns)
-        self.pub_clock.publish(clock)
+        self.pub_clock.publish(ClockMsg(clock=cv.time_msg(t_ns)))
         self.pub_odom.publish(cdr.odom(self._odom_state, t_ns))
-        now = self._wall()
+        now = wall_now()
         self._published_wall.setdefault(self.k, now)
         if self._t_start_wall is None:
             self._t_start_wall = now
@@ -128,7 +119,7 @@ class SimulatorNode(QgcNode):
 
     def _finish(self) -> None:
         self.done = True
-        self._t_end_wall = self._wall()
+        self._t_end_wall = wall_now()
         self.get_logger().info(f'run complete: {self.k} steps, t = '
                                f'{cv.ns_to_s(self.t_ns(self.k)):.3f} s; {self.stats_summary()}')
         self.write_stats()
@@ -143,43 +134,11 @@ class SimulatorNode(QgcNode):
         # SystemExit from a callback would be logged as a fatal callback exception.
         self.context.try_shutdown()
 
-    # -- start gate ---------------------------------------------------------------------
-    @staticmethod
-    def _parse_gate(spec: str) -> dict:
-        gate = {}
-        for item in filter(None, (x.strip() for x in spec.split(','))):
-            topic, _, count = item.partition(':')
-            if not count.isdigit():
-                raise ValueError(f'start_gate: expected topic:count, got {item!r}')
-            gate[topic] = int(count)
-        return gate
-
-    def _started(self) -> bool:
-        """True once every gated topic has its subscribers (and the settle time passed).
-
-        A recorder that discovers a publisher late would otherwise miss the first steps:
-        discovery between two processes took up to ~3 s on a loaded 2-core machine.
-        """
-        now = self._wall()
-        if self._gate_open_wall is None:
-            ns = self.get_namespace().rstrip('/')
-            for topic, count in self._gate.items():
-                name = topic if topic.startswith('/') else f'{ns}/{topic}'
-                # odom is ours: count the readers our writer has matched (the graph's
-                # count can come first, and a reader not yet matched misses steps)
-                n = (self.pub_odom.get_subscription_count() if topic == 'odom'
-                     else self.count_subscribers(name))
-                if n < count:
-                    return False
-            self._gate_open_wall = now
-            self.get_logger().info(f'start gate open: {self._gate}')
-        return now - self._gate_open_wall >= self._settle_s
-
     # -- lockstep -----------------------------------------------------------------------
     def _on_rotor_cmd(self, raw: bytes) -> None:
         if self.done:
             return
-        got = self.take(raw, cdr.joint_state, cv.rotor_speeds_from_msg, 'rotor_cmd')
+        got = take(self, raw, self._decode, cv.rotor_speeds_from_msg, T.ROTOR_CMD.name)
         if got is None:
             return
         t_ns, omega = got
@@ -188,19 +147,19 @@ class SimulatorNode(QgcNode):
             if self.mode == 'lockstep' and k_msg != self.k:
                 return  # an answer to an older, re-published step
             if self.mode != 'lockstep' or k_msg > 0:  # t_0 waits for discovery, not the chain
-                self.latencies_s.append(self._wall() - self._published_wall[k_msg])
+                self.latencies_s.append(wall_now() - self._published_wall[k_msg])
         if self.mode != 'lockstep':
             self._last_cmd = omega
             return
         if k_msg != self.k or rem != 0:
             return
-        if self.k == 0 and not self._started():
+        if self.k == 0 and not self._gate.is_open():
             return  # the retry timer re-publishes t_0 until the graph is complete
         self._late_warned = False
         if self.k == 0:
             # The run's speed is measured from the graph's first answer: the wait for
             # t_0 is discovery and the start gate, not stepping.
-            self._t_start_wall = self._wall()
+            self._t_start_wall = wall_now()
         if self.N is not None and self.k >= self.N:
             self._finish()
             return
@@ -210,12 +169,9 @@ class SimulatorNode(QgcNode):
     def _retry(self) -> None:
         if self.done:
             return
-        waited = self._wall() - self._published_wall.get(self.k, self._wall())
+        waited = wall_now() - self._published_wall.get(self.k, wall_now())
         if waited >= self.retry_s:
-            self.pub_odom.publish(cdr.odom(self._odom_state, self.t_ns(self.k)))
-            clock = ClockMsg()
-            clock.clock = cv.time_msg(self.t_ns(self.k))
-            self.pub_clock.publish(clock)
+            self._publish_state()   # the same stamp again (its first publish time is kept)
         if waited > self.warn_after_s and not self._late_warned:
             self._late_warned = True
             self.get_logger().warning(
@@ -238,18 +194,14 @@ class SimulatorNode(QgcNode):
 
     # -- statistics ---------------------------------------------------------------------
     def stats(self) -> dict:
-        end = self._t_end_wall if self._t_end_wall is not None else self._wall()
+        end = self._t_end_wall if self._t_end_wall is not None else wall_now()
         wall = (end - self._t_start_wall) if self._t_start_wall is not None else 0.0
         sim_t = cv.ns_to_s(self.t_ns(self.k))
-        lat = np.array(self.latencies_s) * 1e3
         out = {'mode': self.mode, 'steps': self.k, 'h_s': self.scenario.sim.h,
                'sim_time_s': sim_t, 'wall_time_s': wall,
                'realtime_factor': sim_t / wall if wall > 0 else None,
-               'latency_samples': int(lat.size)}
-        if lat.size:
-            out.update(latency_median_ms=float(np.median(lat)),
-                       latency_p99_ms=float(np.percentile(lat, 99)),
-                       latency_max_ms=float(lat.max()))
+               'latency_samples': len(self.latencies_s)}
+        out.update(latency_stats([x * 1e3 for x in self.latencies_s]))
         return out
 
     def stats_summary(self) -> str:

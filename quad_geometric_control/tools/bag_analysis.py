@@ -28,9 +28,6 @@ import numpy as np
 __all__ = ['BagMessage', 'BagContents', 'read_bag', 'recover_bag', 'log_from_bag',
            'analyze_bag', 'default_scenario_path', 'AnalysisError']
 
-CHAIN = ('odom', 'reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd')
-
-
 class AnalysisError(ValueError):
     """The bag cannot be analysed; the message says why (missing topic, ambiguity...)."""
 
@@ -156,7 +153,7 @@ def _scan_sqlite(path: Path, file: Path) -> BagContents:
 def recover_bag(src, dst=None, storage: str | None = None) -> Path:
     """Rewrite a bag (typically one a killed recorder left) as a complete new bag at
     ``dst`` (default ``<src>_recovered``): index, footer, metadata.yaml. Returns dst."""
-    from ..ros.recorder_node import BagSink
+    from ..ros.bag import BagSink
     contents = read_bag(src)
     dst = Path(dst) if dst is not None else Path(str(contents.path) + '_recovered')
     sink = BagSink(dst, storage or contents.storage)
@@ -195,8 +192,9 @@ def _namespace(contents: BagContents, namespace: str | None) -> str:
     if namespace is not None:
         ns = '/' + namespace.strip('/')
         return '' if ns == '/' else ns
+    from ..ros.wire import topics as T
     cands = sorted(t.rsplit('/', 1)[0] for t, bt in contents.topics.items()
-                   if t.endswith('/odom') and bt.msgtype == 'nav_msgs/msg/Odometry')
+                   if t.endswith('/' + T.ODOM.name) and bt.msgtype == T.ODOM.type_name)
     if len(cands) != 1:
         raise AnalysisError(f'{contents.path}: {"no" if not cands else "several"} odom topics '
                             f'({[c + "/odom" for c in cands]}); name one with --namespace')
@@ -216,9 +214,10 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
     from ..core.closed_loop import LOG_FIELDS
     from ..core.mixer import Mixer
     from ..core.so3 import principal_angle
-    from ..ros import conversions as cv
-    from ..ros.recorder_node import message_class
+    from ..ros.wire import conversions as cv
+    from ..ros.wire import topics as T
 
+    CHAIN = [t.name for t in T.CHAIN]
     ns = _namespace(contents, namespace)
     first: dict[str, dict[int, tuple]] = {}
     raw_counts, differing = {}, {}
@@ -226,7 +225,7 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
         topic = f'{ns}/{name}'
         if topic not in contents.topics:
             raise AnalysisError(f'{contents.path}: topic {topic} is not in the bag')
-        cls = message_class(contents.topics[topic].msgtype)
+        cls = T.message_class(contents.topics[topic].msgtype)
         by_stamp: dict[int, tuple] = {}
         n = diff = 0
         for m in contents.on(topic):
@@ -249,11 +248,12 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
     N1 = len(stamps)
     log = {k: np.zeros((N1,) + s) for k, s in LOG_FIELDS.items()}
     for k, t_ns in enumerate(stamps):
-        state = cv.state_from_odom(first['odom'][t_ns][1])
-        ref = cv.flat_from_reference(first['reference'][t_ns][1])
-        target = cv.target_from_attitude_msg(first['attitude_target'][t_ns][1], veh.mass)
-        f, tau = cv.wrench_from_msg(first['wrench_cmd'][t_ns][1])
-        omega = cv.rotor_speeds_from_msg(first['rotor_cmd'][t_ns][1])
+        m_odom, m_ref, m_tgt, m_wrench, m_rotor = (first[n][t_ns][1] for n in CHAIN)
+        state = cv.state_from_odom(m_odom)
+        ref = cv.flat_from_reference(m_ref)
+        target = cv.target_from_attitude_msg(m_tgt, veh.mass)
+        f, tau = cv.wrench_from_msg(m_wrench)
+        omega = cv.rotor_speeds_from_msg(m_rotor)
         w2 = omega ** 2
         f_app, tau_app = mixer.wrench_from_omega_sq(w2)
         w2_unsat = mixer.K_inv @ np.array([f, tau[0], tau[1], tau[2]])
@@ -281,7 +281,7 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
         'duplicates_dropped': {t: raw_counts[t] - len(first[n])
                                for n, t in ((n, f'{ns}/{n}') for n in CHAIN)},
         'duplicates_differing': differing,
-        'odom_stamps_incomplete': len(first['odom']) - N1,
+        'odom_stamps_incomplete': len(first[T.ODOM.name]) - N1,
         'stamp_step_s': float(np.median(dt)) if dt.size else None,
         'waypoints_ned': _waypoints(contents, ns),
     }
@@ -294,15 +294,16 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
 
 def _waypoints(contents: BagContents, ns: str):
     """NED waypoints of the last ``waypoints`` Path in the bag, or None."""
-    from nav_msgs.msg import Path as PathMsg
     from rclpy.serialization import deserialize_message
 
-    from ..ros import conversions as cv
-    msgs = contents.on(f'{ns}/waypoints')
+    from ..ros.wire import conversions as cv
+    from ..ros.wire import topics as T
+    msgs = contents.on(f'{ns}/{T.WAYPOINTS.name}')
     if not msgs:
         return None
     try:
-        pts, _, _ = cv.waypoints_from_path(deserialize_message(msgs[-1].raw, PathMsg))
+        pts, _, _ = cv.waypoints_from_path(deserialize_message(msgs[-1].raw,
+                                                               T.WAYPOINTS.msg_type))
     except cv.MessageError:
         return None
     return pts

@@ -13,8 +13,9 @@ Prints, in sections:
 * batch: vehicle-steps per second of core/batch.py at N = 10⁴ on the paper and the tuned
   helix, and the ratio to the single-vehicle ``run_closed_loop``;
 * unless ``--no-ros``: the lockstep graph's real-time factor at h = 0.01 and h = 0.002, the
-  free-running odom → rotor_cmd latency at 250 Hz (separate processes over DDS, measured by
-  the simulator) and each node's CPU;
+  free-running odom → rotor_cmd latency at 250 Hz (measured by the simulator) with the
+  chain's nodes as separate processes and composed in one process (``--compose``), and
+  each node's CPU;
 * with ``--recorder``: the recorder's lossless throughput (tools/recorder_bench.py, short
   runs at 1000, 2000 and 3000 Hz per topic).
 
@@ -142,9 +143,11 @@ GRAPH_NODES = ('guidance', 'position_control', 'attitude_control', 'mixer', 'sim
 
 
 def graph_figures(scenario: str, duration: float, h: float, mode: str,
-                  domain_id: int | None = None, executor: str | None = None) -> dict:
+                  domain_id: int | None = None, executor: str | None = None,
+                  compose: bool = False) -> dict:
     """One bring-up run (no recording): the simulator's statistics, plus ``cpu_s``, each
-    node process's CPU time (user + system, start-up included) from its exit log line."""
+    node process's CPU time (user + system, start-up included) from its exit log line
+    (``compose``: the four chain nodes in one process, ``control_chain``)."""
     import contextlib
     import io
     import os
@@ -163,7 +166,8 @@ def graph_figures(scenario: str, duration: float, h: float, mode: str,
             doc['/**']['ros__parameters']['h'] = float(h)
             merged.write_text(yaml.safe_dump(doc))
             argv = [str(merged), '--out', str(Path(d) / 'run'), '--no-record', '--duration',
-                    str(duration), '--mode', mode, '--timeout', '300']
+                    str(duration), '--mode', mode, '--timeout', '300'] + \
+                (['--compose'] if compose else [])
             if domain_id is not None:
                 argv += ['--domain-id', str(domain_id)]
             with contextlib.redirect_stdout(io.StringIO()):
@@ -173,7 +177,7 @@ def graph_figures(scenario: str, duration: float, h: float, mode: str,
                 return {'error': f'bring-up failed with status {rc}'}
             out = json.loads(stats_path.read_text())
             cpu = {}
-            for n in GRAPH_NODES:
+            for n in GRAPH_NODES + ('control_chain',):
                 log = Path(d) / 'run' / 'logs' / f'{n}.log'
                 m = re.search(r'cpu: user=([\d.]+) s system=([\d.]+) s',
                               log.read_text(errors='replace') if log.exists() else '')
@@ -199,9 +203,12 @@ def graph_suite(scenario: str, repeats: int, domain_id: int | None,
     """The graph figures, each the median of ``repeats`` bring-ups: lockstep real-time
     factor at h = 0.01 and 0.002 (2 s of the helix; speed counted from the graph's first
     answer), free-running odom → rotor_cmd latency at 250 Hz (h = 0.004, 4 s), and each
-    node's CPU over the h = 0.002 run. Several ``executors`` (QGC_EXECUTOR values; None:
-    the default) are interleaved run by run, so that they share the machine's load."""
+    node's CPU over the h = 0.002 run; the lockstep factor at h = 0.01 and the latency
+    again in composed mode (``_composed`` keys). Several ``executors`` (QGC_EXECUTOR
+    values; None: the default) and the composed runs are interleaved run by run, so that
+    they share the machine's load."""
     runs = {ex: {'l1': [], 'l2': [], 'med': [], 'p99': [], 'cpu': []} for ex in executors}
+    composed = {'l1': [], 'med': [], 'p99': []}
     for _ in range(repeats):
         for ex in executors:
             r = runs[ex]
@@ -213,7 +220,15 @@ def graph_suite(scenario: str, repeats: int, domain_id: int | None,
             s3 = graph_figures(scenario, 4.0, 0.004, 'free_running', domain_id, ex)
             r['med'].append(s3.get('latency_median_ms'))
             r['p99'].append(s3.get('latency_p99_ms'))
-    out = {}
+        # composed mode, interleaved with the separate processes' runs
+        c1 = graph_figures(scenario, 2.0, 0.01, 'lockstep', domain_id, compose=True)
+        composed['l1'].append(c1.get('realtime_factor'))
+        c3 = graph_figures(scenario, 4.0, 0.004, 'free_running', domain_id, compose=True)
+        composed['med'].append(c3.get('latency_median_ms'))
+        composed['p99'].append(c3.get('latency_p99_ms'))
+    out = {'chain_latency_composed_median_ms': _median(composed['med']),
+           'chain_latency_composed_p99_ms': _median(composed['p99']),
+           'lockstep_realtime_factor_composed': _median(composed['l1'])}
     for ex, r in runs.items():
         sfx = f'_{ex}' if ex else ''
         out.update({f'lockstep_realtime_factor{sfx}': _median(r['l1']),

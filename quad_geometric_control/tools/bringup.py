@@ -43,7 +43,10 @@ NODE_MODULES = {
     'simulator': 'quad_geometric_control.ros.simulator_node',
     'recorder': 'quad_geometric_control.ros.recorder_node',
     'mavlink_bridge': 'quad_geometric_control.ros.mavlink_bridge_node',
+    'control_chain': 'quad_geometric_control.ros.control_chain',   # composed mode
 }
+# the nodes the composed process (ros/control_chain.py) can hold, in chain order
+CHAIN_NODES = ('guidance', 'position_control', 'attitude_control', 'mixer')
 VEHICLE_MODULE = 'quad_geometric_control.mavlink.vehicle_endpoint'
 STOP_GRACE_S = 10.0
 POLL_S = 0.05
@@ -83,39 +86,49 @@ class Proc:
 
 
 def node_command(name: str, scenario: str, namespace: str, params: dict,
-                 override_dir: Path | None = None) -> list:
-    """The command line of one node: ``python -m MODULE --ros-args --params-file ...``.
+                 override_dir: Path | None = None, composed: list | None = None) -> list:
+    """The command line of one node: ``python -m MODULE --ros-args --params-file ...``,
+    or with ``composed`` (node names) of the composed chain, ``name`` =
+    ``'control_chain'`` (``params`` then maps each node name to its overrides).
 
     ``params`` override the scenario. They go in a second parameter file under the key
     ``/**/<name>`` (written into ``override_dir``): ``-p name:=value`` would lose against
     the scenario's node-specific block, and a node-specific ``-p`` does not follow a
     namespace.
     """
-    cmd = [sys.executable, '-m', NODE_MODULES[name], '--ros-args', '--params-file',
-           str(scenario)]
-    if params:
+    cmd = [sys.executable, '-m', NODE_MODULES[name]]
+    if composed is not None:
+        cmd += ['--nodes', ','.join(composed)]
+    cmd += ['--ros-args', '--params-file', str(scenario)]
+    by_node = {n: p for n, p in (params.items() if composed is not None
+                                 else [(name, params)]) if p}
+    if by_node:
         if override_dir is None:
             raise ValueError('override_dir is needed to pass parameters')
         path = write_override_file(Path(override_dir) / f'{name}{namespace.replace("/", "_")}'
-                                   '.params.yaml', name, params)
+                                   '.params.yaml', by_node)
         cmd += ['--params-file', str(path)]
     if namespace:
         cmd += ['-r', f'__ns:={namespace}']
     return cmd
 
 
-def write_override_file(path: Path, node_name: str, params: dict) -> Path:
-    """A ROS 2 parameter file holding ``params`` for ``/**/node_name``."""
+def write_override_file(path: Path, params_by_node: dict) -> Path:
+    """A ROS 2 parameter file holding, for each node name, its parameters under
+    ``/**/<node name>``."""
     import yaml
     path.parent.mkdir(parents=True, exist_ok=True)
-    nested: dict = {}
-    for key, value in params.items():
-        d = nested
-        parts = key.split('.')
-        for part in parts[:-1]:
-            d = d.setdefault(part, {})
-        d[parts[-1]] = value
-    path.write_text(yaml.safe_dump({f'/**/{node_name}': {'ros__parameters': nested}}))
+    doc = {}
+    for node_name, params in params_by_node.items():
+        nested: dict = {}
+        for key, value in params.items():
+            d = nested
+            parts = key.split('.')
+            for part in parts[:-1]:
+                d = d.setdefault(part, {})
+            d[parts[-1]] = value
+        doc[f'/**/{node_name}'] = {'ros__parameters': nested}
+    path.write_text(yaml.safe_dump(doc))
     return path
 
 
@@ -206,21 +219,17 @@ def mavlink_bridge_params(args, sc, out: Path) -> dict:
     """The bridge's overrides for a bring-up: link, flight duration, stats file."""
     params = {'url': f'udpin:127.0.0.1:{args.mavlink_port}',
               'duration': float(args.duration if args.duration is not None else sc.sim.T),
-              'stats_file': str((out / 'bridge_stats.json').resolve()),
-              'vehicle.mass': float(sc.vehicle.mass), 'vehicle.gravity': float(sc.vehicle.g)}
+              'stats_file': str((out / 'bridge_stats.json').resolve())}
     if args.bridge_mode:
         params['mode'] = args.bridge_mode
     return params
 
 
-def vehicle_command(port: int, sc, scenario_path) -> list:
+def vehicle_command(port: int, sc) -> list:
     """The PX4-like test vehicle (mavlink/vehicle_endpoint.py) sending to our port, with
     the mass and the thrust model the scenario gives the bridge (so that the bridge's
     normalised thrust means the same force to the vehicle)."""
-    from ..core.params import read_param_file
-    from ..ros.mavlink_bridge_node import PARAMETERS
-    bridge = {n: d for n, d, _, _ in PARAMETERS}
-    bridge.update(read_param_file(scenario_path).get('mavlink_bridge', {}))
+    bridge = sc.flat['mavlink_bridge']     # the schema's defaults and the scenario's block
     m, g = float(sc.vehicle.mass), float(sc.vehicle.g)
     hover = (float(bridge['hover_thrust']) if bridge['thrust_model'] == 'hover'
              else m * g / float(bridge['thrust_max_N']))
@@ -240,6 +249,9 @@ def main(argv=None) -> int:
     ap.add_argument('--no-record', action='store_true', help='do not record a bag')
     ap.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     ap.add_argument('--respawn', action='store_true', help='restart a node that dies')
+    ap.add_argument('--compose', action='store_true',
+                    help='run guidance, position_control, attitude_control and mixer as nodes '
+                         'of one process on one executor (ros/control_chain.py), not four')
     ap.add_argument('--domain-id', type=int, default=None, help='ROS_DOMAIN_ID for the graph')
     ap.add_argument('--timeout', type=float, default=None, help='wall-clock limit [s]')
     ap.add_argument('--mavlink-port', type=int, default=14540,
@@ -291,6 +303,7 @@ def main(argv=None) -> int:
     if not args.no_record:
         names.insert(0, 'recorder')
     procs = []
+    by_node = {}
     for n in names:
         params = {}
         if n == 'simulator':
@@ -303,11 +316,21 @@ def main(argv=None) -> int:
                 params['trajectory.start'] = 'first_odometry'
         if n == 'mavlink_bridge':
             params.update(mavlink_bridge_params(args, sc, out))
-        procs.append(Proc(n, node_command(n, args.scenario, args.namespace, params,
-                                          override_dir=out / 'params'),
-                          out / 'logs' / f'{n}.log', env))
+        by_node[n] = params
+    chain = [n for n in names if n in CHAIN_NODES] if args.compose else []
+    for n in names:
+        if n in chain:
+            if n != chain[0]:
+                continue
+            n, cmd = 'control_chain', node_command('control_chain', args.scenario,
+                                                   args.namespace, {c: by_node[c] for c in chain},
+                                                   override_dir=out / 'params', composed=chain)
+        else:
+            cmd = node_command(n, args.scenario, args.namespace, by_node[n],
+                               override_dir=out / 'params')
+        procs.append(Proc(n, cmd, out / 'logs' / f'{n}.log', env))
     if args.plant == 'mavlink' and not args.external_vehicle:
-        procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc, args.scenario),
+        procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc),
                           out / 'logs' / 'vehicle.log', env))
 
     if args.plant == 'mavlink':

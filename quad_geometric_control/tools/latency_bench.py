@@ -2,7 +2,7 @@
 processes, per executor (a benchmark script, not a test).
 
 A ping process publishes a geometry_msgs/WrenchStamped on ``ping``; an echo process (its
-own Python, its own DDS participant, the node_base executor) republishes it on ``pong``.
+own Python, its own DDS participant, the executor of ros/runtime.py) republishes it on ``pong``.
 Half the round trip is one hop: publish, DDS delivery, executor wake-up, take, callback.
 The executors are interleaved round by round so that they share the machine's load.
 Prints the median and 99th percentile of one hop per executor; ``--json`` adds one JSON
@@ -22,8 +22,8 @@ import sys
 import rclpy
 from geometry_msgs.msg import WrenchStamped
 from rclpy.node import Node
-from quad_geometric_control.ros import qos
-from quad_geometric_control.ros.node_base import run_node
+from quad_geometric_control.ros.wire import qos
+from quad_geometric_control.ros.runtime import run_node
 
 
 class Echo(Node):
@@ -43,8 +43,8 @@ def measure(kind: str, n: int, domain_id: int) -> list:
     from geometry_msgs.msg import WrenchStamped
     from rclpy.context import Context
 
-    from ..ros import qos
-    from ..ros.node_base import make_executor
+    from ..ros.wire import qos
+    from ..ros.runtime import make_executor
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id),
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     echo = subprocess.Popen([sys.executable, '-c', ECHO, kind], env=env)

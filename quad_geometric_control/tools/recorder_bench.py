@@ -31,7 +31,7 @@ import rclpy
 from rclpy.serialization import serialize_message
 from rosgraph_msgs.msg import Clock
 from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidBodyState
-from quad_geometric_control.ros import conversions as cv, qos
+from quad_geometric_control.ros.wire import conversions as cv, topics as T
 
 rate, seconds = float(sys.argv[1]), float(sys.argv[2])
 rclpy.init()
@@ -40,12 +40,11 @@ s = RigidBodyState(R=np.eye(3), b=np.array([1.0, 2.0, -3.0]), v=np.ones(3), Omeg
 ref = FlatOutput(t=0.0, b=np.ones(3), v=np.ones(3), a=np.ones(3), yaw=0.3)
 tg = AttitudeTarget(R_d=np.eye(3), Omega_d=np.ones(3), dOmega_d=np.ones(3),
                     phi_c=np.array([0.0, 0.0, -40.0]), f=40.0, t=0.0)
-msgs = {'odom': cv.odom_from_state(s, 0), 'reference': cv.reference_msg(ref, 0),
-        'attitude_target': cv.attitude_target_msg(tg, ref.b, 4.34, 0),
-        'wrench_cmd': cv.wrench_msg(40.0, np.ones(3), 0),
-        'rotor_cmd': cv.rotor_msg([500.0] * 4, 0), '/clock': Clock()}
-pubs = {t: node.create_publisher(type(m), t, qos.CLOCK if t == '/clock' else qos.STATE)
-        for t, m in msgs.items()}
+msgs = {T.ODOM: cv.odom_from_state(s, 0), T.REFERENCE: cv.reference_msg(ref, 0),
+        T.ATTITUDE_TARGET: cv.attitude_target_msg(tg, ref.b, 4.34, 0),
+        T.WRENCH_CMD: cv.wrench_msg(40.0, np.ones(3), 0),
+        T.ROTOR_CMD: cv.rotor_msg([500.0] * 4, 0), T.CLOCK: Clock()}
+pubs = {t: T.publisher(node, t) for t in msgs}
 deadline = time.monotonic() + 20.0
 while any(p.get_subscription_count() < 1 for p in pubs.values()):
     rclpy.spin_once(node, timeout_sec=0.05)
@@ -66,7 +65,7 @@ while True:
         continue
     stamp = cv.time_msg(n * 1_000_000)
     for t, m in msgs.items():
-        if t == '/clock':
+        if t is T.CLOCK:
             m.clock = stamp
         else:
             m.header.stamp = stamp
@@ -114,8 +113,9 @@ def run_rate(rate: float, seconds: float, storage: str, domain: int, tmp: Path) 
             if p is not None and p.poll() is None:
                 p.kill()
                 p.wait()
+    from ..ros.wire import topics as T
     counts = read_bag(bag).counts()
-    topics = ['/odom', '/reference', '/attitude_target', '/wrench_cmd', '/rotor_cmd', '/clock']
+    topics = ['/' + t.name.lstrip('/') for t in T.CHAIN + (T.CLOCK,)]
     lost = {t: n - counts.get(t, 0) for t in topics}
     return {'rate_hz_per_topic': rate, 'storage': storage, 'seconds': round(elapsed, 3),
             'published_per_topic': n, 'achieved_rate_hz': round(n / elapsed, 1),

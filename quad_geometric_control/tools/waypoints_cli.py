@@ -64,12 +64,12 @@ def main(argv=None) -> int:
     points, yaws, times = parse_plan(args)
 
     from ..core import frames
-    from ..ros import conversions as cv
-    from ..ros import qos
+    from ..ros.wire import conversions as cv
+    from ..ros.wire import topics as T
     rclpy.init()
     node = rclpy.create_node('waypoint_sender', namespace=args.namespace or None)
     try:
-        pub = node.create_publisher(cv.Path, 'waypoints', qos.LATCHED)
+        pub = T.publisher(node, T.WAYPOINTS)
         deadline = time.monotonic() + args.wait
         while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)

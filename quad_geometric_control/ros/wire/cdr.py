@@ -181,17 +181,19 @@ def joint_state(r: _Reader):
                effort=_doubles(r))
 
 
-def _decoders():
-    from geometry_msgs.msg import WrenchStamped
-    from nav_msgs.msg import Odometry
-    from sensor_msgs.msg import JointState
-    from trajectory_msgs.msg import MultiDOFJointTrajectory
-    return {Odometry: odometry, MultiDOFJointTrajectory: multi_dof_joint_trajectory,
-            WrenchStamped: wrench_stamped, JointState: joint_state}
+def clock_ns_from_cdr(raw: bytes) -> int:
+    """rosgraph_msgs/Clock → integer ns, read straight from its CDR bytes (4-byte
+    encapsulation header, then int32 sec, uint32 nanosec)."""
+    fmt = '<iI' if raw[1] & 1 else '>iI'
+    sec, nsec = struct.unpack_from(fmt, raw, 4)
+    return sec * 1_000_000_000 + nsec
 
 
-#: message class → decoder of its CDR into a view
-DECODERS = _decoders()
+#: ROS type name → decoder of its CDR into a view
+DECODERS = {'nav_msgs/msg/Odometry': odometry,
+            'trajectory_msgs/msg/MultiDOFJointTrajectory': multi_dof_joint_trajectory,
+            'geometry_msgs/msg/WrenchStamped': wrench_stamped,
+            'sensor_msgs/msg/JointState': joint_state}
 
 
 # -- writing ----------------------------------------------------------------------------

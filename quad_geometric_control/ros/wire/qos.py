@@ -29,3 +29,17 @@ CLOCK = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                    reliability=ReliabilityPolicy.RELIABLE,
                    durability=DurabilityPolicy.VOLATILE)
 SENSOR = qos_profile_sensor_data
+
+
+def subscription_qos(offered: list[QoSProfile], depth: int) -> QoSProfile:
+    """What to subscribe with so that every offered profile matches and nothing is lost:
+    reliable unless a publisher is best effort; transient local if every publisher is
+    (then latched messages published before we joined arrive too)."""
+    reliable = all(p.reliability != ReliabilityPolicy.BEST_EFFORT for p in offered)
+    latched = bool(offered) and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                                    for p in offered)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=(ReliabilityPolicy.RELIABLE if reliable
+                                   else ReliabilityPolicy.BEST_EFFORT),
+                      durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
+                                  else DurabilityPolicy.VOLATILE))

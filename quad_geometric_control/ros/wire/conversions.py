@@ -26,16 +26,16 @@ import math
 from types import SimpleNamespace
 
 import numpy as np
-from builtin_interfaces.msg import Duration, Time
+from builtin_interfaces.msg import Time
 from geometry_msgs.msg import (Point, Pose, PoseStamped, Quaternion, Transform, Twist,
-                               Vector3, WrenchStamped)
+                               WrenchStamped)
 from nav_msgs.msg import Odometry, Path
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
 
-from ..core import frames
-from ..core.so3 import quat_wxyz_from_elements
-from ..core.types import AttitudeTarget, FlatOutput, RigidBodyState
+from ...core import frames
+from ...core.so3 import quat_wxyz_from_elements
+from ...core.types import AttitudeTarget, FlatOutput, RigidBodyState
 
 WORLD_FRAME = 'map'
 BODY_FRAME = 'base_link'

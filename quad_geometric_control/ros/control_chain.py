@@ -1,0 +1,49 @@
+"""Composed mode: the control chain's nodes in one process, on one executor.
+
+ROS 2's composition pattern for Python (rclcpp's component container has no rclpy
+counterpart): guidance, position_control, attitude_control and mixer are the same node
+classes as in their own processes, with the same names, parameters and topics, added to
+one executor (``ros/runtime.py``). So a user chooses separate processes (a stage that
+dies takes nothing else with it; ``qgc-bringup --respawn`` restarts it) or one process (a
+step crosses three fewer process boundaries: docs/performance.md has the latency).
+
+    python -m quad_geometric_control.ros.control_chain [--nodes guidance,position_control] \\
+        --ros-args --params-file config/paper_helix.yaml
+
+``qgc-bringup --compose`` and ``launch/helix.launch.py compose:=true`` start it; the ROS
+executable is ``control_chain``. Every node reads its own block of the parameter file
+(``/**/guidance``...), a namespace remap (``-r __ns:=/uav1``) moves all of them, and
+``-r __node:=`` must not be used (it would give all four one name).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from rclpy.utilities import remove_ros_args
+
+from .attitude_control_node import AttitudeControlNode
+from .guidance_node import GuidanceNode
+from .mixer_node import MixerNode
+from .position_control_node import PositionControlNode
+from .runtime import run_nodes
+
+#: the chain's nodes in the order a step flows through them
+CHAIN_NODES = {'guidance': GuidanceNode, 'position_control': PositionControlNode,
+               'attitude_control': AttitudeControlNode, 'mixer': MixerNode}
+
+
+def main(args=None) -> int:
+    argv = remove_ros_args(sys.argv if args is None else args)[1:]
+    ap = argparse.ArgumentParser(prog='control_chain', description=__doc__.splitlines()[0])
+    ap.add_argument('--nodes', default=','.join(CHAIN_NODES),
+                    help=f'comma-separated subset of {",".join(CHAIN_NODES)} (default: all)')
+    names = [n for n in ap.parse_args(argv).nodes.split(',') if n]
+    unknown = sorted(set(names) - set(CHAIN_NODES))
+    if unknown or not names:
+        ap.error(f'--nodes: unknown {unknown}' if unknown else '--nodes: empty')
+    return run_nodes([CHAIN_NODES[n] for n in names], args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""The graph's topics, declared once: name, message type and the QoS their publisher offers.
+
+Names are relative (a namespace such as ``/uav1`` isolates a vehicle), except ``/clock``.
+The README's topic table describes what each carries; :mod:`.conversions` converts them.
+
+    from .wire import topics as T
+    pub = T.publisher(node, T.REFERENCE)
+    T.subscription(node, T.ODOM, on_odom, raw=True)
+"""
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from functools import cached_property
+
+from rclpy.qos import QoSProfile
+
+from . import qos as Q
+
+
+@dataclass(frozen=True, eq=False)   # each topic is one object: compared (and hashed) by identity
+class Topic:
+    """One topic of the graph: ``name``, ROS ``type_name`` (``pkg/msg/Name``) and the QoS
+    profile the graph's publisher offers (our subscribers ask for the same)."""
+
+    name: str
+    type_name: str
+    qos: QoSProfile
+
+    @cached_property
+    def msg_type(self):
+        """The rclpy message class."""
+        return message_class(self.type_name)
+
+    @property
+    def decode(self):
+        """The CDR decoder of this topic's type (``wire/cdr.py``)."""
+        from . import cdr
+        return cdr.DECODERS[self.type_name]
+
+
+def message_class(type_name: str):
+    """The rclpy message class of ``pkg/msg/Name`` (ImportError / AttributeError if absent)."""
+    pkg, kind, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+
+
+ODOM = Topic('odom', 'nav_msgs/msg/Odometry', Q.STATE)
+REFERENCE = Topic('reference', 'trajectory_msgs/msg/MultiDOFJointTrajectory', Q.STATE)
+ATTITUDE_TARGET = Topic('attitude_target', 'trajectory_msgs/msg/MultiDOFJointTrajectory',
+                        Q.STATE)
+WRENCH_CMD = Topic('wrench_cmd', 'geometry_msgs/msg/WrenchStamped', Q.STATE)
+ROTOR_CMD = Topic('rotor_cmd', 'sensor_msgs/msg/JointState', Q.STATE)
+WAYPOINTS = Topic('waypoints', 'nav_msgs/msg/Path', Q.LATCHED)
+PLANNED_PATH = Topic('planned_path', 'nav_msgs/msg/Path', Q.LATCHED)
+WAYPOINT_MARKERS = Topic('waypoint_markers', 'visualization_msgs/msg/MarkerArray', Q.LATCHED)
+CLOCK = Topic('/clock', 'rosgraph_msgs/msg/Clock', Q.CLOCK)
+
+#: the control chain, in the order a step flows through it
+CHAIN = (ODOM, REFERENCE, ATTITUDE_TARGET, WRENCH_CMD, ROTOR_CMD)
+#: every topic of the graph (what the recorder records by default)
+GRAPH = CHAIN + (WAYPOINTS, PLANNED_PATH, WAYPOINT_MARKERS, CLOCK)
+BY_NAME = {t.name: t for t in GRAPH}
+
+
+def publisher(node, topic: Topic, **kwargs):
+    """``node.create_publisher`` with the topic's type, name and QoS."""
+    return node.create_publisher(topic.msg_type, topic.name, topic.qos, **kwargs)
+
+
+def subscription(node, topic: Topic, callback, qos: QoSProfile | None = None, **kwargs):
+    """``node.create_subscription`` with the topic's type, name and subscriber QoS."""
+    return node.create_subscription(topic.msg_type, topic.name, callback,
+                                    qos if qos is not None else topic.qos, **kwargs)
