@@ -359,6 +359,7 @@ def batch_runs(request):
     return dict(Q0=Q0, start_in_S=start_in_S, ts=ts, phis=phis, Vs=Vs, R=R, Rd=Rd)
 
 
+@pytest.mark.slow   # long closed-loop runs
 def test_converges_from_1000_initial_errors(batch_runs):
     r = batch_runs
     phi0 = np.array([principal_angle(Q) for Q in r['Q0']])
@@ -383,6 +384,7 @@ def test_Vrot_non_increasing_from_S(batch_runs):
 
 
 # ------------------------------------------------------------------ finite time
+@pytest.mark.slow   # long closed-loop runs
 def test_finite_time_versus_exponential():
     """p = 1.1: Φ reaches 1e-12 before Theorem 1's bound T ≤ V₀^{1−1/p}/(κ(1−1/p)) and each
     two decades take about half as long as the two before (log Φ bends down); p = 1

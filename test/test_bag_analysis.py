@@ -185,6 +185,7 @@ def test_sigkill_keeps_what_was_flushed(tmp_path, storage):
         assert sum(1 for _ in read_ros2_messages(str(fixed / 'fixed.mcap'))) == 2000
 
 
+@pytest.mark.slow   # a recorded bring-up
 def test_analyze_a_recorded_flight_equals_the_offline_run(tmp_path, fast_discovery):
     duration = 1.0
     sc = _scenario(duration)

@@ -9,6 +9,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 import rclpy
 from nav_msgs.msg import Odometry
 from rclpy.context import Context
@@ -17,6 +18,8 @@ from rclpy.executors import SingleThreadedExecutor
 from graph_util import CONFIG, REPO, Graph, fresh_domain_id, graph_env, spin_until
 from quad_geometric_control.ros.wire import conversions as cv
 from quad_geometric_control.ros.wire import qos
+
+pytestmark = pytest.mark.slow   # whole bring-ups
 
 
 def _bringup(tmp_path, domain, *extra):

@@ -39,6 +39,7 @@ def install(tmp_path_factory):
     return base / 'install' / 'quad_geometric_control'
 
 
+@pytest.mark.slow   # the colcon build
 def test_executables_where_ros2_run_looks(install):
     libdir = install / 'lib' / 'quad_geometric_control'
     for exe in EXECUTABLES:
@@ -46,6 +47,7 @@ def test_executables_where_ros2_run_looks(install):
         assert p.is_file() and os.access(p, os.X_OK), f'{p} missing or not executable'
 
 
+@pytest.mark.slow   # the colcon build
 def test_share_found_through_ament_index(install):
     env = dict(os.environ, AMENT_PREFIX_PATH=str(install))
     code = ('from ament_index_python.packages import get_package_share_directory as g;'
@@ -58,6 +60,7 @@ def test_share_found_through_ament_index(install):
     assert 'paper_helix.yaml' in r.stdout and 'True' in r.stdout
 
 
+@pytest.mark.slow   # the colcon build
 def test_installed_executable_runs(install):
     site = next(install.glob('lib/python3*/site-packages'))
     env = graph_env(fresh_domain_id())

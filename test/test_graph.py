@@ -89,7 +89,9 @@ def test_helix_lockstep_equals_offline(tmp_path, domain, composed):
     g = Graph(domain, scen, tmp_path)
     try:
         g.start_controllers(composed)
-        g.start('simulator', 'simulator_node', duration=duration, start_gate=PROBE_GATE,
+        # composed: one odom reader for the process, reference delivered inside it
+        g.start('simulator', 'simulator_node', duration=duration,
+                start_gate='odom:2,reference:1' if composed else PROBE_GATE,
                 start_settle_s=PROBE_SETTLE_S)
         ok = probe.spin_until(lambda: N * 10_000_000 in probe.odom, 120.0)
         assert ok, f'only {len(probe.odom)} of {N + 1} steps arrived; sim log:\n' + g.log(
@@ -122,6 +124,7 @@ def _path(points_enu, frame='map', t_ns=None):
     return cv.path_msg(ned, t_ns_list=t_ns, frame_id=frame)
 
 
+@pytest.mark.slow   # a long graph run (30 s of flight)
 def test_waypoint_flight_replan_and_rejection(tmp_path, domain):
     scen = CONFIG / 'waypoint_flight.yaml'
     probe = Probe(domain)

@@ -108,6 +108,7 @@ def test_attitude_samples_are_haar_uniform():
     assert np.array_equal(same['Q0'], near['Q0']) and np.array_equal(same['db'], near['db'])
 
 
+@pytest.mark.slow   # a domain-of-attraction study
 def test_doa_command_small_n(tmp_path):
     rc = doa_study.main(['--n', '96', '--seed', '0', '--out', str(tmp_path), '--horizon', '10'])
     assert rc == 0

@@ -145,6 +145,7 @@ def test_explicit_F_is_the_exponential_of_h_Omega():
 # Torque-free rigid body
 # --------------------------------------------------------------------------------------
 
+@pytest.mark.slow   # long integrations
 @pytest.mark.parametrize('method', ['implicit', 'explicit'])
 def test_R_stays_orthogonal_over_1e5_steps(method):
     # a fast tumble (|Ω| ≈ 4.7 rad/s); NOTES.md item 10: both F keep R on SO(3)
@@ -442,6 +443,7 @@ def test_energy_helper():
     assert np.allclose(spatial_angular_momentum(R, J, w), R @ J @ w, atol=1e-16)
 
 
+@pytest.mark.slow   # long integrations
 def test_batch_long_run_keeps_invariants():
     """1e4 batch steps of 4 torque-free bodies: SO(3), energy and momentum, no drift."""
     rng = np.random.default_rng(9)

@@ -27,6 +27,8 @@ from quad_geometric_control.ros.wire import conversions as cv
 from quad_geometric_control.ros.wire import qos
 from quad_geometric_control.ros.mavlink_bridge_node import MavlinkBridgeNode
 
+pytestmark = pytest.mark.slow   # real-time MAVLink flights of the bridge
+
 MASS, G = 4.34, 9.81
 Z_UP = 1.0            # ENU altitude the probe holds, m
 # Measured here: max |z - Z_UP| over the 2 s hold window after a 3.5 s climb-and-settle is

@@ -30,6 +30,8 @@ from quad_geometric_control.ros.wire import conversions as cv
 from quad_geometric_control.ros.wire import qos
 from quad_geometric_control.tools.bag_analysis import read_bag
 
+pytestmark = pytest.mark.slow   # real-time MAVLink flights through the graph
+
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 SCENARIO = CONFIG / 'waypoint_flight.yaml'
 HOVER_NED = np.array([0.0, 0.0, -1.0])            # the scenario's hover plan

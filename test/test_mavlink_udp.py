@@ -25,6 +25,8 @@ from quad_geometric_control.mavlink.setpoints import ThrustModel
 from quad_geometric_control.mavlink.testing import free_udp_port
 from quad_geometric_control.mavlink.vehicle_endpoint import VehicleConfig, VehicleEndpoint
 
+pytestmark = pytest.mark.slow   # real-time MAVLink flights over UDP
+
 MASS, G = 4.34, 9.81
 TM = ThrustModel.from_hover_thrust(0.5, MASS, G)
 Z_D = -2.0

@@ -157,6 +157,7 @@ def _fly_offboard(veh, comp, make_msg, seconds):
     stream(veh, comp, seconds, make_msg)
 
 
+@pytest.mark.slow   # real-time flights
 def test_offboard_loss_goes_to_hold_after_com_of_loss_t_and_holds_altitude():
     veh, comp = make()
     climb = lambda: sp_attitude(veh, f=1.15 * MASS * G)   # noqa: E731
@@ -176,6 +177,7 @@ def test_offboard_loss_goes_to_hold_after_com_of_loss_t_and_holds_altitude():
     assert hb.system_status == common2.MAV_STATE_CRITICAL
 
 
+@pytest.mark.slow   # real-time flights
 def test_land_action_descends_and_disarms():
     veh, comp = make(offboard_loss_action='land')
     _fly_offboard(veh, comp, lambda: sp_attitude(veh, f=1.2 * MASS * G), 1.0)

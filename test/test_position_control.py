@@ -149,6 +149,7 @@ def _s_d_batch(method, branch, r3, mu=4.0, yaw=0.3):
     return np.column_stack([np.cos(psi), np.sin(psi), np.zeros_like(psi)])
 
 
+@pytest.mark.slow   # a dense sphere of thrust directions
 @pytest.mark.parametrize('method', ['prop1', 'prop2', 'heading'])
 def test_R_d_proper_rotation_on_dense_sphere(sphere, method):
     """One controller walks the whole sphere (its branch state carries over, so every

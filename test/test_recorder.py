@@ -197,6 +197,7 @@ def fly(tmp: Path, domain: int, recorders: dict, duration: float, namespace: str
 
 
 # -- tests --------------------------------------------------------------------------------
+@pytest.mark.slow   # recorded graph runs
 def test_flight_recorded_to_mcap_and_sqlite3(tmp_path, fast_discovery):
     domain, ns, duration = fresh_domain_id(), '/uav1', 1.0
     N = int(round(duration / 0.01))
@@ -327,6 +328,7 @@ def test_flight_recorded_to_mcap_and_sqlite3(tmp_path, fast_discovery):
                                              if k}
 
 
+@pytest.mark.slow   # recorded graph runs
 def test_signals_mid_flight_leave_readable_bags(tmp_path, fast_discovery):
     domain = fresh_domain_id()
     h_flush = 0.1
@@ -435,6 +437,7 @@ def test_unwritable_paths_fail_at_start(tmp_path):
     assert list((tmp_path / 'exists').iterdir()) == []
 
 
+@pytest.mark.slow   # recorded graph runs
 def test_disk_filling_up_while_recording_stops_cleanly(tmp_path, fast_discovery):
     """A 1 MB file system fills up mid-recording: the recorder says so, exits 1, and the
     bag keeps what was flushed before (readable as it is)."""

@@ -249,6 +249,7 @@ def test_defaults_are_off_and_leave_the_run_unchanged():
     np.testing.assert_array_equal(a['b'], b['b'])
 
 
+@pytest.mark.slow   # the robustness matrix
 def test_report_quick_writes_the_table(tmp_path):
     assert rr.main(['--out', str(tmp_path), '--quick']) == 0
     md = (tmp_path / 'robustness.md').read_text()

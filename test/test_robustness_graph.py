@@ -13,6 +13,8 @@ from quad_geometric_control.core.types import RigidBodyState
 from quad_geometric_control.tools.robustness_report import case_scenario
 from test_graph import Probe
 
+pytestmark = pytest.mark.slow   # a long graph run
+
 DISTURBED = {
     'disturbance.wind_force_ned': [2.0, -1.0, 0.5],
     'disturbance.gust_std_ned': [1.0, 1.0, 0.5],

@@ -3,9 +3,11 @@
 ROS 2's composition pattern for Python (rclcpp's component container has no rclpy
 counterpart): guidance, position_control, attitude_control and mixer are the same node
 classes as in their own processes, with the same names, parameters and topics, added to
-one executor (``ros/runtime.py``). So a user chooses separate processes (a stage that
-dies takes nothing else with it; ``qgc-bringup --respawn`` restarts it) or one process (a
-step crosses three fewer process boundaries: docs/performance.md has the latency).
+one executor (``ros/runtime.py``), and what one publishes reaches the others by a
+function call (``ros/local_bus.py``; everything still goes out on DDS for the rest of the
+graph). So a user chooses separate processes (a stage that dies takes nothing else with
+it; ``qgc-bringup --respawn`` restarts it) or one process (a step crosses two process
+boundaries instead of five: docs/performance.md has the latency).
 
     python -m quad_geometric_control.ros.control_chain [--nodes guidance,position_control] \\
         --ros-args --params-file config/paper_helix.yaml
@@ -18,12 +20,14 @@ executable is ``control_chain``. Every node reads its own block of the parameter
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 
 from rclpy.utilities import remove_ros_args
 
 from .attitude_control_node import AttitudeControlNode
 from .guidance_node import GuidanceNode
+from .local_bus import LocalBus
 from .mixer_node import MixerNode
 from .position_control_node import PositionControlNode
 from .runtime import run_nodes
@@ -42,7 +46,8 @@ def main(args=None) -> int:
     unknown = sorted(set(names) - set(CHAIN_NODES))
     if unknown or not names:
         ap.error(f'--nodes: unknown {unknown}' if unknown else '--nodes: empty')
-    return run_nodes([CHAIN_NODES[n] for n in names], args)
+    bus = LocalBus()
+    return run_nodes([functools.partial(CHAIN_NODES[n], bus=bus) for n in names], args)
 
 
 if __name__ == '__main__':

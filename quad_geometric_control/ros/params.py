@@ -74,10 +74,13 @@ class SchemaNode(Node):
     time, the bridge whose vehicle runs in real time. Its ``use_sim_time`` is forced false,
     which saves one ``/clock`` callback per step in the node and one delivery per step in
     the simulator's publish (~0.13 ms of CPU per node per step, docs/performance.md).
+    ``bus``: composed mode's :class:`~.local_bus.LocalBus` (see ``wire/topics.py``).
     """
 
-    def __init__(self, node_name: str, wall_clock: bool = False, **kwargs):
+    def __init__(self, node_name: str, wall_clock: bool = False, bus=None, **kwargs):
         super().__init__(node_name, **(wall_clock_overrides(kwargs) if wall_clock else kwargs))
+        #: composed mode: the process's in-process delivery (ros/local_bus.py), else None
+        self.bus = bus
         self._specs = node_specs(node_name)
         try:
             for name, (_, spec) in self._specs.items():

@@ -290,9 +290,13 @@ def main(argv=None) -> int:
     if args.duration is not None:
         sim_params['duration'] = float(args.duration)
     # Leave t_0 only when every stage (and the recorder) subscribes to its inputs.
+    # (composed: one odom reader for the process, the chain's own topics delivered inside
+    # it, ros/local_bus.py)
     rec = 0 if args.no_record else 1
-    sim_params['start_gate'] = (f'odom:{3 + rec + args.extra_odom_subscribers},reference:{1 + rec},attitude_target:{1 + rec},'
-                                f'wrench_cmd:{1 + rec},rotor_cmd:{1 + rec}')
+    odom, inner = (1, 0) if args.compose else (3, 1)
+    sim_params['start_gate'] = (f'odom:{odom + rec + args.extra_odom_subscribers},'
+                                f'reference:{inner + rec},attitude_target:{inner + rec},'
+                                f'wrench_cmd:{inner + rec},rotor_cmd:{1 + rec}')
     sim_params['start_settle_s'] = 1.0 if rec else 0.0
     if args.plant == 'sim':
         names = ['guidance', 'position_control', 'attitude_control', 'mixer', 'simulator']

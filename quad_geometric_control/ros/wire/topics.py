@@ -63,12 +63,20 @@ GRAPH = CHAIN + (WAYPOINTS, PLANNED_PATH, WAYPOINT_MARKERS, CLOCK)
 BY_NAME = {t.name: t for t in GRAPH}
 
 
-def publisher(node, topic: Topic, **kwargs):
-    """``node.create_publisher`` with the topic's type, name and QoS."""
-    return node.create_publisher(topic.msg_type, topic.name, topic.qos, **kwargs)
+def publisher(node, topic: Topic):
+    """``node.create_publisher`` with the topic's type, name and QoS (through the node's
+    ``bus`` in composed mode: ``ros/local_bus.py``)."""
+    bus = getattr(node, 'bus', None)
+    if bus is not None:
+        return bus.publisher(node, topic, topic.qos)
+    return node.create_publisher(topic.msg_type, topic.name, topic.qos)
 
 
 def subscription(node, topic: Topic, callback, qos: QoSProfile | None = None, **kwargs):
-    """``node.create_subscription`` with the topic's type, name and subscriber QoS."""
-    return node.create_subscription(topic.msg_type, topic.name, callback,
-                                    qos if qos is not None else topic.qos, **kwargs)
+    """``node.create_subscription`` with the topic's type, name and QoS (a raw one through
+    the node's ``bus`` in composed mode)."""
+    qos = qos if qos is not None else topic.qos
+    bus = getattr(node, 'bus', None)
+    if bus is not None and kwargs.get('raw'):
+        return bus.subscription(node, topic, callback, qos)
+    return node.create_subscription(topic.msg_type, topic.name, callback, qos, **kwargs)
