@@ -100,6 +100,9 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('vehicle.rotor_speed_min', 100.0, 'lowest rotor speed (idle)', 'rad/s', True, 0.0),
         _S('vehicle.rotor_speed_max', 1000.0, 'highest rotor speed', 'rad/s', True, 1e-6),
         _S('h', 0.01, 'control and integration step h', 's', True, 1e-6, 1.0),
+        _S('input_timeout_s', 0.25, 'a stage whose second input (reference, attitude_target) '
+           'is this much older than the odometry (plant time), or missing this long (wall), '
+           'logs it and holds a safe state (core/failsafe.py); > 2 h', 's', True, 1e-3),
     ),
     'guidance': (
         _S('trajectory.type', 'helix', 'helix | circle | lemniscate | hover | waypoints',
@@ -162,6 +165,9 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('mode', 'lockstep', 'lockstep (wait for each rotor command) or free_running '
            '(step on the wall clock, hold the last command)',
            choices=('lockstep', 'free_running')),
+        _S('step_period_s', 0.0, 'free_running: wall time between two steps (0: h, real '
+           'time; more runs the plant slower than real time, e.g. on a loaded machine)', 's',
+           min=0.0),
         _S('retry_s', 0.2, 'lockstep: re-publish odom of the waiting step after this wall time',
            's', min=1e-3),
         _S('warn_after_s', 5.0, 'lockstep: warn when a rotor command is this late (wall)', 's',
@@ -487,6 +493,9 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
     if np.any(np.diag(J) <= 0.0):
         raise ParameterError('vehicle.inertia_diag: must be positive')
     vehicle = VehicleParams(mass=sh['vehicle.mass'], J=J, g=sh['vehicle.gravity'], rotor=rotor)
+    if sh['input_timeout_s'] <= 2.0 * sh['h']:
+        raise ParameterError(f"input_timeout_s: must exceed 2 h = {2.0 * sh['h']:g} s (a stage "
+                             f"waits up to one step for its input), got {sh['input_timeout_s']}")
     margin = pc['thrust_margin']
     f_lo, f_hi = rotor.thrust_min, rotor.thrust_max
     position = PositionGains(

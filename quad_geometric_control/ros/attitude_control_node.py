@@ -2,12 +2,19 @@
 
 Subscribes ``odom`` and ``attitude_target``; for matching stamps publishes ``wrench_cmd``
 (geometry_msgs/WrenchStamped in base_link, FLU): force.z = f = e3ᵀRᵀφ̄_c (clamped),
-torque = τ of eq. (32).
+torque = τ of eq. (32). When the attitude target falls ``input_timeout_s`` behind the
+odometry (position control gone while the plant's time runs on) it holds level attitude
+at hover thrust (``core/failsafe.level_target``) and the log says so. Its gains apply at
+run time.
 """
 from __future__ import annotations
 
+import sys
+
+from ..core.failsafe import level_target
 from ..core.fast_control import FastFiniteTimeAttitudeController as FiniteTimeAttitudeController
 from ..core.position_control import thrust_magnitude
+from .params import group_names
 from .runtime import run_node
 from .stamp_join import StampedStage
 from .wire import cdr
@@ -16,12 +23,14 @@ from .wire import topics as T
 
 
 class AttitudeControlNode(StampedStage):
+    LIVE = group_names('attitude_control')
+
     def __init__(self, **kwargs):
         super().__init__('attitude_control', wall_clock=True, **kwargs)
         self._make_stage()
         self.setup_inputs(T.ATTITUDE_TARGET,
                           lambda m: cv.target_from_attitude_msg(m, self.scenario.vehicle.mass),
-                          T.WRENCH_CMD)
+                          T.WRENCH_CMD, 'holding level attitude at hover thrust')
 
     def _make_stage(self):
         sc = self.scenario
@@ -37,10 +46,16 @@ class AttitudeControlNode(StampedStage):
         tau = self.stage.update(state, target)
         return cdr.wrench(f, tau, t_ns)
 
+    def hold(self, state, last_target, t_ns: int):
+        """Level attitude at the current heading, hover thrust (position control gone)."""
+        veh = self.scenario.vehicle
+        return self.compute(state, level_target(state.R, veh.mass, veh.g, cv.ns_to_s(t_ns)),
+                            t_ns)
+
 
 def main(args=None):
     return run_node(AttitudeControlNode, args)
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -18,6 +18,8 @@ not ~1.7e9 s into it. The default ``zero`` keeps t = 0 of the graph's clock as t
 """
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 from nav_msgs.msg import Path
 from visualization_msgs.msg import Marker, MarkerArray
@@ -26,7 +28,7 @@ from ..core.guidance import Guidance, PlanRejected, hover_plan, vehicle_accel_li
 from ..core.trajectory import ANALYTIC_TYPES, trajectory_from_config
 from .params import QgcNode
 from .runtime import run_node, wall_now
-from .stamp_join import StampCache, start_watchdog, take
+from .stamp_join import ODOM_TIMEOUT_S, InputWatch, StampCache, start_watchdog, take
 from .wire import cdr
 from .wire import conversions as cv
 from .wire import topics as T
@@ -36,12 +38,15 @@ ANALYTIC_PREVIEW_S = 10.0  # how much of an endless analytic plan planned_path s
 
 
 class GuidanceNode(QgcNode):
+    # applied at run time (on_scenario_changed); the plan itself (trajectory.*) is read at
+    # start: a new plan comes as a Path on ``waypoints``
+    LIVE = frozenset({'v_max', 'a_max', 'default_yaw', 'trajectory.order'})
+
     def __init__(self, **kwargs):
         super().__init__('guidance', wall_clock=True, **kwargs)
         self.guidance = self._make_guidance()
         self._cache = StampCache()
         self._last_odom_ns: int | None = None
-        self._last_odom_wall: float | None = None
         self._pending_path: Path | None = None   # waypoints that came before any odom
         self.pub_ref = T.publisher(self, T.REFERENCE)
         self.pub_path = T.publisher(self, T.PLANNED_PATH)
@@ -49,7 +54,9 @@ class GuidanceNode(QgcNode):
         self._decode_odom = T.ODOM.decode
         T.subscription(self, T.ODOM, self._on_odom, raw=True)  # CDR in and out: wire/cdr.py
         T.subscription(self, T.WAYPOINTS, self._on_waypoints)
-        start_watchdog(self, 2.0, lambda: self._last_odom_wall, T.ODOM.name)
+        self.watch_odom = InputWatch(self, T.ODOM.name, 2.0 * ODOM_TIMEOUT_S,
+                                     'publishing no reference until it returns')
+        start_watchdog(self, (self.watch_odom,))
         self._publish_plan(t0=0.0)
         self.get_logger().info(f'guidance ready: plan {self.scenario.trajectory["type"]}')
 
@@ -67,8 +74,9 @@ class GuidanceNode(QgcNode):
                         gd['trajectory.order'], a_vehicle=a_vehicle)
 
     def on_scenario_changed(self) -> None:
-        gd = self.scenario.guidance
-        self.guidance.v_max, self.guidance.a_max = gd['v_max'], gd['a_max']
+        gd, g = self.scenario.guidance, self.guidance
+        g.v_max, g.a_max, g.default_yaw = gd['v_max'], gd['a_max'], gd['default_yaw']
+        g.order = gd['trajectory.order']
 
     # -- callbacks ----------------------------------------------------------------------
     def _on_odom(self, raw: bytes) -> None:
@@ -77,7 +85,7 @@ class GuidanceNode(QgcNode):
         if got is None:
             return
         t_ns = got[0]
-        self._last_odom_wall = wall_now()
+        self.watch_odom.seen(wall_now())
         cached = self._cache.hit(t_ns)
         if self._last_odom_ns is None and self.guidance.plans == 1 \
                 and self.scenario.guidance['trajectory.start'] == 'first_odometry' \
@@ -144,4 +152,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -2,14 +2,20 @@
 
 Subscribes ``wrench_cmd`` (WrenchStamped, base_link FLU); publishes ``rotor_cmd``
 (sensor_msgs/JointState: rotor_1..rotor_4, velocity = ω̄_i rad/s, effort = rotor thrust
-k_f ω̄_i² N) with the same stamp. Logs (throttled) when the command had to be saturated.
+k_f ω̄_i² N) with the same stamp. Logs (throttled) when the command had to be saturated,
+and when ``wrench_cmd`` stops for ``input_timeout_s``: the mixer has no state of its own
+to hold (no attitude), so it can only say so — in lockstep the simulator then waits, in
+free-running mode it holds the last rotor command (and logs that too), a PX4 would fail
+safe.
 """
 from __future__ import annotations
 
+import sys
+
 from ..core.fast_control import FastMixer as Mixer
 from .params import QgcNode
-from .runtime import LogThrottle, run_node
-from .stamp_join import take
+from .runtime import LogThrottle, run_node, wall_now
+from .stamp_join import InputWatch, start_watchdog, take
 from .wire import cdr
 from .wire import conversions as cv
 from .wire import topics as T
@@ -24,11 +30,16 @@ class MixerNode(QgcNode):
         self.pub = T.publisher(self, T.ROTOR_CMD)
         self._decode = T.WRENCH_CMD.decode
         T.subscription(self, T.WRENCH_CMD, self._on_wrench, raw=True)  # CDR in and out
+        self.watch = InputWatch(self, T.WRENCH_CMD.name,
+                                self.scenario.flat['shared']['input_timeout_s'],
+                                'no rotor command to give until it returns')
+        start_watchdog(self, (self.watch,))
 
     def _on_wrench(self, raw: bytes) -> None:
         got = take(self, raw, self._decode, cv.wrench_from_msg, T.WRENCH_CMD.name)
         if got is None:
             return
+        self.watch.seen(wall_now())
         t_ns, (f, tau) = got
         res = self.mixer.mix(f, tau)
         if res.saturated:
@@ -47,4 +58,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

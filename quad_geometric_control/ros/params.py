@@ -5,7 +5,9 @@ pattern of ros2/demos' ``set_parameters_callback.py``).
 * :class:`SchemaNode` — any node of the package: declares what
   ``core.params.NODE_PARAMETERS`` lists for it, builds its configuration with
   :meth:`~SchemaNode.build` (at start and for every candidate change) and hands a changed
-  one to :meth:`~SchemaNode.apply`. Every parameter error names the node.
+  one to :meth:`~SchemaNode.apply`. Every parameter either applies at run time — the
+  node lists it in :attr:`~SchemaNode.LIVE` — or is declared read-only (rclpy then
+  refuses a set). Every parameter error names the node.
 * :class:`QgcNode` — a stage of the control chain or the simulator: its configuration is
   the core :class:`~quad_geometric_control.core.params.Scenario`.
 """
@@ -17,8 +19,8 @@ from rclpy.exceptions import ParameterException, ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from ..core.params import (ParameterError, ParamSpec, Scenario, node_specs, scenario_from_flat,
-                           spec_kind, validate, validated_groups)
+from ..core.params import (SCHEMA, ParameterError, ParamSpec, Scenario, node_specs,
+                           scenario_from_flat, spec_kind, validate, validated_groups)
 
 _TYPES = {'bool': ParameterType.PARAMETER_BOOL, 'str': ParameterType.PARAMETER_STRING,
           'int': ParameterType.PARAMETER_INTEGER, 'float': ParameterType.PARAMETER_DOUBLE,
@@ -34,16 +36,16 @@ class NodeParameterError(ParameterError):
         self.node, self.reason = node, reason
 
 
-def descriptor(spec: ParamSpec, read_only: bool) -> ParameterDescriptor:
-    """The ROS descriptor of a schema entry: description with unit, type, range (step 0),
-    choices, read-only."""
+def descriptor(spec: ParamSpec, read_only: bool, ranges: bool = True) -> ParameterDescriptor:
+    """The ROS descriptor of a schema entry: description with unit, type, range (step 0;
+    not with ``ranges=False``), choices, read-only."""
     kind = spec_kind(spec)
     d = ParameterDescriptor(description=spec.description + (f' [{spec.unit}]' if spec.unit
                                                             else ''),
                             type=_TYPES[kind], read_only=read_only)
     if spec.choices:
         d.additional_constraints = 'one of: ' + ', '.join(spec.choices)
-    if kind in ('float', 'int') and (spec.min is not None or spec.max is not None):
+    if ranges and kind in ('float', 'int') and (spec.min is not None or spec.max is not None):
         lo = spec.min if spec.min is not None else -1e300
         hi = spec.max if spec.max is not None else 1e300
         if kind == 'int':
@@ -69,6 +71,9 @@ def wall_clock_overrides(kwargs: dict) -> dict:
 class SchemaNode(Node):
     """A node whose parameters come from the schema (see the module docstring).
 
+    ``LIVE``: the parameters this node applies at run time (in :meth:`apply`); every
+    other one is declared read-only.
+
     ``wall_clock=True`` is for a node that never reads ``get_clock()`` in sim time: an
     event-driven stage whose only time is the stamp of its input, the simulator that owns
     time, the bridge whose vehicle runs in real time. Its ``use_sim_time`` is forced false,
@@ -77,23 +82,35 @@ class SchemaNode(Node):
     ``bus``: composed mode's :class:`~.local_bus.LocalBus` (see ``wire/topics.py``).
     """
 
+    LIVE: frozenset = frozenset()
+
     def __init__(self, node_name: str, wall_clock: bool = False, bus=None, **kwargs):
         super().__init__(node_name, **(wall_clock_overrides(kwargs) if wall_clock else kwargs))
         #: composed mode: the process's in-process delivery (ros/local_bus.py), else None
         self.bus = bus
         self._specs = node_specs(node_name)
+        # A number is declared without its range (and writable) first, so that a bad value
+        # given at start gets the schema's message; its full descriptor is set once the
+        # configuration is built.
+        ranged = []
         try:
             for name, (_, spec) in self._specs.items():
-                d = descriptor(spec, read_only=spec.read_only)
+                full = descriptor(spec, spec.read_only or name not in self.LIVE)
                 kind = spec_kind(spec)
                 if kind in ('floats', 'strings') and not spec.default:   # typed, no value
                     self.declare_parameter(name, Parameter.Type.DOUBLE_ARRAY if kind ==
-                                           'floats' else Parameter.Type.STRING_ARRAY, d)
+                                           'floats' else Parameter.Type.STRING_ARRAY, full)
+                elif kind in ('float', 'int'):
+                    self.declare_parameter(name, spec.default,
+                                           descriptor(spec, read_only=False, ranges=False))
+                    ranged.append((name, full))
                 else:   # a value of the wrong type in a parameter file raises here
-                    self.declare_parameter(name, spec.default, d)
+                    self.declare_parameter(name, spec.default, full)
             self.config = self.build(self.values())
         except (ParameterError, ParameterException) as exc:
             raise NodeParameterError(node_name, str(exc)) from None
+        for name, full in ranged:
+            self.set_descriptor(name, full)
         self.add_on_set_parameters_callback(self._validate)
         self.add_post_set_parameters_callback(self._apply)
 
@@ -152,6 +169,11 @@ class SchemaNode(Node):
     def set_parameters_atomically(self, parameter_list):
         """As rclpy's (the parameter services call it), naming the node in a failure."""
         return self._named(super().set_parameters_atomically(parameter_list))
+
+
+def group_names(group: str) -> frozenset:
+    """Every parameter name of a schema group (for a node's ``LIVE``)."""
+    return frozenset(s.name for s in SCHEMA[group])
 
 
 class QgcNode(SchemaNode):

@@ -3,11 +3,17 @@
 Subscribes ``odom`` and ``reference``; when both are present for the same stamp it runs
 ``core.position_control.PositionController.update`` and publishes ``attitude_target``
 (MultiDOFJointTrajectory: R_d, Ω_d, Ω̇_d, φ̄_c/m). Nothing is published without fresh
-odometry and a reference for that very stamp, so stale inputs never produce commands.
+odometry. When the reference falls ``input_timeout_s`` behind the odometry (guidance
+stalled or gone while the plant's time runs on) the last reference is held as a hover
+point (``core/failsafe.hold_reference``) and the log says so. Its gains apply at run time.
 """
 from __future__ import annotations
 
+import sys
+
+from ..core.failsafe import hold_reference
 from ..core.fast_control import FastPositionController as PositionController
+from .params import group_names
 from .runtime import run_node
 from .stamp_join import StampedStage
 from .wire import cdr
@@ -16,10 +22,13 @@ from .wire import topics as T
 
 
 class PositionControlNode(StampedStage):
+    LIVE = group_names('position_control')
+
     def __init__(self, **kwargs):
         super().__init__('position_control', wall_clock=True, **kwargs)
         self._make_stage()
-        self.setup_inputs(T.REFERENCE, cv.flat_from_reference, T.ATTITUDE_TARGET)
+        self.setup_inputs(T.REFERENCE, cv.flat_from_reference, T.ATTITUDE_TARGET,
+                          'holding the last reference as a hover point')
 
     def _make_stage(self):
         sc = self.scenario
@@ -33,10 +42,14 @@ class PositionControlNode(StampedStage):
         target = self.stage.update(state, ref)
         return cdr.attitude_target(target, ref.b, self.scenario.vehicle.mass, t_ns)
 
+    def hold(self, state, last_ref, t_ns: int):
+        """The last reference as a hover point (guidance is behind or gone)."""
+        return self.compute(state, hold_reference(last_ref, cv.ns_to_s(t_ns)), t_ns)
+
 
 def main(args=None):
     return run_node(PositionControlNode, args)
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -13,7 +13,9 @@ Modes (parameter ``mode``):
   stages answer a repeated stamp from their cache), and a warning is logged once the
   command is ``warn_after_s`` late — the simulator holds, it does not crash.
 * ``free_running``: step on the wall clock every h, applying the newest rotor command
-  (zero-order hold). Measures the odom → rotor_cmd latency of the chain.
+  (zero-order hold; when none has come for ``input_timeout_s`` the log says so), from
+  the first command after the start gate opened (until then t_0 is re-published).
+  Measures the odom → rotor_cmd latency of the chain.
 
 With ``duration`` > 0 the run ends after the command for t_N (N = duration/h) arrives (or
 at t_N in free-running mode); with ``exit_at_end`` the node then exits, so a bring-up can
@@ -22,6 +24,7 @@ stop the graph. ``stats_file`` receives a JSON summary on exit.
 from __future__ import annotations
 
 import json
+import sys
 from collections import deque
 from dataclasses import replace
 
@@ -36,7 +39,7 @@ from ..core.metrics import latency_stats
 from ..core.mixer import Mixer
 from .params import QgcNode
 from .runtime import run_node, wall_now
-from .stamp_join import take
+from .stamp_join import InputWatch, start_watchdog, take
 from .start_gate import StartGate
 from .wire import cdr
 from .wire import conversions as cv
@@ -87,7 +90,11 @@ class SimulatorNode(QgcNode):
             self.create_timer(self.retry_s, self._retry, clock=self._steady)
             self._publish_state()
         else:
-            self.create_timer(sc.sim.h, self._free_tick, clock=self._steady)
+            self.create_timer(sm['step_period_s'] or sc.sim.h, self._free_tick,
+                              clock=self._steady)
+            self._watch = InputWatch(self, T.ROTOR_CMD.name, sc.flat['shared']['input_timeout_s'],
+                                     'holding the last rotor command')
+            start_watchdog(self, (self._watch,))
         self.get_logger().info(
             f'simulator ready: {self.mode}, h = {sc.sim.h} s, '
             f'{"endless" if self.N is None else f"{self.N} steps"}, LGVI {sc.sim.integrator}')
@@ -119,6 +126,8 @@ class SimulatorNode(QgcNode):
 
     def _finish(self) -> None:
         self.done = True
+        if self.mode != 'lockstep':
+            self._watch.stop()      # no more commands are expected
         self._t_end_wall = wall_now()
         self.get_logger().info(f'run complete: {self.k} steps, t = '
                                f'{cv.ns_to_s(self.t_ns(self.k)):.3f} s; {self.stats_summary()}')
@@ -146,10 +155,11 @@ class SimulatorNode(QgcNode):
         if rem == 0 and k_msg in self._published_wall:
             if self.mode == 'lockstep' and k_msg != self.k:
                 return  # an answer to an older, re-published step
-            if self.mode != 'lockstep' or k_msg > 0:  # t_0 waits for discovery, not the chain
+            if k_msg > 0:  # t_0 waits for discovery and the start gate, not the chain
                 self.latencies_s.append(wall_now() - self._published_wall[k_msg])
         if self.mode != 'lockstep':
             self._last_cmd = omega
+            self._watch.seen(wall_now())
             return
         if k_msg != self.k or rem != 0:
             return
@@ -185,11 +195,12 @@ class SimulatorNode(QgcNode):
         if self.N is not None and self.k >= self.N:
             self._finish()
             return
-        omega = self._last_cmd
-        if omega is None:  # nothing yet: rotors at idle
-            omega = np.full(4, self.scenario.vehicle.rotor.omega_min)
-        if self._t_start_wall is not None:  # the first tick publishes t_0 only
-            self._step(omega)
+        if self.k == 0:
+            if not self._gate.is_open() or self._last_cmd is None:
+                self._publish_state()   # t_0 again: wait for the graph and its first answer
+                return
+            self._t_start_wall = wall_now()     # the run's speed from the first step
+        self._step(self._last_cmd)
         self._publish_state()
 
     # -- statistics ---------------------------------------------------------------------
@@ -228,4 +239,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

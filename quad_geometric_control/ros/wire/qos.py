@@ -1,8 +1,17 @@
 """The QoS profiles of the graph, named once (STYLE habit 5).
 
-* ``STATE`` — odom, reference, attitude_target, wrench_cmd, rotor_cmd: reliable, so
-  that lockstep never loses a step; a short history so a slow subscriber does not stall
-  the publisher.
+* ``STATE`` — what the graph publishes on odom, reference, attitude_target, wrench_cmd,
+  rotor_cmd: reliable, so that a reliable reader (the recorder) loses nothing; a short
+  history so a slow subscriber does not stall the publisher.
+* ``STATE_INPUT`` — our subscriptions to ``odom`` and ``attitude_target``, the two inputs
+  that may come from outside the graph (odometry from MAVROS or a PX4 bridge, sensor-data
+  QoS; a target from another position controller): best effort, which matches reliable
+  and best-effort publishers alike (a reliable reader never matches a best-effort
+  writer). Lockstep does not need these hops reliable: the simulator re-publishes the
+  odometry of the step it waits for every ``retry_s`` and each stage answers a repeated
+  stamp from its cache, so a sample lost on the way costs one ``retry_s`` pause and
+  never a step or the result (graph = offline holds, tested). The chain's inner hops
+  (reference, wrench_cmd, rotor_cmd) stay reliable.
 * ``LATCHED`` — waypoints, planned_path, markers: reliable + transient local, so a
   late-joining guidance node (or RViz) still gets the last plan. ``ros2 topic pub``
   needs ``--qos-durability transient_local --qos-reliability reliable`` to match.
@@ -16,6 +25,9 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
 STATE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                    reliability=ReliabilityPolicy.RELIABLE,
                    durability=DurabilityPolicy.VOLATILE)
+STATE_INPUT = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                         reliability=ReliabilityPolicy.BEST_EFFORT,
+                         durability=DurabilityPolicy.VOLATILE)
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                      reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -21,11 +21,13 @@ from . import qos as Q
 @dataclass(frozen=True, eq=False)   # each topic is one object: compared (and hashed) by identity
 class Topic:
     """One topic of the graph: ``name``, ROS ``type_name`` (``pkg/msg/Name``) and the QoS
-    profile the graph's publisher offers (our subscribers ask for the same)."""
+    profile the graph's publisher offers; ``sub_qos`` what our subscribers ask for (None:
+    the same; see wire/qos.py)."""
 
     name: str
     type_name: str
     qos: QoSProfile
+    sub_qos: QoSProfile | None = None
 
     @cached_property
     def msg_type(self):
@@ -45,10 +47,10 @@ def message_class(type_name: str):
     return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
 
 
-ODOM = Topic('odom', 'nav_msgs/msg/Odometry', Q.STATE)
+ODOM = Topic('odom', 'nav_msgs/msg/Odometry', Q.STATE, Q.STATE_INPUT)
 REFERENCE = Topic('reference', 'trajectory_msgs/msg/MultiDOFJointTrajectory', Q.STATE)
 ATTITUDE_TARGET = Topic('attitude_target', 'trajectory_msgs/msg/MultiDOFJointTrajectory',
-                        Q.STATE)
+                        Q.STATE, Q.STATE_INPUT)
 WRENCH_CMD = Topic('wrench_cmd', 'geometry_msgs/msg/WrenchStamped', Q.STATE)
 ROTOR_CMD = Topic('rotor_cmd', 'sensor_msgs/msg/JointState', Q.STATE)
 WAYPOINTS = Topic('waypoints', 'nav_msgs/msg/Path', Q.LATCHED)
@@ -75,7 +77,7 @@ def publisher(node, topic: Topic):
 def subscription(node, topic: Topic, callback, qos: QoSProfile | None = None, **kwargs):
     """``node.create_subscription`` with the topic's type, name and QoS (a raw one through
     the node's ``bus`` in composed mode)."""
-    qos = qos if qos is not None else topic.qos
+    qos = qos if qos is not None else (topic.sub_qos or topic.qos)
     bus = getattr(node, 'bus', None)
     if bus is not None and kwargs.get('raw'):
         return bus.subscription(node, topic, callback, qos)
