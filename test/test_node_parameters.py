@@ -12,28 +12,15 @@ import numpy as np
 import pytest
 import rclpy
 from rcl_interfaces.srv import SetParameters
-from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
 from graph_util import CONFIG, fresh_domain_id, graph_env, spin_until
+from test_nodes import _overrides, ctx  # noqa: F401 (ctx: the fixture)
 from quad_geometric_control.core.params import load_scenario, node_specs
 
 SCEN = CONFIG / 'paper_helix.yaml'
 WAYPOINTS = CONFIG / 'waypoint_flight.yaml'
-
-
-@pytest.fixture
-def ctx():
-    c = Context()
-    rclpy.init(context=c, domain_id=fresh_domain_id())
-    yield c
-    rclpy.shutdown(context=c)
-
-
-def _overrides(sc, group):
-    return [Parameter(k, value=v) for g in ('shared', group)
-            for k, v in sc.flat.get(g, {}).items() if not (isinstance(v, list) and not v)]
 
 
 class Remote:
