@@ -91,8 +91,8 @@ LIVE = {
     },
     'attitude_control': {
         'K': ([1.5, 1.2, 1.0], lambda n: tuple(n.scenario.attitude.K) == (1.5, 1.2, 1.0)),
-        'L_Omega_diag': ([4.0, 4.5, 5.0],
-                         lambda n: np.diag(n.scenario.attitude.L_Omega).tolist() == [4.0, 4.5, 5.0]),
+        'L_Omega_diag': ([4.0, 4.5, 5.0], lambda n: np.diag(
+            n.scenario.attitude.L_Omega).tolist() == [4.0, 4.5, 5.0]),
         'k_p': (5.0, lambda n: n.scenario.attitude.k_p == 5.0),
         'kappa': (2.0, lambda n: n.scenario.attitude.kappa == 2.0),
         'p': (1.1, lambda n: n.scenario.attitude.p == 1.1),

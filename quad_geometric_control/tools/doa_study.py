@@ -28,7 +28,7 @@ Default scenario: config/waypoint_flight.yaml (hover 1 m up; heading-based s_d, 
 torque-to-thrust ratio raised to c_τf = 0.016 m (``--c-tauf``): with Lee et al.'s
 8.004e-4 m the rotors give only ~0.033 N·m of yaw torque at hover, and a large heading
 error then takes tens of seconds to remove whatever the law (NOTES.md item 14; the
-numbers are in docs/performance.md).
+numbers are in docs/studies.md).
 """
 from __future__ import annotations
 

@@ -10,8 +10,12 @@
   writer). Lockstep does not need these hops reliable: the simulator re-publishes the
   odometry of the step it waits for every ``retry_s`` and each stage answers a repeated
   stamp from its cache, so a sample lost on the way costs one ``retry_s`` pause and
-  never a step or the result (graph = offline holds, tested). The chain's inner hops
-  (reference, wrench_cmd, rotor_cmd) stay reliable.
+  never a step or the result (graph = offline holds, tested). Depth 1: a stage works on
+  the newest sample — in lockstep there is never more than one new, in free-running mode
+  an older one is stale, and a backlog of ten would add up to ten steps to the chain's
+  latency when a stage falls behind (measured on the loaded 2-core machine: the composed
+  chain's median went from 2–40 ms to 1.9–7.6 ms). The chain's inner hops (reference,
+  wrench_cmd, rotor_cmd) stay reliable, depth 10.
 * ``LATCHED`` — waypoints, planned_path, markers: reliable + transient local, so a
   late-joining guidance node (or RViz) still gets the last plan. ``ros2 topic pub``
   needs ``--qos-durability transient_local --qos-reliability reliable`` to match.
@@ -29,7 +33,7 @@ def _keep_last(depth: int, reliability=ReliabilityPolicy.RELIABLE,
 
 
 STATE = _keep_last(10)
-STATE_INPUT = _keep_last(10, ReliabilityPolicy.BEST_EFFORT)
+STATE_INPUT = _keep_last(1, ReliabilityPolicy.BEST_EFFORT)
 LATCHED = _keep_last(1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Subscriptions of observers that must see every message (test probes, tools): a deep
 # reader history, so a slow Python callback loop does not overflow it while the graph
