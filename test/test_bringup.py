@@ -67,6 +67,31 @@ def test_bringup_reports_a_killed_node_and_stops(tmp_path):
     assert r.stdout.strip() == ''
 
 
+def test_composed_bringup_records_every_chain_topic(tmp_path):
+    """--compose: the four stages in one process still publish every topic on DDS — the
+    recorder gets all five chain topics at every stamp, and the bag's metrics are the
+    offline run's (the analysis joins them by stamp)."""
+    from quad_geometric_control.core.closed_loop import metrics_from_log, run_closed_loop
+    from quad_geometric_control.core.params import load_scenario
+    domain = fresh_domain_id()
+    cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup',
+           str(CONFIG / 'paper_helix.yaml'), '--out', str(tmp_path / 'run'), '--compose',
+           '--duration', '1.0', '--domain-id', str(domain), '--timeout', '150']
+    r = subprocess.run(cmd, capture_output=True, text=True, env=graph_env(domain), cwd=REPO,
+                       timeout=240)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert sorted(p.name for p in (tmp_path / 'run' / 'logs').iterdir()) == [
+        'control_chain.log', 'recorder.log', 'simulator.log']
+    m = json.loads((tmp_path / 'run' / 'metrics.json').read_text())
+    assert m['bag_complete'] and m['bag_rows'] == 101 and m['steps'] == 100
+    sc = load_scenario(CONFIG / 'paper_helix.yaml')
+    from dataclasses import replace
+    log, _ = run_closed_loop(replace(sc, sim=replace(sc.sim, T=1.0)))
+    off = metrics_from_log(log, sc.sim.h, 100)
+    # the graph equals the offline run to 1e-6 m (test_graph.py); the metrics follow
+    assert abs(m['final_position_error_m'] - off['final_position_error_m']) < 1e-6
+
+
 def test_two_vehicles_in_namespaces_do_not_cross_talk(tmp_path):
     domain = fresh_domain_id()
     ctx = Context()

@@ -245,3 +245,37 @@ def test_random_bytes_never_raise_anything_but_message_error(raw):
             decode(b'\x00\x01\x00\x00' + raw)
         except cv.MessageError:
             pass
+
+
+@pytest.mark.parametrize('seed', range(10))
+def test_the_view_remembered_for_packed_bytes_is_what_decoding_gives(seed):
+    """A decoder hands back the view of the bytes object it packed or decoded last (a
+    composed process's stages share one message): converted, it is exactly what a fresh
+    decode of equal bytes gives."""
+    rng = np.random.default_rng(seed)
+    t_ns = int(rng.integers(0, 10**12))
+    s = _state(rng)
+    ref = FlatOutput(t=0.0, b=rng.normal(size=3), v=rng.normal(size=3), a=rng.normal(size=3),
+                     j=rng.normal(size=3), s=rng.normal(size=3), yaw=float(rng.normal()))
+    tgt = AttitudeTarget(R_d=exp_so3(rng.normal(size=3)), Omega_d=rng.normal(size=3),
+                         dOmega_d=rng.normal(size=3), phi_c=rng.normal(size=3), f=1.0, t=0.0)
+    cases = (
+        (cdr.odom(s, t_ns), cdr.odometry, cv.state_from_odom),
+        (cdr.reference(ref, t_ns), cdr.multi_dof_joint_trajectory, cv.flat_from_reference),
+        (cdr.attitude_target(tgt, rng.normal(size=3), 4.34, t_ns), cdr.multi_dof_joint_trajectory,
+         lambda m: cv.target_from_attitude_msg(m, 4.34)),
+        (cdr.wrench(float(rng.normal()), rng.normal(size=3), t_ns), cdr.wrench_stamped,
+         cv.wrench_from_msg),
+        (cdr.rotors(rng.uniform(0, 1000, 4), t_ns), cdr.joint_state, cv.rotor_speeds_from_msg))
+    for raw, decode, convert in cases:
+        remembered = decode(raw)               # the view it was packed from
+        assert decode(raw) is remembered
+        fresh = decode(bytes(bytearray(raw)))  # equal bytes, another object: decoded
+        assert fresh is not remembered
+        a, b = convert(remembered), convert(fresh)
+        for x, y in zip(a if isinstance(a, tuple) else [a], b if isinstance(b, tuple) else [b]):
+            if hasattr(x, '__dataclass_fields__'):
+                for k in x.__dataclass_fields__:
+                    np.testing.assert_array_equal(getattr(x, k), getattr(y, k), err_msg=k)
+            else:
+                np.testing.assert_array_equal(x, y)

@@ -111,6 +111,12 @@ def test_helix_lockstep_equals_offline(tmp_path, domain, composed):
     b_graph = np.array([probe.odom[s].b for s in stamps])
     err = np.max(np.linalg.norm(b_graph - log['b'][idx], axis=1))
     assert err < 1e-6, f'graph and offline differ by {err:.3e} m'
+    # the reference still goes out on its topic (composed: to the probe, outside the
+    # process), one per step, the offline run's
+    ref_stamps = sorted(probe.ref)
+    assert len(ref_stamps) >= N - 20   # (the probe stops at odom t_N, maybe before ref t_N)
+    b_d = np.array([probe.ref[s].b for s in ref_stamps])
+    assert np.max(np.abs(b_d - log['b_d'][[s // 10_000_000 for s in ref_stamps]])) < 1e-9
     # and the run actually did something: it converged toward the helix
     assert np.linalg.norm(log['pos_err'][-1]) < 0.2 < np.linalg.norm(log['pos_err'][0])
 

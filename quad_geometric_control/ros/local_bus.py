@@ -7,9 +7,10 @@ nodes of one process a message still goes through the middleware and the executo
 the stages share one :class:`LocalBus`:
 
 * a publisher on the bus publishes on DDS (the recorder, RViz and any other process see
-  every message) and then calls each local subscriber of that topic with the same CDR
-  bytes, in the order they subscribed — so one odometry message runs the whole chain,
-  guidance to mixer, in one call stack;
+  every message; a volatile topic while one listens, :class:`BusPublisher`) and then calls each local subscriber of that topic with the same CDR
+  bytes object, in the order they subscribed — so one odometry message runs the whole
+  chain, guidance to mixer, in one call stack, and each message is decoded once
+  (``wire/cdr.py`` remembers the view of the bytes it packed or decoded last);
 * a topic with a local publisher gets no DDS subscription in the process (its own
   messages would otherwise arrive twice); a topic without one (``odom`` from the
   simulator or the bridge) gets one DDS subscription for the whole process, whose
@@ -21,18 +22,34 @@ stages: to feed a stage from elsewhere, run it as its own process.
 """
 from __future__ import annotations
 
+from rclpy.event_handler import PublisherEventCallbacks
+from rclpy.qos import DurabilityPolicy
 from rclpy.serialization import serialize_message
 
 
 class BusPublisher:
-    """A publisher whose messages also go to the bus's local subscribers of its topic."""
+    """A publisher whose messages also go to the bus's local subscribers of its topic.
 
-    def __init__(self, publisher, local: list):
-        self._pub = publisher
+    On a volatile topic a message goes out on DDS only while a subscription outside the
+    process is matched (as rclcpp's intra-process publisher does; one that matches later
+    would not get earlier messages anyway): the count follows the publisher's matched
+    events, as asking rclpy per message costs more than publishing to no one (measured).
+    Latched (transient local) topics always go out, for late joiners."""
+
+    def __init__(self, node, topic, qos, local: list):
         self._local = local
+        self._always = qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
+        self.remote = 0          # matched subscriptions outside the process
+        self._pub = node.create_publisher(
+            topic.msg_type, topic.name, qos,
+            event_callbacks=PublisherEventCallbacks(matched=self._on_matched))
+
+    def _on_matched(self, info) -> None:
+        self.remote = info.current_count
 
     def publish(self, msg) -> None:
-        self._pub.publish(msg)
+        if self.remote or self._always:
+            self._pub.publish(msg)
         if self._local:
             raw = msg if isinstance(msg, (bytes, bytearray, memoryview)) else \
                 serialize_message(msg)
@@ -57,8 +74,7 @@ class LocalBus:
         if name in self._dds:                  # subscribed before we published: local now
             owner, sub = self._dds.pop(name)
             owner.destroy_subscription(sub)
-        pub = node.create_publisher(topic.msg_type, topic.name, qos)
-        return BusPublisher(pub, self._local.setdefault(name, []))
+        return BusPublisher(node, topic, qos, self._local.setdefault(name, []))
 
     def subscription(self, node, topic, callback, qos):
         """``callback(raw bytes)`` for every message of ``topic``, local or from DDS."""

@@ -92,18 +92,37 @@ class _Reader:
 
 
 def _decoder(what: str):
-    """Wrap a body reader: truncated or garbled bytes become one MessageError."""
+    """Wrap a body reader: truncated or garbled bytes become one MessageError.
+
+    The decoder remembers its last (bytes, view): the same bytes *object* again — one
+    message handed to several nodes of a composed process (``ros/local_bus.py``), or the
+    bytes this module just packed from that view — gives the view back without decoding
+    (bytes that are merely equal are decoded as usual)."""
     def wrap(fn):
+        memo = [None, None]
+
         def decode(raw: bytes):
+            if raw is memo[0]:
+                return memo[1]
             r = _Reader(raw, what)
             try:
-                return fn(r)
+                view = fn(r)
             except (struct.error, UnicodeDecodeError, IndexError) as exc:
                 raise MessageError(f'{what}: malformed CDR ({exc})') from None
+            memo[0], memo[1] = raw, view
+            return view
         decode.__name__ = fn.__name__
         decode.__doc__ = fn.__doc__
+        decode.memo = memo
         return decode
     return wrap
+
+
+def _packed(decoder, raw: bytes, view) -> bytes:
+    """``raw`` was packed from ``view`` (this module's own view): what ``decoder`` gives
+    for that very bytes object (see :func:`_decoder`)."""
+    decoder.memo[0], decoder.memo[1] = raw, view
+    return raw
 
 
 def _vec(x, y, z):
@@ -333,25 +352,29 @@ VIEWS = _NS(
 # -- the chain's messages as bytes, from core types (conversions' builders on views) -------
 def odom(state, t_ns: int) -> bytes:
     """``odom`` of a core state: :func:`conversions.odom_from_state` as CDR."""
-    return pack_odometry(_cv.odom_from_state(state, t_ns, types=VIEWS))
+    view = _cv.odom_from_state(state, t_ns, types=VIEWS)
+    return _packed(odometry, pack_odometry(view), view)
 
 
 def reference(ref, t_ns: int) -> bytes:
     """``reference`` of a sample: :func:`conversions.reference_msg` as CDR."""
-    return pack_multi_dof_joint_trajectory(_cv.reference_msg(ref, t_ns, types=VIEWS))
+    view = _cv.reference_msg(ref, t_ns, types=VIEWS)
+    return _packed(multi_dof_joint_trajectory, pack_multi_dof_joint_trajectory(view), view)
 
 
 def attitude_target(target, b_d_ned, mass: float, t_ns: int) -> bytes:
     """``attitude_target``: :func:`conversions.attitude_target_msg` as CDR."""
-    return pack_multi_dof_joint_trajectory(
-        _cv.attitude_target_msg(target, b_d_ned, mass, t_ns, types=VIEWS))
+    view = _cv.attitude_target_msg(target, b_d_ned, mass, t_ns, types=VIEWS)
+    return _packed(multi_dof_joint_trajectory, pack_multi_dof_joint_trajectory(view), view)
 
 
 def wrench(f: float, tau_frd, t_ns: int) -> bytes:
     """``wrench_cmd``: :func:`conversions.wrench_msg` as CDR."""
-    return pack_wrench_stamped(_cv.wrench_msg(f, tau_frd, t_ns, types=VIEWS))
+    view = _cv.wrench_msg(f, tau_frd, t_ns, types=VIEWS)
+    return _packed(wrench_stamped, pack_wrench_stamped(view), view)
 
 
 def rotors(omega, t_ns: int, thrust=None) -> bytes:
     """``rotor_cmd``: :func:`conversions.rotor_msg` as CDR."""
-    return pack_joint_state(_cv.rotor_msg(omega, t_ns, thrust, types=VIEWS))
+    view = _cv.rotor_msg(omega, t_ns, thrust, types=VIEWS)
+    return _packed(joint_state, pack_joint_state(view), view)
