@@ -97,6 +97,8 @@ def test_missing_reference_is_logged_and_the_last_one_held(graph):
     # the hold starts at the first odometry past input_timeout_s: one step later at most
     age, what = _hold(log, 'reference')
     assert timeout < age <= timeout + H + 1e-9 and what.startswith('holding the last reference')
+    # attitude control follows that hold: it never holds level itself
+    assert not HOLD.findall(g.log('attitude_control')), g.log('attitude_control')
     t, states = _track(probe, t_kill)
     d = np.array([np.linalg.norm(s.b - hold) for s in states])
     # Bound: until the hold starts (input_timeout_s + a step) the simulator flies the last
@@ -120,7 +122,8 @@ def test_missing_attitude_target_is_logged_and_level_attitude_held(graph):
     log = g.log('attitude_control')
     assert _first_report(log, 'attitude_target') <= 0.5
     age, what = _hold(log, 'attitude_target')
-    assert age <= 0.5 and what.startswith('holding level attitude')
+    # 2 x input_timeout_s (position control's hold comes first), plus at most a step
+    assert age <= 0.5 + H + 1e-9 and what.startswith('holding level attitude')
     t, states = _track(probe, t_kill)
     tilt = np.degrees([np.arccos(np.clip(s.R[2, 2], -1.0, 1.0)) for s in states])
     speed = np.array([np.linalg.norm(s.v) for s in states])

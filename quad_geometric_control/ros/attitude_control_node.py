@@ -2,8 +2,9 @@
 
 Subscribes ``odom`` and ``attitude_target``; for matching stamps publishes ``wrench_cmd``
 (geometry_msgs/WrenchStamped in base_link, FLU): force.z = f = e3ᵀRᵀφ̄_c (clamped),
-torque = τ of eq. (32). When the attitude target falls ``input_timeout_s`` behind the
-odometry (position control gone while the plant's time runs on) it holds level attitude
+torque = τ of eq. (32). When the attitude target falls 2 × ``input_timeout_s`` behind
+the odometry (position control gone while the plant's time runs on; twice position
+control's wait, so that a position hold comes first and is flown) it holds level attitude
 at hover thrust (``core/failsafe.level_target``) and the log says so. Its gains apply at
 run time.
 """
@@ -24,6 +25,7 @@ from .wire import topics as T
 
 class AttitudeControlNode(StampedStage):
     LIVE = group_names('attitude_control')
+    HOLD_AFTER = 2      # position control's hold (after 1 x input_timeout_s) comes first
 
     def __init__(self, **kwargs):
         super().__init__('attitude_control', wall_clock=True, **kwargs)

@@ -126,10 +126,13 @@ class StampedStage(QgcNode):
     for t_k is published only when both inputs carry t_k, once computed and then
     re-published from the cache for a repeated stamp. Nothing is published without fresh
     odometry. When odometry t_k comes and the newest second input is older than
-    ``input_timeout_s`` by its stamp (the plant's time has moved on without it: never in
-    lockstep, where time waits for the chain), the stage logs it and publishes
-    :meth:`hold` for t_k instead of waiting.
+    ``HOLD_AFTER`` × ``input_timeout_s`` by its stamp (the plant's time has moved on
+    without it: never in lockstep, where time waits for the chain), the stage logs it and
+    publishes :meth:`hold` for t_k instead of waiting. A stage further down the chain
+    waits longer, so that the hold of the stage above it comes first and is followed.
     """
+
+    HOLD_AFTER = 1
 
     def setup_inputs(self, other: T.Topic, other_convert, out: T.Topic,
                      consequence: str) -> None:
@@ -143,7 +146,7 @@ class StampedStage(QgcNode):
         self._other_convert = other_convert
         self._decode_odom, self._decode_other = T.ODOM.decode, other.decode
         timeout = self.scenario.flat['shared']['input_timeout_s']
-        self._hold_after_ns = int(round(timeout * 1e9))
+        self._hold_after_ns = int(round(self.HOLD_AFTER * timeout * 1e9))
         self.watch_odom = InputWatch(self, T.ODOM.name, ODOM_TIMEOUT_S,
                                      'holding, publishing no commands until it returns')
         self.watch_other = InputWatch(self, other.name, timeout, consequence,
