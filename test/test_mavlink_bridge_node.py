@@ -249,13 +249,17 @@ def test_stale_or_future_targets_are_not_sent(ctx):
         assert spin_for(ex, lambda: bridge.run.link.latest is not None, 5.0)
         tgt = AttitudeTarget(R_d=np.eye(3), Omega_d=np.zeros(3), dOmega_d=np.zeros(3),
                              phi_c=np.array([0.0, 0.0, MASS * G]), f=0.0, t=0.0)
-        now = bridge.get_clock().now().nanoseconds
-        for offset_s in (-2.0, +2.0):
+        # the probe's own 50 Hz targets are stamped now and accepted
+        assert spin_for(ex, lambda: bridge.run.ctl.command is not None, 3.0)
+        for t in probe.node.timers:      # then only ours, one at a time: the bridge keeps
+            t.cancel()                   # the newest target only (a history of one)
+        spin_for(ex, lambda: False, 0.2)
+        for k, offset_s in enumerate((-2.0, +2.0)):
+            now = bridge.get_clock().now().nanoseconds
             probe.pub.publish(cv.attitude_target_msg(tgt, np.zeros(3), MASS,
                                                      now + int(offset_s * 1e9)))
-        # the probe's own 50 Hz targets are stamped now and accepted; exactly ours are not
-        assert spin_for(ex, lambda: bridge.run.targets_rejected >= 2, 3.0)
+            assert spin_for(ex, lambda: bridge.run.targets_rejected >= k + 1, 3.0)
         spin_for(ex, lambda: False, 0.3)
-        assert bridge.run.targets_rejected == 2 and bridge.run.ctl.command is not None
+        assert bridge.run.targets_rejected == 2
     finally:
         tear_down(ex, veh, bridge, probe)
