@@ -1,49 +1,123 @@
-"""ros2 launch quad_geometric_control helix.launch.py [scenario:=...] [namespace:=/uav1]
-[compose:=true]
+"""ros2 launch quad_geometric_control helix.launch.py [scenario:=FILE] [plant:=sim|mavlink]
+[mode:=lockstep|free_running] [namespace:=/uav1] [record:=true|false]
+[storage:=mcap|sqlite3] [bag_dir:=DIR] [test_vehicle:=true|false] [compose:=true|false]
 
-The same graph qgc-bringup starts: guidance, position_control, attitude_control, mixer,
-simulator and recorder, each its own process, all with the scenario parameter file.
-With compose:=true the four chain nodes run in one process on one executor (the
-control_chain executable, ros/control_chain.py), like qgc-bringup --compose.
+The graph qgc-bringup starts (tools/bringup.py), each node its own process with the
+scenario as its parameter file:
+
+* plant:=sim (default): guidance, position_control, attitude_control, mixer and the LGVI
+  simulator; the simulator's start gate (bringup.start_gate) holds t_0 until every stage
+  and the recorder subscribe, so the bag has every step;
+* plant:=mavlink: guidance, position_control and mavlink_bridge on the wall clock (PX4
+  runs attitude control and mixing); a PX4 SITL on UDP 14540, or with test_vehicle:=true
+  the project's PX4-like test vehicle (qgc-vehicle);
+* compose:=true: the chain's nodes (guidance to mixer; guidance and position_control with
+  plant:=mavlink) in one process on one executor (the control_chain executable,
+  ros/control_chain.py), like qgc-bringup --compose;
+* record:=true (default): the recorder, into bag_dir (default ``qgc_bag_<time>_<pid>``,
+  a new directory per launch: the recorder refuses an existing one);
+* the end of the run (the simulator, or the bridge, exiting) shuts the whole launch down.
 """
 import os
+import time
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument
-from launch.conditions import IfCondition, UnlessCondition
-from launch.substitutions import LaunchConfiguration
+from launch.actions import (DeclareLaunchArgument, EmitEvent, ExecuteProcess, OpaqueFunction,
+                            RegisterEventHandler)
+from launch.conditions import IfCondition
+from launch.event_handlers import OnProcessExit
+from launch.events import Shutdown
+from launch.substitutions import (AndSubstitution, EqualsSubstitution, LaunchConfiguration,
+                                  NotSubstitution, PythonExpression)
 from launch_ros.actions import Node
 
-CHAIN = ('guidance', 'position_control', 'attitude_control', 'mixer')
+from quad_geometric_control.tools.bringup import start_gate, vehicle_command
+
+PACKAGE = 'quad_geometric_control'
+ARGUMENTS = {   # name: (default, description, choices)
+    'scenario': (os.path.join(get_package_share_directory(PACKAGE), 'config',
+                              'paper_helix.yaml'), 'scenario (ROS 2 parameter file)', None),
+    'plant': ('sim', 'the LGVI simulator or a PX4 vehicle over MAVLink', ['sim', 'mavlink']),
+    'mode': ('lockstep', "simulator mode (plant:=sim)", ['lockstep', 'free_running']),
+    'namespace': ('', 'namespace of every node, e.g. /uav1', None),
+    'record': ('true', 'record a bag', ['true', 'false']),
+    'storage': ('mcap', 'bag storage', ['mcap', 'sqlite3']),
+    # evaluated when the launch file is loaded: one new directory per launch
+    'bag_dir': (f'qgc_bag_{time.strftime("%Y%m%d_%H%M%S")}_{os.getpid()}',
+                'bag directory (must not exist)', None),
+    'test_vehicle': ('false', 'plant:=mavlink: start the PX4-like test vehicle instead of '
+                     'flying a PX4 SITL', ['true', 'false']),
+    'compose': ('false', "the chain's nodes in one process (control_chain)", ['true', 'false']),
+}
+
+
+def _node(executable, condition, *extra_params, arguments=()):
+    # control_chain gets no name=: it would rename all the nodes of the process to one
+    named = {} if executable == 'control_chain' else {'name': executable}
+    return Node(package=PACKAGE, executable=executable, **named,
+                namespace=LaunchConfiguration('namespace'),
+                parameters=[LaunchConfiguration('scenario'), *extra_params],
+                arguments=list(arguments), output='screen', condition=condition)
+
+
+def _test_vehicle(context):
+    """plant:=mavlink test_vehicle:=true: qgc-vehicle with the scenario's mass and the
+    bridge's thrust model, as qgc-bringup starts it."""
+    from quad_geometric_control.core.params import load_scenario
+    path = LaunchConfiguration('scenario').perform(context)
+    return [ExecuteProcess(cmd=vehicle_command(14540, load_scenario(path), path),
+                           name='vehicle', output='screen')]
 
 
 def generate_launch_description():
-    share = get_package_share_directory('quad_geometric_control')
-    scenario = LaunchConfiguration('scenario')
-    namespace = LaunchConfiguration('namespace')
-    record = LaunchConfiguration('bag_dir')
-    actions = [
-        DeclareLaunchArgument('scenario',
-                              default_value=os.path.join(share, 'config', 'paper_helix.yaml')),
-        DeclareLaunchArgument('namespace', default_value=''),
-        DeclareLaunchArgument('bag_dir', default_value='qgc_bag'),
-        DeclareLaunchArgument('compose', default_value='false',
-                              description='the four chain nodes in one process'),
+    arg = {name: LaunchConfiguration(name) for name in ARGUMENTS}
+    is_sim = EqualsSubstitution(arg['plant'], 'sim')
+    is_mavlink = EqualsSubstitution(arg['plant'], 'mavlink')
+    composed = EqualsSubstitution(arg['compose'], 'true')
+    sim, mavlink = IfCondition(is_sim), IfCondition(is_mavlink)
+    sim_separate = IfCondition(AndSubstitution(is_sim, NotSubstitution(composed)))
+    sim_composed = IfCondition(AndSubstitution(is_sim, composed))
+    mavlink_separate = IfCondition(AndSubstitution(is_mavlink, NotSubstitution(composed)))
+    mavlink_composed = IfCondition(AndSubstitution(is_mavlink, composed))
+    recording = EqualsSubstitution(arg['record'], 'true')
+
+    def gate(key):    # bringup.start_gate's value for the record and compose arguments
+        table = {(rec, comp): start_gate(record=rec, compose=comp)[key]
+                 for rec in (True, False) for comp in (True, False)}
+        return PythonExpression([repr(table), "[('", arg['record'], "' == 'true', '",
+                                 arg['compose'], "' == 'true')]"])
+
+    simulator = _node('simulator', sim, {
+        'mode': arg['mode'], 'start_gate': gate('start_gate'),
+        'start_settle_s': gate('start_settle_s')})
+    wall_clock = {'use_sim_time': False}           # PX4 runs in real time: no /clock
+    # guidance takes off from where the vehicle is and joins the plan (as qgc-bringup)
+    takeoff = {'trajectory.start': 'takeoff'}
+    bridge = _node('mavlink_bridge', mavlink, wall_clock)
+    actions = [DeclareLaunchArgument(name, default_value=default, description=text,
+                                     **({'choices': choices} if choices else {}))
+               for name, (default, text, choices) in ARGUMENTS.items()]
+    actions += [
+        _node('recorder', IfCondition(recording),
+              {'output_dir': arg['bag_dir'], 'storage': arg['storage']}),
+        _node('guidance', sim_separate),
+        _node('guidance', mavlink_separate, wall_clock, takeoff),
+        _node('position_control', sim_separate),
+        _node('position_control', mavlink_separate, wall_clock),
+        _node('attitude_control', sim_separate),
+        _node('mixer', sim_separate),
+        _node('control_chain', sim_composed),
+        _node('control_chain', mavlink_composed, wall_clock, takeoff,
+              arguments=('--nodes', 'guidance,position_control')),
+        simulator,
+        bridge,
+        OpaqueFunction(function=_test_vehicle, condition=IfCondition(AndSubstitution(
+            EqualsSubstitution(arg['plant'], 'mavlink'), arg['test_vehicle']))),
     ]
-    separate = UnlessCondition(LaunchConfiguration('compose'))
-    actions += [Node(package='quad_geometric_control', executable=n, name=n,
-                     namespace=namespace, parameters=[scenario], output='screen',
-                     condition=separate)
-                for n in CHAIN]
-    # no name=: it would rename all four nodes of the process to one name
-    actions.append(Node(package='quad_geometric_control', executable='control_chain',
-                        namespace=namespace, parameters=[scenario], output='screen',
-                        condition=IfCondition(LaunchConfiguration('compose'))))
-    actions.append(Node(package='quad_geometric_control', executable='simulator',
-                        name='simulator', namespace=namespace, parameters=[scenario],
-                        output='screen'))
-    actions.append(Node(package='quad_geometric_control', executable='recorder', name='recorder',
-                        namespace=namespace, parameters=[scenario, {'output_dir': record}],
-                        output='screen'))
+    # the end of the run ends the launch (the recorder closes its bag on SIGINT)
+    actions += [RegisterEventHandler(OnProcessExit(
+        target_action=end, on_exit=[EmitEvent(event=Shutdown(reason=f'{who} finished the '
+                                                             'run'))]))
+        for who, end in (('simulator', simulator), ('mavlink_bridge', bridge))]
     return LaunchDescription(actions)

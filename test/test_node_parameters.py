@@ -74,7 +74,19 @@ LIVE = {
     'guidance': {'v_max': (1.2, lambda n: n.guidance.v_max == 1.2),
                  'a_max': (2.5, lambda n: n.guidance.a_max == 2.5),
                  'default_yaw': (0.5, lambda n: n.guidance.default_yaw == 0.5),
-                 'trajectory.order': ('jerk', lambda n: n.guidance.order == 'jerk')},
+                 'trajectory.order': ('jerk', lambda n: n.guidance.order == 'jerk'),
+                 'planning.max_poses': (20.0, lambda n: n.guidance.max_poses == 20),
+                 'planning.merge_distance': (0.02, lambda n: n.guidance.merge_m == 0.02),
+                 'planning.max_distance': (50.0, lambda n: n.guidance.max_distance_m == 50.0),
+                 'planning.lead_s': (0.3, lambda n: n.replanner.lead_s == 0.3),
+                 'planning.timeout_s': (2.0, lambda n: n.replanner.timeout_s == 2.0),
+                 'geofence.enabled': (True, lambda n: n.guidance.geofence is not None),
+                 'geofence.max_horizontal': (40.0, lambda n: n.guidance.geofence
+                                             .max_horizontal_m == 40.0),
+                 'geofence.altitude_min': (-1.0, lambda n: n.guidance.geofence
+                                           .altitude_min_m == -1.0),
+                 'geofence.altitude_max': (60.0, lambda n: n.guidance.geofence
+                                           .altitude_max_m == 60.0)},
     'position_control': {
         'P_diag': ([30.0, 31.0, 32.0],
                    lambda n: np.diag(n.scenario.position.P).tolist() == [30.0, 31.0, 32.0]),

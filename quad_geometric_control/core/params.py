@@ -30,16 +30,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
-from .attitude_control import AttitudeGains
-from .mixer import RotorParams
-from .position_control import OMEGA_D_METHODS, S_D_METHODS, PositionGains
+from .laws.attitude import AttitudeGains
+from .param_yaml import ParamFileError, read_ros_param_file
+from .laws.mixer import RotorParams
+from .laws.position import OMEGA_D_METHODS, S_D_METHODS, PositionGains
+from .planning import Geofence
+from .so3 import unit_quat_wxyz
 
 __all__ = [
     'ParamSpec', 'SCHEMA', 'NODE_PARAMETERS', 'VehicleParams', 'SimParams', 'Scenario',
-    'load_scenario', 'scenario_from_flat', 'flatten', 'read_param_file', 'ParameterError',
-    'node_specs', 'validate', 'validate_value', 'spec_kind',
+    'load_scenario', 'scenario_from_flat', 'flatten', 'read_param_file', 'check_ros_types',
+    'ParameterError', 'geofence_from', 'node_specs', 'validate', 'validate_value', 'spec_kind',
 ]
 
 
@@ -120,12 +122,41 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('trajectory.yaws', [0.0] * 0, 'waypoint headings NED (empty: none)', 'rad'),
         _S('trajectory.order', 'snap', 'minimum snap or jerk', choices=('snap', 'jerk')),
         _S('trajectory.start', 'zero', "analytic plans: time origin at t = 0 of the graph's "
-           "clock ('zero': simulation) or at the first odometry ('first_odometry': a vehicle "
-           'on the wall clock, e.g. PX4)', choices=('zero', 'first_odometry')),
+           "clock ('zero': simulation), at the first odometry ('first_odometry'), or "
+           "'takeoff': hold where the vehicle is, climb to the plan's start once the bridge "
+           "reports it active, start the plan's clock when the vehicle is there and join "
+           'the plan (core/takeoff.py; a vehicle on the ground, e.g. PX4)',
+           choices=('zero', 'first_odometry', 'takeoff')),
+        _S('trajectory.duration', 0.0, 'helix/circle/lemniscate: end after this long and '
+           'hold the end point (0: endless)', 's', min=0.0),
+        _S('takeoff.min_height', 1.0, "trajectory.start takeoff: the plan's lowest point "
+           'stays this far above the ground point (else the plan is shifted up)', 'm',
+           min=0.0),
+        _S('takeoff.horizon_s', 30.0, 'trajectory.start takeoff: how much of an endless plan '
+           'is checked for ground clearance', 's', min=1e-3),
+        _S('takeoff.join_s', 3.0, 'trajectory.start takeoff: duration of the segment that '
+           'joins the plan from rest at its start', 's', min=1e-3),
         _S('v_max', 2.0, 'speed limit for time allocation and Path validation', 'm/s', min=1e-6),
         _S('a_max', 3.0, 'acceleration limit for time allocation and validation', 'm/s^2',
            min=1e-6),
         _S('default_yaw', 0.0, 'heading when the plan has none (NED)', 'rad'),
+        # Paths from the waypoints topic (core/planning.py, README "Waypoints")
+        _S('planning.max_poses', 1000.0, 'most poses a Path may have; more is rejected before '
+           'any planning (whole number)', '', min=1.0),
+        _S('planning.merge_distance', 0.01, 'consecutive waypoints closer than this are one '
+           '(without times merged, with times a hold)', 'm', min=1e-6),
+        _S('planning.max_distance', 1000.0, 'sanity bound: no waypoint farther than this from '
+           'the origin of map', 'm', min=1.0),
+        _S('planning.lead_s', 0.2, 'a new plan takes over at least this long after the latest '
+           'odometry stamp (longer when planning is predicted to take longer)', 's', min=0.0),
+        _S('planning.timeout_s', 5.0, 'give up planning one Path after this much wall time',
+           's', min=0.01),
+        _S('geofence.enabled', False, 'hold waypoints and the whole planned path inside the '
+           'fence below'),
+        _S('geofence.max_horizontal', 100.0, 'fence radius about the origin of map, horizontal',
+           'm', min=0.1),
+        _S('geofence.altitude_min', 0.0, 'lowest altitude (up positive: -z NED)', 'm'),
+        _S('geofence.altitude_max', 120.0, 'highest altitude (up positive)', 'm'),
     ),
     'position_control': (
         _S('P_diag', [38.0, 38.0, 38.0], 'diagonal of P (eq. 17)', 'N/m', min=0.0, length=3),
@@ -241,6 +272,26 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
            'latency (empty: none)', read_only=True),
         _S('start_timeout_s', 60.0, 'with duration > 0: end the run (status 3) if not ACTIVE '
            'in OFFBOARD this long after the link opened (0: wait forever)', 's', True, 0.0),
+        _S('thrust_curve', 'linear', "the airframe's thrust curve c(u): linear, quadratic "
+           '(PX4 THR_MDL_FAC = thrust_curve_k) or rotor_speed (omega linear in u, thrust ~ '
+           'omega^2)', read_only=True, choices=('linear', 'quadratic', 'rotor_speed')),
+        _S('thrust_curve_k', 0.0, 'quadratic curve: c(u) = (1 - k) u + k u^2', '', True, 0.0,
+           1.0),
+        _S('thrust_curve_omega', [0.0, 1.0], 'rotor_speed curve: rotor speed at u = 0 and '
+           'u = 1', 'rad/s', True, 0.0, length=2),
+        _S('hover_thrust_from_vehicle', False, "thrust_model hover: start from the vehicle's "
+           'MPC_THR_HOVER (PARAM_REQUEST_READ) instead of hover_thrust', read_only=True),
+        _S('hover_thrust_estimate', False, 'thrust_model hover: estimate the hover thrust '
+           'online from the vertical dynamics (as PX4 mc_hover_thrust_estimator)',
+           read_only=True),
+        _S('wait_for_health', True, "start only when the vehicle's pre-arm checks pass, its "
+           'estimator reports a position solution and the estimate sits still (settle_s)',
+           read_only=True),
+        _S('settle_s', 3.0, 'wait_for_health: the estimate must be still this long while the '
+           'vehicle sits still', 's', True, 0.0),
+        _S('odom_clock', 'wall', "odom stamps: vehicle (the vehicle's telemetry time placed "
+           "at the local epoch: plans run on the vehicle's clock) or wall (receipt time)",
+           read_only=True, choices=('vehicle', 'wall')),
     ),
     'recorder': (
         _S('topics', [], 'topics to record; relative names resolve in the node namespace '
@@ -310,25 +361,49 @@ def flatten(d: dict, prefix: str = '') -> dict[str, Any]:
 
 
 def read_param_file(path) -> dict[str, dict[str, Any]]:
-    """Read a ROS 2 parameter file into {group: {dotted name: value}}.
+    """Read a ROS 2 parameter file into {group: {dotted name: value}}, typed as rcl types
+    it (``core/param_yaml.py``: ``1.0e6`` is a double, ``4`` an integer, arrays
+    homogeneous).
 
-    Groups are '/**' (stored as 'shared') and node names. Raises ParameterError with the
-    file name for malformed files.
+    Groups are '/**' (stored as 'shared') and node names (the last part of a node path:
+    ``/**/guidance`` and ``uav1/guidance`` are 'guidance'). Raises ParameterError with the
+    file name for malformed files and for what rcl rejects.
     """
-    path = Path(path)
     try:
-        doc = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ParameterError(f'{path}: cannot read parameter file: {exc}') from exc
-    if not isinstance(doc, dict):
-        raise ParameterError(f'{path}: expected a mapping of node names, got {type(doc).__name__}')
+        nodes = read_ros_param_file(path)
+    except ParamFileError as exc:
+        raise ParameterError(str(exc)) from exc
     out: dict[str, dict[str, Any]] = {}
-    for node, body in doc.items():
-        if not isinstance(body, dict) or 'ros__parameters' not in body:
-            raise ParameterError(f'{path}: block {node!r} must contain ros__parameters')
-        group = 'shared' if node in ('/**', '**') else str(node).lstrip('/').split('/')[-1]
-        out.setdefault(group, {}).update(flatten(body['ros__parameters'] or {}))
+    for node, params in nodes.items():
+        group = 'shared' if node in ('/**', '**') else node.rstrip('/').split('/')[-1]
+        out.setdefault(group, {}).update(params)
     return out
+
+
+def check_ros_types(raw: dict[str, dict[str, Any]], where: str = '') -> None:
+    """Refuse what a node would refuse when it declares the schema's parameters: rcl
+    reads ``4`` as an INTEGER and ``[1, 2]`` as an INTEGER_ARRAY, and rclpy will not set
+    a DOUBLE (DOUBLE_ARRAY) parameter from them (InvalidParameterTypeException). So a
+    file that flies offline also starts the nodes."""
+    pre = f'{where}: ' if where else ''
+    for group, values in raw.items():
+        specs = (node_specs(group) if group in NODE_PARAMETERS and group not in SCENARIO_GROUPS
+                 else _INDEX)
+        for name, value in values.items():
+            if name not in specs:
+                continue                      # validated_groups names unknown ones
+            spec = specs[name][1]
+            if spec.choices or spec_kind(spec) not in ('float', 'floats'):
+                continue
+            ints = (value if isinstance(value, list) else [value])
+            if any(isinstance(x, int) and not isinstance(x, bool) for x in ints):
+                shown = ([float(x) for x in value] if isinstance(value, list)
+                         else float(value))
+                kind = 'a DOUBLE_ARRAY' if spec_kind(spec) == 'floats' else 'a DOUBLE'
+                raise ParameterError(
+                    f'{pre}{name}: {value!r} is an integer to ROS (rcl types a number '
+                    f'without a decimal point as INTEGER) and the node declares {name} as '
+                    f'{kind}, so it would refuse the file; write {shown!r}')
 
 
 def validate_value(name: str, value: Any, node: str | None = None) -> Any:
@@ -516,14 +591,21 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
     for name in ('disturbance.seed', 'odom_noise.delay_steps'):
         if float(sm[name]) != int(sm[name]):
             raise ParameterError(f'{name}: must be a whole number, got {sm[name]}')
-    q0 = np.asarray(sm['initial.quat_wxyz'], dtype=float)
-    if not np.linalg.norm(q0) > 0.0:
-        raise ParameterError('initial.quat_wxyz: must be a non-zero quaternion')
+    try:
+        q0 = np.array(unit_quat_wxyz(*sm['initial.quat_wxyz'], name='initial.quat_wxyz'))
+    except ValueError as exc:
+        raise ParameterError(str(exc)) from None
     sim = SimParams(h=sh['h'], T=sm['duration'], integrator=sm['integrator'],
                     b0=np.asarray(sm['initial.position_ned']),
                     v0=np.asarray(sm['initial.velocity_ned']),
                     quat0_wxyz=q0 / np.linalg.norm(q0),
                     Omega0=np.asarray(sm['initial.omega_frd']))
+    if float(gd['planning.max_poses']) != int(gd['planning.max_poses']):
+        raise ParameterError(f"planning.max_poses: must be a whole number, got "
+                             f"{gd['planning.max_poses']}")
+    if not gd['geofence.altitude_min'] < gd['geofence.altitude_max']:
+        raise ParameterError('geofence.altitude_min: must be below geofence.altitude_max, got '
+                             f"{gd['geofence.altitude_min']} and {gd['geofence.altitude_max']}")
     traj = trajectory_config(gd)
     return Scenario(name=name, vehicle=vehicle, position=position, attitude=attitude, sim=sim,
                     trajectory=traj, guidance=dict(gd), flat=groups)
@@ -532,16 +614,17 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
 def trajectory_config(gd: dict[str, Any]) -> dict:
     """Guidance parameters → the dict that ``trajectory.trajectory_from_config`` takes."""
     typ = gd['trajectory.type']
+    end = {'t_end': gd['trajectory.duration']} if gd.get('trajectory.duration', 0.0) > 0 else {}
     if typ == 'helix':
         return {'type': 'helix', 'radius_x': gd['trajectory.radius_x'],
                 'radius_y': gd['trajectory.radius_y'], 'omega': gd['trajectory.omega'],
-                'climb_rate': gd['trajectory.climb_rate']}
+                'climb_rate': gd['trajectory.climb_rate'], **end}
     if typ == 'circle':
         return {'type': 'circle', 'center': gd['trajectory.center_ned'],
-                'radius': gd['trajectory.radius'], 'omega': gd['trajectory.omega']}
+                'radius': gd['trajectory.radius'], 'omega': gd['trajectory.omega'], **end}
     if typ == 'lemniscate':
         return {'type': 'lemniscate', 'center': gd['trajectory.center_ned'],
-                'a': gd['trajectory.radius'], 'omega': gd['trajectory.omega']}
+                'a': gd['trajectory.radius'], 'omega': gd['trajectory.omega'], **end}
     if typ == 'hover':
         return {'type': 'hover', 'point': gd['trajectory.center_ned']}
     pts = gd['trajectory.points_ned']
@@ -561,5 +644,17 @@ def trajectory_config(gd: dict[str, Any]) -> dict:
 
 def load_scenario(path) -> Scenario:
     """Read and validate a scenario (ROS 2 parameter file). Errors name the field."""
-    groups = validated_groups(read_param_file(path))
+    raw = read_param_file(path)
+    check_ros_types(raw, str(path))
+    groups = validated_groups(raw)
     return scenario_from_flat(groups, name=Path(path).stem)
+
+
+def geofence_from(gd: dict[str, Any]):
+    """The guidance parameters' :class:`~.planning.Geofence`, or None when disabled."""
+    if not gd['geofence.enabled']:
+        return None
+    return Geofence(max_horizontal_m=gd['geofence.max_horizontal'],
+                    altitude_min_m=gd['geofence.altitude_min'],
+                    altitude_max_m=gd['geofence.altitude_max'])
+

@@ -26,14 +26,18 @@ from typing import Callable
 
 import numpy as np
 
-from ..core.attitude_control import AttitudeGains, kinematic_rate_command
+from ..core.laws.attitude import AttitudeGains, kinematic_rate_command
+from ..core.laws.position import thrust_magnitude
 from ..core.metrics import latency_stats
 from ..core.params import ParameterError
-from ..core.position_control import thrust_magnitude
+from ..core.thrust import ThrustCurve
 from . import px4
 from .connection import MavlinkLink
+from .health import HealthConfig, VehicleHealth
 from .offboard import OffboardConfig, OffboardController, OffboardState
 from .setpoints import ThrustModel
+from .thrust_calibration import ThrustCalibration
+from .timesync import VehicleClock
 
 END_CONFIRM_S = 3.0         # wait for the HEARTBEAT confirming end_action
 EXIT_LINK = 2               # the link could not be opened
@@ -63,6 +67,13 @@ class BridgeConfig:
     end_mode: object
     stats_file: str
     start_timeout_s: float
+    curve: ThrustCurve
+    hover_thrust: float
+    hover_thrust_from_vehicle: bool
+    hover_thrust_estimate: bool
+    wait_for_health: bool
+    settle_s: float
+    odom_clock: str
 
     @classmethod
     def from_values(cls, v: dict) -> 'BridgeConfig':
@@ -70,8 +81,15 @@ class BridgeConfig:
         model cannot be made from them."""
         m, g = v['vehicle.mass'], v['vehicle.gravity']
         try:
-            thrust = (ThrustModel.linear(v['thrust_max_N']) if v['thrust_model'] == 'linear'
-                      else ThrustModel.from_hover_thrust(v['hover_thrust'], m, g))
+            curve = ThrustCurve(v['thrust_curve'], k=v['thrust_curve_k'],
+                                omega_min=v['thrust_curve_omega'][0],
+                                omega_max=v['thrust_curve_omega'][1])
+        except ValueError as exc:
+            raise ParameterError(f'thrust_curve: {exc}') from None
+        try:
+            thrust = (ThrustModel.linear(v['thrust_max_N'], curve)
+                      if v['thrust_model'] == 'linear'
+                      else ThrustModel.from_hover_thrust(v['hover_thrust'], m, g, curve))
         except ValueError as exc:
             raise ParameterError(f'thrust_model: {exc}') from None
         return cls(url=v['url'], mode=v['mode'], setpoint_rate_hz=v['setpoint_rate_hz'],
@@ -80,7 +98,12 @@ class BridgeConfig:
                    signing_key_file=v['signing_key_file'] or None, autostart=v['autostart'],
                    send_on_update=v['send_on_update'], duration=v['duration'],
                    end_mode=END_ACTIONS[v['end_action']], stats_file=v['stats_file'],
-                   start_timeout_s=v['start_timeout_s'])
+                   start_timeout_s=v['start_timeout_s'], curve=curve,
+                   hover_thrust=v['hover_thrust'],
+                   hover_thrust_from_vehicle=v['hover_thrust_from_vehicle'],
+                   hover_thrust_estimate=v['hover_thrust_estimate'],
+                   wait_for_health=v['wait_for_health'], settle_s=v['settle_s'],
+                   odom_clock=v['odom_clock'])
 
 
 def setpoint_of_target(target, R, mode: str, gains: AttitudeGains):
@@ -131,22 +154,68 @@ class SocketWatcher:
         self._thread.join(timeout=1.0)
 
 
+class LogLines:
+    """``logging.Logger``-like front of a logger that has ``info``/``warning``/``error``
+    of one finished line (the node's), so that what the link, the offboard controller and
+    the thrust calibration log (e.g. what the start waits for) is in the node's log."""
+
+    def __init__(self, lines):
+        self._lines = lines
+
+    def log(self, level: int, msg: str, *args) -> None:
+        text = msg % args if args else msg
+        # one call site per severity: rclpy's logger refuses a second severity at one site
+        if level >= 40:
+            self._lines.error(text)
+        elif level >= 30:
+            self._lines.warning(text)
+        elif level >= 20:
+            self._lines.info(text)
+
+    def debug(self, msg, *args):
+        pass
+
+    def info(self, msg, *args):
+        self.log(20, msg, *args)
+
+    def warning(self, msg, *args):
+        self.log(30, msg, *args)
+
+    def error(self, msg, *args):
+        self.log(40, msg, *args)
+
+
 class BridgeRun:
     """One bridge run (see the module docstring). ``log`` has ``info``/``warning``/
     ``error``; ``on_finish(status)`` is called once when the run is over (the node then
-    exits after a moment for what is in flight)."""
+    exits after a moment for what is in flight); ``on_state(state)`` at every change of
+    the offboard state (the node publishes it: ``offboard_state``)."""
 
-    def __init__(self, config: BridgeConfig, log, on_finish: Callable[[int], None]):
+    def __init__(self, config: BridgeConfig, log, on_finish: Callable[[int], None],
+                 on_state: Callable[[OffboardState], None] = lambda state: None):
         self.config = config
-        self.log = log
+        self.log = LogLines(log)
         self._on_finish = on_finish
+        self._on_state = on_state
         self.exit_status = 0
         self.link = MavlinkLink(config.url, signing_key_file=config.signing_key_file,
-                                clock=time.monotonic)
+                                clock=time.monotonic, logger=self.log)
+        self.health = (VehicleHealth(HealthConfig(settle_s=config.settle_s)).attach(self.link)
+                       if config.wait_for_health else None)
         self.ctl = OffboardController(self.link, config.thrust_model,
                                       OffboardConfig(setpoint_rate_hz=config.setpoint_rate_hz,
                                                      send_on_update=config.send_on_update),
-                                      on_state_change=self._on_state_change)
+                                      on_state_change=self._on_state_change,
+                                      health=self.health, logger=self.log)
+        self.thrust_cal = None
+        if config.thrust_model.kind == 'hover':
+            self.thrust_cal = ThrustCalibration(
+                self.ctl, self.link, config.mass, config.g, config.hover_thrust, config.curve,
+                read_vehicle_param=config.hover_thrust_from_vehicle,
+                estimate=config.hover_thrust_estimate, logger=self.log)
+        #: odom stamps on the vehicle's clock (odom_clock vehicle), else receipt time
+        self.vclock = VehicleClock() if config.odom_clock == 'vehicle' else None
+        self._latest_odom: tuple | None = None     # (stamp ns, monotonic when published)
         # a target older than the controller streams a setpoint is not taken at all
         self.max_target_age_s = self.ctl.config.setpoint_max_age_s or math.inf
         self.targets_rejected = self.targets_received = self.telemetry_samples = 0
@@ -173,8 +242,7 @@ class BridgeRun:
             self.log.error(f'cannot open {self.link.url}: {exc}')
             self.finish(EXIT_LINK, f'cannot open {self.link.url}')
             return False
-        self._opened_at = now
-        self.log.info(f'MAVLink link open on {self.link.url} (mode {self.config.mode})')
+        self._opened_at = now       # (the link logs that it is open)
         if self.config.autostart:
             self.ctl.start(now)
         return True
@@ -274,16 +342,34 @@ class BridgeRun:
         return True, f'{what}: now {self.ctl.state.value}'
 
     # ------------------------------------------------------------------ data
+    def odom_stamp(self, sample, now_ns: int) -> int:
+        """The odom stamp of a telemetry sample received at ``now_ns`` (wall clock): that,
+        or with ``odom_clock`` vehicle the sample's vehicle time placed at the local epoch."""
+        if self.vclock is None:
+            return now_ns
+        return int(round(self.vclock.stamp(sample.state.t, now_ns * 1e-9) * 1e9))
+
+    def odom_now_ns(self, wall_ns: int) -> int:
+        """"Now" on the odom clock: the newest odom's stamp plus the time since it went
+        out (the vehicle's clock may run at another rate than ours); ``wall_ns`` before
+        any odom."""
+        if self._latest_odom is None:
+            return wall_ns
+        stamp, t_pub = self._latest_odom
+        return stamp + int((time.monotonic() - t_pub) * 1e9)
+
     def note_odom(self, stamp_ns: int, t_received: float) -> None:
         """Telemetry published as odom stamped ``stamp_ns`` (for the latency)."""
         self.telemetry_samples += 1
+        self._latest_odom = (stamp_ns, time.monotonic())
         self._rx_of_stamp[stamp_ns] = (t_received, time.monotonic())
         if len(self._rx_of_stamp) > STAMPS_KEPT:
             self._rx_of_stamp.popitem(last=False)
 
     def on_target(self, target, stamp_ns: int, now_ns: int, t_in: float) -> str | None:
         """An attitude target (or the exception its conversion raised) stamped
-        ``stamp_ns`` arrived at ``now_ns`` (the same wall clock) and monotonic ``t_in``:
+        ``stamp_ns`` arrived at ``now_ns`` (the odom clock: :meth:`odom_now_ns`) and
+        monotonic ``t_in``:
         hand its setpoint to the controller. Returns why it was not taken (invalid,
         stale, replayed, on another clock), or None. Nothing is taken before telemetry."""
         self.targets_received += 1
@@ -321,7 +407,7 @@ class BridgeRun:
                 self._pending_rx = None
 
     def _on_state_change(self, old, new, reason) -> None:
-        self.log.info(f'offboard: {old.value} -> {new.value} ({reason})')
+        self._on_state(new)         # (the offboard controller logs the transition)
         now = time.monotonic()
         if new == OffboardState.ACTIVE and self._active_since is None:
             self._active_since = now
@@ -342,7 +428,14 @@ class BridgeRun:
                'telemetry_samples': self.telemetry_samples,
                'targets_received': self.targets_received,
                'targets_rejected': self.targets_rejected,
-               'latency_samples': int(lat.size), 'send_on_update': self.config.send_on_update}
+               'latency_samples': int(lat.size), 'send_on_update': self.config.send_on_update,
+               'link_rx': self.link.receive_counters()}
+        if self.health is not None:
+            out['health'] = self.health.summary()
+        if self.thrust_cal is not None:
+            out['thrust'] = self.thrust_cal.summary()
+        if self.vclock is not None:
+            out['odom_clock_anchors'] = self.vclock.anchors
         out.update({k: round(v, 3) for k, v in latency_stats(lat).items()})
         if lat.size:
             # where it goes (medians): the bridge's receive path, the ROS chain out and

@@ -13,20 +13,28 @@ each group so that a reader can check it again.
   main mode is a small integer in param2, *not* the packed heartbeat word (the packed
   word 0x00060000 casts to 0, matches no mode and is still ACKed ACCEPTED: a silent
   no-op). A refused transition is acked ``MAV_RESULT_TEMPORARILY_REJECTED``; so is a
-  refused arm/disarm (MAV_CMD_COMPONENT_ARM_DISARM, param2 = 21196 forces).
+  refused arm/disarm (MAV_CMD_COMPONENT_ARM_DISARM; param2 = 21196 forces a disarm in
+  flight, but an arm over MAVLink still runs the pre-flight checks:
+  ``arm(reason, cmd.from_external || !forced)``).
 * Offboard loss — ``commander_params.c``: ``COM_OF_LOSS_T`` default 1.0 s;
   ``HealthAndArmingChecks/checks/offboardCheck.cpp``: the offboard signal is available
   while the last ``offboard_control_mode`` (published by the MAVLink receiver for every
-  accepted setpoint message) is younger than ``COM_OF_LOSS_T``; OFFBOARD can be neither
+  accepted setpoint message) is younger than ``COM_OF_LOSS_T`` — one fresh setpoint is
+  enough, there is no minimum streaming time; OFFBOARD can be neither
   entered nor armed in without it (``docs/en/flight_modes/offboard.md``: "mode
   requirements ... to arm in this mode, or to switch to this mode"). On loss the
   failsafe ``commander/failsafe/failsafe.cpp`` applies ``COM_OBL_RC_ACT`` (default 0,
-  Position mode; 5 = Hold).
+  Position mode; 1 = Altitude, 4 = Land, 5 = Hold, 7 = Disarm).
 * Onboard MAVLink stream rates — ``src/modules/mavlink/mavlink_main.cpp``
   (``MAVLINK_MODE_ONBOARD``, the mode of the SITL offboard link on UDP 14580 → 14540):
   TIMESYNC 10 Hz, LOCAL_POSITION_NED 30 Hz, ATTITUDE 100 Hz, ODOMETRY 30 Hz,
   ATTITUDE_QUATERNION 50 Hz, ATTITUDE_TARGET 10 Hz; HEARTBEAT is a constant 1 Hz stream
-  (``streams/HEARTBEAT.hpp``).
+  (``streams/HEARTBEAT.hpp``). Measured on PX4 SITL (SIH, release/1.14): about 380
+  messages/s on that link, one message per datagram; the companion needs ODOMETRY, the
+  health reports (SYS_STATUS, ESTIMATOR_STATUS, EXTENDED_SYS_STATE), HEARTBEAT and
+  TIMESYNC, so :data:`UNUSED_ONBOARD_STREAMS` are stopped (MAV_CMD_SET_MESSAGE_INTERVAL
+  −1): each costs our parser 0.1–0.3 ms of Python per message, in the thread that
+  answers the telemetry.
 """
 from __future__ import annotations
 
@@ -61,7 +69,8 @@ _AUTO_SUB_NAMES = {
 }
 
 # --- Commander.cpp -------------------------------------------------------------------
-#: MAV_CMD_COMPONENT_ARM_DISARM param2 value that skips the arming checks.
+#: MAV_CMD_COMPONENT_ARM_DISARM param2 value that forces the transition (a disarm in
+#: flight; an arm over MAVLink still runs the pre-flight checks).
 FORCE_ARM_DISARM_MAGIC = 21196.0
 
 # --- commander_params.c ----------------------------------------------------------------
@@ -78,7 +87,21 @@ ONBOARD_STREAM_RATES_HZ = {
     'ODOMETRY': 30.0,
     'ATTITUDE_QUATERNION': 50.0,
     'ATTITUDE_TARGET': 10.0,
+    'HIGHRES_IMU': 50.0,
+    'GLOBAL_POSITION_INT': 50.0,
+    'SYS_STATUS': 5.0,
+    'EXTENDED_SYS_STATE': 5.0,
+    'ESTIMATOR_STATUS': 1.0,
 }
+
+#: Streams of PX4's onboard mode (rates above 0.4 Hz, as measured on SITL) that an
+#: offboard companion flying on ODOMETRY does not read.
+UNUSED_ONBOARD_STREAMS = (
+    'ATTITUDE', 'HIGHRES_IMU', 'ATTITUDE_QUATERNION', 'GLOBAL_POSITION_INT',
+    'LOCAL_POSITION_NED', 'ALTITUDE', 'DISTANCE_SENSOR', 'ATTITUDE_TARGET',
+    'POSITION_TARGET_LOCAL_NED', 'SERVO_OUTPUT_RAW', 'VFR_HUD', 'GPS_RAW_INT',
+    'UTM_GLOBAL_POSITION', 'OPEN_DRONE_ID_LOCATION', 'OPEN_DRONE_ID_SYSTEM',
+    'SCALED_PRESSURE', 'SYSTEM_TIME', 'PING', 'VIBRATION', 'BATTERY_STATUS')
 
 
 def pack_custom_mode(main_mode: int, sub_mode: int = 0) -> int:

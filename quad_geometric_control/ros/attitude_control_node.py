@@ -13,8 +13,8 @@ from __future__ import annotations
 import sys
 
 from ..core.failsafe import level_target
-from ..core.fast_control import FastFiniteTimeAttitudeController as FiniteTimeAttitudeController
-from ..core.position_control import thrust_magnitude
+from ..core.laws.attitude import FastFiniteTimeAttitudeController
+from ..core.laws.position import thrust_magnitude
 from .params import group_names
 from .runtime import run_node
 from .stamp_join import StampedStage
@@ -36,7 +36,7 @@ class AttitudeControlNode(StampedStage):
 
     def _make_stage(self):
         sc = self.scenario
-        self.stage = FiniteTimeAttitudeController(sc.vehicle.J, sc.attitude)
+        self.stage = FastFiniteTimeAttitudeController(sc.vehicle.J, sc.attitude)
         self.f_min, self.f_max = sc.position.f_min, sc.position.f_max
 
     def on_scenario_changed(self) -> None:

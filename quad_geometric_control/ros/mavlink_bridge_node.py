@@ -8,10 +8,13 @@ exit statuses 0/2/3/4):
   constructor); a steady-clock timer (PX4 runs in real time, never sim time) services it,
   and a reader thread wakes the executor (a guard condition) as soon as the socket is
   readable, so telemetry is not held for a tick;
-* telemetry → ``odom`` (nav_msgs/Odometry ENU/FLU, stamped with the wall clock's now);
+* telemetry → ``odom`` (nav_msgs/Odometry ENU/FLU, stamped with the wall clock's now, or
+  with ``odom_clock: vehicle`` with the vehicle's telemetry time placed at the local epoch);
+  the offboard state → ``offboard_state`` (std_msgs/String, latched: guidance's takeoff
+  waits for ``active``);
   ``attitude_target`` → SET_ATTITUDE_TARGET (attitude + thrust, or body rates + thrust),
   at once with ``send_on_update``; a target whose stamp is older than the setpoint age
-  limit (or from the future) is not sent;
+  limit on the odom clock (or from the future) is not sent;
 * services (std_srvs/Trigger) ``~/start``, ``~/resume``, ``~/stop`` for the operator (the
   bridge never re-takes the vehicle on its own);
 * parameters: ``core/params.py`` group ``mavlink_bridge`` plus ``vehicle.mass``,
@@ -24,6 +27,7 @@ import sys
 import time
 
 from rclpy.clock import Clock, ClockType
+from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from ..mavlink.bridge import BridgeConfig, BridgeRun, SocketWatcher
@@ -50,9 +54,12 @@ class MavlinkBridgeNode(SchemaNode):
     def __init__(self, **kwargs):
         # PX4 runs in real time and nothing publishes /clock for it: the wall clock
         super().__init__('mavlink_bridge', wall_clock=True, **kwargs)
-        self.run = BridgeRun(self.config, _Log(self), on_finish=self._on_finish)
+        self.pub_state = T.publisher(self, T.OFFBOARD_STATE)
+        self.run = BridgeRun(self.config, _Log(self), on_finish=self._on_finish,
+                             on_state=self._on_state)
         self.run.link.add_state_listener(self._on_telemetry)
         self.pub_odom = T.publisher(self, T.ODOM)
+        self._on_state(self.run.ctl.state)
         T.subscription(self, T.ATTITUDE_TARGET, self._on_target)
         for what in ('start', 'resume', 'stop'):
             self.create_service(Trigger, f'~/{what}',
@@ -97,8 +104,12 @@ class MavlinkBridgeNode(SchemaNode):
         response.success, response.message = self.run.request(what, time.monotonic())
         return response
 
+    def _on_state(self, state) -> None:
+        if self.context.ok():           # not after the context (shutting down)
+            self.pub_state.publish(String(data=state.value))
+
     def _on_telemetry(self, sample: TelemetrySample) -> None:
-        stamp = self.get_clock().now().nanoseconds
+        stamp = self.run.odom_stamp(sample, self.get_clock().now().nanoseconds)
         self.pub_odom.publish(cv.odom_from_state(sample.state, stamp))
         self.run.note_odom(stamp, sample.t_received)
 
@@ -109,7 +120,7 @@ class MavlinkBridgeNode(SchemaNode):
         except ValueError as exc:
             target = exc
         why = self.run.on_target(target, cv.stamp_ns(msg.header.stamp),
-                                 self.get_clock().now().nanoseconds, t_in)
+                                 self.run.odom_now_ns(self.get_clock().now().nanoseconds), t_in)
         if why is not None:
             self.get_logger().warning(f'attitude_target rejected: {why}',
                                       throttle_duration_sec=2.0)

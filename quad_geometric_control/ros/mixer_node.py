@@ -1,4 +1,4 @@
-"""Rotor mixing node, eq. (44) with priority saturation (core/mixer.py).
+"""Rotor mixing node, eq. (44) with priority saturation (core/laws/mixer.py).
 
 Subscribes ``wrench_cmd`` (WrenchStamped, base_link FLU); publishes ``rotor_cmd``
 (sensor_msgs/JointState: rotor_1..rotor_4, velocity = ω̄_i rad/s, effort = rotor thrust
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import sys
 
-from ..core.fast_control import FastMixer as Mixer
+from ..core.laws.mixer import FastMixer
 from .params import QgcNode
 from .runtime import LogThrottle, run_node, wall_now
 from .stamp_join import InputWatch, start_watchdog, take
@@ -24,7 +24,7 @@ from .wire import topics as T
 class MixerNode(QgcNode):
     def __init__(self, **kwargs):
         super().__init__('mixer', wall_clock=True, **kwargs)
-        self.mixer = Mixer(self.scenario.vehicle.rotor)
+        self.mixer = FastMixer(self.scenario.vehicle.rotor)
         self.saturated_count = 0
         self._saturation_log = LogThrottle(2.0)
         self.pub = T.publisher(self, T.ROTOR_CMD)

@@ -35,8 +35,8 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from ..core import disturbances as dist
 from ..core.closed_loop import initial_state
 from ..core.lgvi import LGVI
+from ..core.laws.mixer import Mixer
 from ..core.metrics import latency_stats
-from ..core.mixer import Mixer
 from .params import QgcNode
 from .runtime import run_node, wall_now
 from .stamp_join import InputWatch, start_watchdog, take

@@ -200,6 +200,31 @@ def joint_state(r: _Reader):
                effort=_doubles(r))
 
 
+@_decoder('waypoints')
+def path(r: _Reader):
+    """nav_msgs/Path view: header, poses (each header, pose.position, pose.orientation).
+
+    Guidance decodes a Path here on its planning worker rather than through rclpy's
+    message classes: rclpy builds the Python objects in C with the interpreter locked
+    (~0.65 s for 10,000 poses, measured), which would stall the thread answering
+    odometry; this loop lets the interpreter switch threads."""
+    header = r.header()
+    poses = []
+    for _ in range(r.count(72)):
+        h = r.header()
+        v = r.unpack(_d7, 8)
+        poses.append(_NS(header=h, pose=_NS(position=_vec(v[0], v[1], v[2]),
+                                            orientation=_NS(x=v[3], y=v[4], z=v[5], w=v[6]))))
+    return _NS(header=header, poses=poses)
+
+
+@_decoder('waypoints')
+def path_pose_count(r: _Reader) -> int:
+    """The number of poses of a nav_msgs/Path, read without decoding them."""
+    r.header()
+    return r.u32()
+
+
 def clock_ns_from_cdr(raw: bytes) -> int:
     """rosgraph_msgs/Clock → integer ns, read straight from its CDR bytes (4-byte
     encapsulation header, then int32 sec, uint32 nanosec)."""
@@ -212,7 +237,8 @@ def clock_ns_from_cdr(raw: bytes) -> int:
 DECODERS = {'nav_msgs/msg/Odometry': odometry,
             'trajectory_msgs/msg/MultiDOFJointTrajectory': multi_dof_joint_trajectory,
             'geometry_msgs/msg/WrenchStamped': wrench_stamped,
-            'sensor_msgs/msg/JointState': joint_state}
+            'sensor_msgs/msg/JointState': joint_state,
+            'nav_msgs/msg/Path': path}
 
 
 # -- writing ----------------------------------------------------------------------------

@@ -56,12 +56,13 @@ ROTOR_CMD = Topic('rotor_cmd', 'sensor_msgs/msg/JointState', Q.STATE)
 WAYPOINTS = Topic('waypoints', 'nav_msgs/msg/Path', Q.LATCHED)
 PLANNED_PATH = Topic('planned_path', 'nav_msgs/msg/Path', Q.LATCHED)
 WAYPOINT_MARKERS = Topic('waypoint_markers', 'visualization_msgs/msg/MarkerArray', Q.LATCHED)
+OFFBOARD_STATE = Topic('offboard_state', 'std_msgs/msg/String', Q.LATCHED)
 CLOCK = Topic('/clock', 'rosgraph_msgs/msg/Clock', Q.CLOCK)
 
 #: the control chain, in the order a step flows through it
 CHAIN = (ODOM, REFERENCE, ATTITUDE_TARGET, WRENCH_CMD, ROTOR_CMD)
 #: every topic of the graph (what the recorder records by default)
-GRAPH = CHAIN + (WAYPOINTS, PLANNED_PATH, WAYPOINT_MARKERS, CLOCK)
+GRAPH = CHAIN + (WAYPOINTS, PLANNED_PATH, WAYPOINT_MARKERS, OFFBOARD_STATE, CLOCK)
 BY_NAME = {t.name: t for t in GRAPH}
 
 
