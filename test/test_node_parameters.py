@@ -5,6 +5,7 @@ non-zero exit status of ``python -m`` (as bring-up starts nodes).
 """
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 
@@ -12,12 +13,13 @@ import numpy as np
 import pytest
 import rclpy
 from rcl_interfaces.srv import SetParameters
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
 from graph_util import CONFIG, fresh_domain_id, graph_env, spin_until
 from test_nodes import _overrides, ctx  # noqa: F401 (ctx: the fixture)
-from quad_geometric_control.core.params import load_scenario, node_specs
+from quad_geometric_control.core.params import load_scenario, node_specs, spec_kind
 
 SCEN = CONFIG / 'paper_helix.yaml'
 WAYPOINTS = CONFIG / 'waypoint_flight.yaml'
@@ -48,9 +50,14 @@ class Remote:
         self.node.destroy_node()
 
 
-def _make(ctx, name):
-    """One node of each kind, with the scenario's parameters."""
+def _make(ctx, name, tmp_path=None):
+    """One node of each kind, with the scenario's parameters (the recorder's bag in
+    ``tmp_path``)."""
     sc = load_scenario(SCEN if name != 'guidance' else WAYPOINTS)
+    if name == 'recorder':
+        from quad_geometric_control.ros.recorder_node import RecorderNode
+        return RecorderNode(context=ctx, parameter_overrides=[
+            Parameter('output_dir', value=str(tmp_path / 'bag'))])
     if name == 'guidance':
         from quad_geometric_control.ros.guidance_node import GuidanceNode as N
     elif name == 'position_control':
@@ -112,12 +119,15 @@ LIVE = {
     },
 }
 NODES = ('guidance', 'position_control', 'attitude_control', 'mixer', 'simulator',
-         'mavlink_bridge')
+         'mavlink_bridge', 'recorder')
 
 
 @pytest.mark.parametrize('name', NODES)
-def test_every_parameter_applies_at_run_time_or_is_read_only(ctx, name):
-    node = _make(ctx, name)
+def test_every_parameter_applies_at_run_time_or_is_read_only(ctx, name, tmp_path):
+    """Over the services: each LIVE parameter takes a new value and the node flies with
+    it; every other one is declared read-only and a set of it is refused, naming the node
+    and the parameter, with the value kept."""
+    node = _make(ctx, name, tmp_path)
     remote = Remote(ctx, node)
     try:
         live = LIVE.get(name, {})
@@ -126,6 +136,19 @@ def test_every_parameter_applies_at_run_time_or_is_read_only(ctx, name):
             desc = node.describe_parameter(pname)
             if pname not in live:
                 assert desc.read_only, f'{name}.{pname}: neither applied nor read-only'
+                try:
+                    value = node.get_parameter(pname).value
+                except ParameterUninitializedException:   # a typed array without a value
+                    value = None
+                if value is None:
+                    value = [0.0] if spec_kind(node_specs(name)[pname][1]) == 'floats' \
+                        else ['x']
+                config = node.config
+                r = remote.set(pname, value)          # even its own value: read-only
+                assert not r.successful, f'{name}.{pname}: a read-only set succeeded'
+                assert r.reason.startswith(f'{name}:') and pname in r.reason \
+                    and 'read-only' in r.reason, r.reason
+                assert node.config is config
                 continue
             assert not desc.read_only
             value, applied = live[pname]
@@ -135,6 +158,83 @@ def test_every_parameter_applies_at_run_time_or_is_read_only(ctx, name):
             assert applied(node), f'{name}.{pname} accepted but not applied'
             if before is not None:
                 assert node.stage is not before          # the stage was rebuilt
+    finally:
+        remote.close()
+
+
+def _bad_value(spec):
+    """A value of the right type that the node refuses, and the start of the reason it
+    must give (after the node's name): a choice that is not one; an array element that is
+    not finite (the schema's check); a number outside its range (the descriptor's range,
+    which rclpy checks before the node's callback) or, without a range, not finite."""
+    kind = spec_kind(spec)
+    if spec.choices:
+        return 'bogus', f'{spec.name}: must be one of'
+    if kind == 'floats':
+        n = spec.length or max(len(spec.default), 1)
+        return [math.nan] * n, f'{spec.name}[0]: must be finite'
+    if kind == 'float' and (spec.min is not None or spec.max is not None):
+        bad = spec.min - 1.0 if spec.min is not None else spec.max + 1.0
+        return bad, f'Parameter {spec.name} out of range'
+    if kind == 'float':
+        return math.nan, f'{spec.name}: must be finite'
+    return None, None
+
+
+LIVE_NUMBERS = [(node, pname) for node, params in LIVE.items() for pname in params
+                if _bad_value(node_specs(node)[pname][1])[0] is not None]
+
+
+@pytest.mark.parametrize('name', sorted(LIVE))
+def test_bad_values_of_live_parameters_are_refused_with_the_reason(ctx, name):
+    """Every run-time parameter, set over the services to a value of its type that the
+    schema refuses: refused with the node, the field and the reason; the parameter reads
+    back its old value and the node keeps flying its old configuration (and stage)."""
+    node = _make(ctx, name)
+    remote = Remote(ctx, node)
+    try:
+        for node_name, pname in LIVE_NUMBERS:
+            if node_name != name:
+                continue
+            bad, reason = _bad_value(node_specs(name)[pname][1])
+            old = node.get_parameter(pname).value
+            config, stage = node.config, getattr(node, 'stage', None)
+            r = remote.set(pname, bad)
+            assert not r.successful, f'{name}.{pname} := {bad!r} accepted'
+            assert r.reason.startswith(f'{name}: {reason}'), (pname, r.reason)
+            now = node.get_parameter(pname).value
+            assert (list(now) == list(old)) if isinstance(old, (list, tuple)) or \
+                hasattr(old, 'typecode') else now == old, (pname, now, old)
+            assert node.config is config and getattr(node, 'stage', None) is stage
+    finally:
+        remote.close()
+
+
+def test_values_that_do_not_fit_together_are_refused(ctx):
+    """Each value valid alone, the configuration not: the reason names the conflict."""
+    node = _make(ctx, 'guidance')
+    remote = Remote(ctx, node)
+    try:
+        r = remote.set('geofence.altitude_min', 500.0)       # above altitude_max = 120
+        assert not r.successful
+        assert r.reason.startswith('guidance: geofence.altitude_min: must be below '
+                                   'geofence.altitude_max'), r.reason
+        r = remote.set('planning.max_poses', 2.5)
+        assert not r.successful
+        assert r.reason.startswith('guidance: planning.max_poses: must be a whole number'), \
+            r.reason
+        assert node.guidance.max_poses == 1000
+    finally:
+        remote.close()
+    node = _make(ctx, 'position_control')
+    remote = Remote(ctx, node)
+    try:
+        stage = node.stage
+        r = remote.set('s_d.switch', 0.9)                    # above s_d.return = 0.4
+        assert not r.successful
+        assert r.reason == 'position_control: s_d.return: must exceed s_d.switch (hysteresis)', \
+            r.reason
+        assert node.stage is stage
     finally:
         remote.close()
 
