@@ -29,6 +29,7 @@ ROS_EXECUTABLES = [
     # one line when it is missing (ros/entry.py)
     ('recorder', 'quad_geometric_control.ros.entry:recorder'),
     ('mavlink_bridge', 'quad_geometric_control.ros.entry:mavlink_bridge'),
+    ('control_chain', 'quad_geometric_control.ros.control_chain:main'),   # composed mode
 ]
 CLI = [
     ('qgc-sim', 'quad_geometric_control.tools.sim_cli:main'),

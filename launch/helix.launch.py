@@ -1,6 +1,6 @@
 """ros2 launch quad_geometric_control helix.launch.py [scenario:=FILE] [plant:=sim|mavlink]
 [mode:=lockstep|free_running] [namespace:=/uav1] [record:=true|false]
-[storage:=mcap|sqlite3] [bag_dir:=DIR] [test_vehicle:=true|false]
+[storage:=mcap|sqlite3] [bag_dir:=DIR] [test_vehicle:=true|false] [compose:=true|false]
 
 The graph qgc-bringup starts (tools/bringup.py), each node its own process with the
 scenario as its parameter file:
@@ -11,6 +11,9 @@ scenario as its parameter file:
 * plant:=mavlink: guidance, position_control and mavlink_bridge on the wall clock (PX4
   runs attitude control and mixing); a PX4 SITL on UDP 14540, or with test_vehicle:=true
   the project's PX4-like test vehicle (qgc-vehicle);
+* compose:=true: the chain's nodes (guidance to mixer; guidance and position_control with
+  plant:=mavlink) in one process on one executor (the control_chain executable,
+  ros/control_chain.py), like qgc-bringup --compose;
 * record:=true (default): the recorder, into bag_dir (default ``qgc_bag_<time>_<pid>``,
   a new directory per launch: the recorder refuses an existing one);
 * the end of the run (the simulator, or the bridge, exiting) shuts the whole launch down.
@@ -25,7 +28,8 @@ from launch.actions import (DeclareLaunchArgument, EmitEvent, ExecuteProcess, Op
 from launch.conditions import IfCondition
 from launch.event_handlers import OnProcessExit
 from launch.events import Shutdown
-from launch.substitutions import AndSubstitution, EqualsSubstitution, LaunchConfiguration
+from launch.substitutions import (AndSubstitution, EqualsSubstitution, LaunchConfiguration,
+                                  NotSubstitution)
 from launch_ros.actions import Node
 
 from quad_geometric_control.tools.bringup import start_gate, vehicle_command
@@ -44,14 +48,17 @@ ARGUMENTS = {   # name: (default, description, choices)
                 'bag directory (must not exist)', None),
     'test_vehicle': ('false', 'plant:=mavlink: start the PX4-like test vehicle instead of '
                      'flying a PX4 SITL', ['true', 'false']),
+    'compose': ('false', "the chain's nodes in one process (control_chain)", ['true', 'false']),
 }
 
 
-def _node(executable, condition, *extra_params):
-    return Node(package=PACKAGE, executable=executable, name=executable,
+def _node(executable, condition, *extra_params, arguments=()):
+    # control_chain gets no name=: it would rename all the nodes of the process to one
+    named = {} if executable == 'control_chain' else {'name': executable}
+    return Node(package=PACKAGE, executable=executable, **named,
                 namespace=LaunchConfiguration('namespace'),
                 parameters=[LaunchConfiguration('scenario'), *extra_params],
-                output='screen', condition=condition)
+                arguments=list(arguments), output='screen', condition=condition)
 
 
 def _test_vehicle(context):
@@ -59,17 +66,18 @@ def _test_vehicle(context):
     bridge's thrust model, as qgc-bringup starts it."""
     from quad_geometric_control.core.params import load_scenario
     path = LaunchConfiguration('scenario').perform(context)
-    return [ExecuteProcess(cmd=vehicle_command(14540, load_scenario(path), path),
+    return [ExecuteProcess(cmd=vehicle_command(14540, load_scenario(path)),
                            name='vehicle', output='screen')]
 
 
 def _simulator(context):
     """plant:=sim: the simulator, its start gate for the scenario's actuators (its input is
-    rotor_cmd, or wrench_cmd with ideal actuators) and whether the recorder runs; its exit
-    ends the launch."""
+    rotor_cmd, or wrench_cmd with ideal actuators), whether the recorder runs and whether
+    the chain is composed (bringup.start_gate); its exit ends the launch."""
     from quad_geometric_control.core.params import load_scenario
     ideal = load_scenario(LaunchConfiguration('scenario').perform(context)).vehicle.actuators
     gate = start_gate(record=LaunchConfiguration('record').perform(context) == 'true',
+                      compose=LaunchConfiguration('compose').perform(context) == 'true',
                       ideal=ideal == 'ideal')
     simulator = _node('simulator', None,   # the OpaqueFunction's condition: plant:=sim
                       {'mode': LaunchConfiguration('mode').perform(context),
@@ -86,22 +94,34 @@ def _shutdown_on_exit(who, action):
 
 def generate_launch_description():
     arg = {name: LaunchConfiguration(name) for name in ARGUMENTS}
-    sim = IfCondition(EqualsSubstitution(arg['plant'], 'sim'))
-    mavlink = IfCondition(EqualsSubstitution(arg['plant'], 'mavlink'))
+    is_sim = EqualsSubstitution(arg['plant'], 'sim')
+    is_mavlink = EqualsSubstitution(arg['plant'], 'mavlink')
+    composed = EqualsSubstitution(arg['compose'], 'true')
+    sim, mavlink = IfCondition(is_sim), IfCondition(is_mavlink)
+    sim_separate = IfCondition(AndSubstitution(is_sim, NotSubstitution(composed)))
+    sim_composed = IfCondition(AndSubstitution(is_sim, composed))
+    mavlink_separate = IfCondition(AndSubstitution(is_mavlink, NotSubstitution(composed)))
+    mavlink_composed = IfCondition(AndSubstitution(is_mavlink, composed))
+    recording = EqualsSubstitution(arg['record'], 'true')
     wall_clock = {'use_sim_time': False}           # PX4 runs in real time: no /clock
+    # guidance takes off from where the vehicle is and joins the plan (as qgc-bringup)
+    takeoff = {'trajectory.start': 'takeoff'}
     bridge = _node('mavlink_bridge', mavlink, wall_clock)
     actions = [DeclareLaunchArgument(name, default_value=default, description=text,
                                      **({'choices': choices} if choices else {}))
                for name, (default, text, choices) in ARGUMENTS.items()]
     actions += [
-        _node('recorder', IfCondition(EqualsSubstitution(arg['record'], 'true')),
+        _node('recorder', IfCondition(recording),
               {'output_dir': arg['bag_dir'], 'storage': arg['storage']}),
-        _node('guidance', sim),
-        _node('guidance', mavlink, wall_clock, {'trajectory.start': 'first_odometry'}),
-        _node('position_control', sim),
-        _node('position_control', mavlink, wall_clock),
-        _node('attitude_control', sim),
-        _node('mixer', sim),
+        _node('guidance', sim_separate),
+        _node('guidance', mavlink_separate, wall_clock, takeoff),
+        _node('position_control', sim_separate),
+        _node('position_control', mavlink_separate, wall_clock),
+        _node('attitude_control', sim_separate),
+        _node('mixer', sim_separate),
+        _node('control_chain', sim_composed),
+        _node('control_chain', mavlink_composed, wall_clock, takeoff,
+              arguments=('--nodes', 'guidance,position_control')),
         OpaqueFunction(function=_simulator, condition=sim),
         bridge,
         OpaqueFunction(function=_test_vehicle, condition=IfCondition(AndSubstitution(

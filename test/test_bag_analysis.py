@@ -29,8 +29,9 @@ from quad_geometric_control.core.laws.mixer import Mixer
 from quad_geometric_control.core.params import (load_scenario, read_param_file, scenario_from_flat,
                                                validated_groups)
 from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidBodyState
-from quad_geometric_control.ros import conversions as cv
-from quad_geometric_control.ros.recorder_node import GRAPH_TOPICS, BagSink
+from quad_geometric_control.ros.wire import conversions as cv
+from quad_geometric_control.ros.bag import BagSink
+from quad_geometric_control.ros.wire import topics as T
 from quad_geometric_control.tools.bag_analysis import (AnalysisError, log_from_bag,
                                                        read_bag, recover_bag)
 from quad_geometric_control.tools.plots import FIGURES
@@ -70,10 +71,8 @@ def _messages_of_offline_run(sc, ns: str = ''):
 
 def _write_bag(path, storage, msgs, ns=''):
     sink = BagSink(path, storage)
-    for name in ('odom', 'reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd',
-                 'waypoints'):
-        typ, offered = GRAPH_TOPICS[name]
-        sink.add_topic(f'{ns}/{name}', typ, [offered])
+    for t in T.CHAIN + (T.WAYPOINTS,):
+        sink.add_topic(f'{ns}/{t.name}', t.type_name, [t.qos])
     for i, (topic, msg) in enumerate(msgs):
         sink.write(topic, i, serialize_message(msg))
     sink.close()
@@ -150,9 +149,8 @@ def test_missing_topics_and_ambiguous_namespaces_are_named(tmp_path):
     _, msgs2 = _messages_of_offline_run(sc, '/b')
     sink = BagSink(tmp_path / 'two', 'mcap')
     for ns in ('', '/b'):
-        for name in ('odom', 'reference', 'attitude_target', 'wrench_cmd', 'rotor_cmd'):
-            typ, offered = GRAPH_TOPICS[name]
-            sink.add_topic(f'{ns}/{name}', typ, [offered])
+        for t in T.CHAIN:
+            sink.add_topic(f'{ns}/{t.name}', t.type_name, [t.qos])
     for i, (topic, msg) in enumerate(msgs + msgs2):
         sink.write(topic, i, serialize_message(msg))
     sink.close()
@@ -171,12 +169,13 @@ def test_missing_topics_and_ambiguous_namespaces_are_named(tmp_path):
 KILLED_WRITER = r'''
 import sys, time
 from rclpy.serialization import serialize_message
-from quad_geometric_control.ros import conversions as cv
-from quad_geometric_control.ros.recorder_node import BagSink, GRAPH_TOPICS
+from quad_geometric_control.ros.wire import conversions as cv
+from quad_geometric_control.ros.bag import BagSink
+from quad_geometric_control.ros.wire.topics import ODOM
 from quad_geometric_control.core.types import RigidBodyState
 import numpy as np
 sink = BagSink(sys.argv[1], sys.argv[2])
-sink.add_topic('/odom', *[GRAPH_TOPICS['odom'][0]], [GRAPH_TOPICS['odom'][1]])
+sink.add_topic('/odom', ODOM.type_name, [ODOM.qos])
 s = RigidBodyState(R=np.eye(3), b=np.zeros(3), v=np.zeros(3), Omega=np.zeros(3))
 for k in range(3000):
     if k == 2000:
@@ -212,6 +211,7 @@ def test_sigkill_keeps_what_was_flushed(tmp_path, storage):
         assert sum(1 for _ in read_ros2_messages(str(fixed / 'fixed.mcap'))) == 2000
 
 
+@pytest.mark.slow   # a recorded bring-up
 def test_analyze_a_recorded_flight_equals_the_offline_run(tmp_path, fast_discovery):
     duration = 1.0
     sc = _scenario(duration)

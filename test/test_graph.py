@@ -1,8 +1,9 @@
 """Graph tests: the five nodes as separate processes over real DDS (one domain per test).
 
 * the paper's helix in lockstep equals the offline core run to 1e-6 m at every step — as
-  printed (ideal actuators: the simulator takes wrench_cmd) and with rotor limits, a 50 ms
-  motor lag and a rate limit (the simulator takes rotor_cmd; core/plant's motor model);
+  printed (ideal actuators: the simulator takes wrench_cmd; the stages as separate
+  processes and composed in one process) and with rotor limits, a 50 ms motor lag and a
+  rate limit (the simulator takes rotor_cmd; core/plant's motor model);
 * a waypoint flight (4 waypoints published on the topic after start-up) passes every
   waypoint; a replan mid-flight keeps the reference continuous; an invalid Path is
   rejected and the flight continues;
@@ -26,8 +27,8 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory
 from graph_util import CONFIG, Graph, fresh_domain_id, spin_until
 from quad_geometric_control.core.closed_loop import run_closed_loop
 from quad_geometric_control.core.params import load_scenario
-from quad_geometric_control.ros import conversions as cv
-from quad_geometric_control.ros import qos
+from quad_geometric_control.ros.wire import conversions as cv
+from quad_geometric_control.ros.wire import qos
 
 
 class Probe:
@@ -81,8 +82,12 @@ def domain():
 MOTOR_LAG = {'motor_time_constant': 0.05, 'rotor_accel_max': 8000.0}
 
 
-@pytest.mark.parametrize('case', ['ideal', 'rotors_motor_lag'])
-def test_helix_lockstep_equals_offline(tmp_path, domain, case):
+@pytest.mark.parametrize('case,composed', [('ideal', False), ('ideal', True),
+                                           ('rotors_motor_lag', False)],
+                         ids=['processes', 'composed', 'rotors_motor_lag'])
+def test_helix_lockstep_equals_offline(tmp_path, domain, case, composed):
+    """Four stage processes, or the four stages composed in one process (one executor,
+    the same topics): the same run, to round-off, as the offline core loop."""
     scen = CONFIG / 'paper_helix.yaml'
     if case == 'rotors_motor_lag':
         doc = yaml.safe_load((CONFIG / 'paper_helix_rotors.yaml').read_text())
@@ -98,8 +103,10 @@ def test_helix_lockstep_equals_offline(tmp_path, domain, case):
     probe = Probe(domain)
     g = Graph(domain, scen, tmp_path)
     try:
-        g.start_controllers()
-        g.start('simulator', 'simulator_node', duration=duration, start_gate=PROBE_GATE,
+        g.start_controllers(composed)
+        # composed: one odom reader for the process, reference delivered inside it
+        g.start('simulator', 'simulator_node', duration=duration,
+                start_gate='odom:2,reference:1' if composed else PROBE_GATE,
                 start_settle_s=PROBE_SETTLE_S)
         ok = probe.spin_until(lambda: N * 10_000_000 in probe.odom, 120.0)
         assert ok, f'only {len(probe.odom)} of {N + 1} steps arrived; sim log:\n' + g.log(
@@ -119,6 +126,12 @@ def test_helix_lockstep_equals_offline(tmp_path, domain, case):
     b_graph = np.array([probe.odom[s].b for s in stamps])
     err = np.max(np.linalg.norm(b_graph - log['b'][idx], axis=1))
     assert err < 1e-6, f'graph and offline differ by {err:.3e} m'
+    # the reference still goes out on its topic (composed: to the probe, outside the
+    # process), one per step, the offline run's
+    ref_stamps = sorted(probe.ref)
+    assert len(ref_stamps) >= N - 20   # (the probe stops at odom t_N, maybe before ref t_N)
+    b_d = np.array([probe.ref[s].b for s in ref_stamps])
+    assert np.max(np.abs(b_d - log['b_d'][[s // 10_000_000 for s in ref_stamps]])) < 1e-9
     # and the run actually did something: it converged toward the helix
     assert np.linalg.norm(log['pos_err'][-1]) < 0.2 < np.linalg.norm(log['pos_err'][0])
     if case == 'rotors_motor_lag':   # ... with the rotors lagging their command
@@ -135,6 +148,7 @@ def _path(points_enu, frame='map', t_ns=None):
     return cv.path_msg(ned, t_ns_list=t_ns, frame_id=frame)
 
 
+@pytest.mark.slow   # a long graph run (30 s of flight)
 def test_waypoint_flight_replan_and_rejection(tmp_path, domain):
     scen = CONFIG / 'waypoint_flight.yaml'
     probe = Probe(domain)

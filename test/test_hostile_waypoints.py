@@ -22,9 +22,10 @@ import pytest
 
 from graph_util import CONFIG, Graph, fresh_domain_id
 from quad_geometric_control.core.hull import hull_distance
+from quad_geometric_control.core.params import load_scenario
 from quad_geometric_control.core.planning import braking_manoeuvre, excursion_bound
 from quad_geometric_control.core.types import FlatOutput
-from quad_geometric_control.ros import conversions as cv
+from quad_geometric_control.ros.wire import conversions as cv
 from test_graph import PROBE_GATE, PROBE_SETTLE_S, Probe
 
 HOVER_NED = np.array([0.0, 0.0, -1.0])
@@ -137,8 +138,8 @@ def test_large_paths_never_stall_the_chain(tmp_path, domain):
         assert probe.spin_until(lambda: 'max_poses' in log(), 30.0), log()
         t_sent = probe.latest_t()
         probe.pub_wp.publish(_path(walk))
-        assert probe.spin_until(lambda: 'new plan' in log() or 'missed its deadline' in log(),
-                                60.0), log()
+        done = re.compile('new plan|missed its deadline|took longer than')
+        assert probe.spin_until(lambda: done.search(log()), 60.0), log()
         t_done = probe.latest_t()
         probe.spin_until(lambda: probe.latest_t() > t_done + 0.5, 10.0)
     finally:
@@ -148,7 +149,16 @@ def test_large_paths_never_stall_the_chain(tmp_path, domain):
     refs = set(probe.ref)
     missing = [k for k in odom if k not in refs]
     planning_s = [float(x) for x in re.findall(r'planned in ([\d.]+) s', g.log('guidance'))]
-    # every step kept its reference while the Path was decoded, checked and planned (a
-    # chain that waited for planning would miss ~planning_s / h of them in a row)
-    assert len(odom) > 20
-    assert len(missing) <= max(2, 0.02 * len(odom)), (len(missing), len(odom), planning_s)
+    # the chain kept answering while the Path was decoded, checked and planned: a chain
+    # that waited for planning would miss ~planning_s / h stamps in a row. The stages take
+    # the newest odometry sample (best effort, depth 1: wire/qos.py), so on a loaded
+    # machine a descheduled guidance skips a few isolated stamps; those runs are short
+    # against the planning time, which this check needs to be long enough to see.
+    assert len(odom) > 20 and planning_s and planning_s[-1] >= 0.2, (len(odom), planning_s)
+    lost, run, longest = set(missing), 0, 0
+    for k in odom:
+        run = run + 1 if k in lost else 0
+        longest = max(longest, run)
+    h = load_scenario(CONFIG / 'waypoint_flight.yaml').sim.h
+    assert longest < 0.25 * planning_s[-1] / h, (longest, len(missing), len(odom), planning_s)
+    assert len(missing) <= 0.1 * len(odom), (len(missing), len(odom), planning_s)

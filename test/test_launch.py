@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import ast
 import importlib.util
-import re
 from pathlib import Path
 
 import pytest
 
-from quad_geometric_control.core.params import SCHEMA
+from quad_geometric_control.core.params import node_specs
 from quad_geometric_control.tools.bringup import start_gate
 
 REPO = Path(__file__).resolve().parents[1]
@@ -24,9 +23,16 @@ TREE = ast.parse(LAUNCH.read_text())
 SIM_GRAPH = {'recorder', 'guidance', 'position_control', 'attitude_control', 'mixer',
              'simulator'}
 MAVLINK_GRAPH = {'recorder', 'guidance', 'position_control', 'mavlink_bridge'}
-# each node's own parameter group in core/params.py (recorder and bridge declare theirs)
-GROUP = {'guidance': 'guidance', 'position_control': 'position_control',
-         'attitude_control': 'attitude_control', 'mixer': None, 'simulator': 'simulator'}
+CHAIN_NODES = ('guidance', 'position_control', 'attitude_control', 'mixer')
+# compose:=true: the chain's nodes of each plant are one control_chain process
+COMPOSED = {'sim': {'recorder', 'control_chain', 'simulator'},
+            'mavlink': {'recorder', 'control_chain', 'mavlink_bridge'}}
+# each condition of the launch file: the (plant, composed) runs that start its nodes
+CONDITIONS = {'sim': {('sim', False), ('sim', True)},
+              'mavlink': {('mavlink', False), ('mavlink', True)},
+              'sim_separate': {('sim', False)}, 'sim_composed': {('sim', True)},
+              'mavlink_separate': {('mavlink', False)},
+              'mavlink_composed': {('mavlink', True)}}
 
 
 def _arguments() -> dict:
@@ -57,13 +63,9 @@ def _dict_named(name: str) -> list[str]:
 
 
 def _declared(executable: str) -> set[str]:
-    if executable in GROUP:
-        groups = ['shared'] + ([GROUP[executable]] if GROUP[executable] else [])
-        return {s.name for g in groups for s in SCHEMA[g]} | {'use_sim_time'}
-    src = (REPO / 'quad_geometric_control' / 'ros' / f'{executable}_node.py').read_text()
-    found = set(re.findall(r"declare_parameter\(\s*'([\w.]+)'", src))
-    found |= set(re.findall(r"^\s*\('([\w.]+)',", src, re.M))      # PARAMETERS tables
-    return found | {'use_sim_time'}
+    """What the node (every node of control_chain) declares: core/params.py's schema."""
+    nodes = CHAIN_NODES if executable == 'control_chain' else (executable,)
+    return {name for n in nodes for name in node_specs(n)} | {'use_sim_time'}
 
 
 def test_arguments_are_those_of_bringup():
@@ -83,20 +85,29 @@ def test_arguments_are_those_of_bringup():
 
 def test_each_plant_starts_the_nodes_bringup_starts():
     calls = _node_calls()
-    plant = {'sim': set(), 'mavlink': set()}
+    runs = {(p, c): set() for p in ('sim', 'mavlink') for c in (False, True)}
     for exe, cond, _ in calls:
-        if cond in plant:
-            plant[cond].add(exe)
+        if cond in CONDITIONS:
+            for run in CONDITIONS[cond]:
+                runs[run].add(exe)
         elif exe == 'simulator':  # made by _simulator, an OpaqueFunction under plant:=sim
             assert cond == 'None'
             assert 'OpaqueFunction(function=_simulator, condition=sim)' in LAUNCH.read_text()
-            plant['sim'].add(exe)
+            runs['sim', False].add(exe)
+            runs['sim', True].add(exe)
         else:
-            assert exe == 'recorder' and cond.startswith("IfCondition(EqualsSubstitution(arg['record']")
-            plant['sim'].add(exe)
-            plant['mavlink'].add(exe)
-    assert plant['sim'] == SIM_GRAPH
-    assert plant['mavlink'] == MAVLINK_GRAPH
+            assert exe == 'recorder' and cond.startswith('IfCondition(recording')
+            for started in runs.values():
+                started.add(exe)
+    assert runs['sim', False] == SIM_GRAPH
+    assert runs['mavlink', False] == MAVLINK_GRAPH
+    assert runs['sim', True] == COMPOSED['sim']
+    assert runs['mavlink', True] == COMPOSED['mavlink']
+    # the conditions are what their names say
+    src = LAUNCH.read_text()
+    assert 'sim_composed = IfCondition(AndSubstitution(is_sim, composed))' in src
+    assert 'mavlink_separate = IfCondition(AndSubstitution(is_mavlink, NotSubstitution(' \
+        'composed)))' in src
     # every executable is one setup.py installs for ros2 run
     setup = (REPO / 'setup.py').read_text()
     for exe, _, _ in calls:
@@ -116,8 +127,10 @@ def test_every_parameter_passed_is_declared_by_its_node():
 def test_start_gate_is_bringups():
     src = LAUNCH.read_text()
     assert 'from quad_geometric_control.tools.bringup import start_gate' in src
-    # the launch's gate: the scenario's actuators and whether the recorder runs
+    # the launch's gate: the scenario's actuators, whether the recorder runs and whether
+    # the chain is composed
     assert ("start_gate(record=LaunchConfiguration('record').perform(context) == 'true', "
+            "compose=LaunchConfiguration('compose').perform(context) == 'true', "
             "ideal=ideal == 'ideal')") in ' '.join(src.split())
     # the gate counts every reader of the chain: 3 stages read odom, one reads each other
     # topic, and the recorder reads them all
@@ -132,6 +145,9 @@ def test_start_gate_is_bringups():
         'odom:4,reference:2,attitude_target:2,wrench_cmd:3,rotor_cmd:1')
     assert start_gate(False, ideal=True)['start_gate'] == (
         'odom:3,reference:1,attitude_target:1,wrench_cmd:2,rotor_cmd:0')
+    # composed: the process has one odom reader, the chain's own topics stay inside it
+    assert start_gate(True, compose=True)['start_gate'] == (
+        'odom:2,reference:1,attitude_target:1,wrench_cmd:1,rotor_cmd:2')
 
 
 def test_the_end_of_the_run_shuts_the_launch_down():

@@ -136,3 +136,14 @@ def tracking_metrics(t, b, b_d, max_lag_s: float = 1.0, lag_step_s: float = 0.00
     return {'rms_m': float(math.sqrt(np.mean(e ** 2))), 'max_m': float(e.max()),
             'lag_s': best_lag, 'rms_after_lag_m': best, 'samples': int(t.size),
             'duration_s': float(t[-1] - t[0])}
+
+
+def latency_stats(samples_ms) -> dict:
+    """``latency_median_ms``, ``latency_p99_ms`` and ``latency_max_ms`` of a sequence of
+    latencies in ms ({} when it is empty)."""
+    a = np.asarray(samples_ms, dtype=float)
+    if a.size == 0:
+        return {}
+    return {'latency_median_ms': float(np.median(a)),
+            'latency_p99_ms': float(np.percentile(a, 99)),
+            'latency_max_ms': float(a.max())}

@@ -166,7 +166,7 @@ def unit_quat_wxyz(w: float, x: float, y: float, z: float, name: str = 'quaterni
 
     Raises ValueError naming ``name`` when a component is not finite, the quaternion is
     zero, or its norm differs from 1 by more than ``tol`` (:data:`QUAT_NORM_TOL`). Used by
-    every conversion of odometry, attitude targets and waypoints (ros/conversions.py), by
+    every conversion of odometry, attitude targets and waypoints (ros/wire/conversions.py), by
     MAVLink telemetry (mavlink/setpoints.py) and by the initial attitude parameter.
     """
     n2 = w * w + x * x + y * y + z * z

@@ -1,7 +1,7 @@
 """Guidance node: waypoints / analytic plan → ``reference`` at every odometry stamp.
 
 Subscribes ``odom`` (nav_msgs/Odometry) and ``waypoints`` (nav_msgs/Path, latched).
-Publishes ``reference`` (MultiDOFJointTrajectory; see ros/conversions.py), ``planned_path``
+Publishes ``reference`` (MultiDOFJointTrajectory; see wire/conversions.py), ``planned_path``
 (nav_msgs/Path, the plan sampled for RViz/Foxglove) and ``waypoint_markers``
 (visualization_msgs/MarkerArray). The reference for stamp t_k is published when odom t_k
 arrives, so in lockstep every stage works on the same instant.
@@ -9,69 +9,77 @@ arrives, so in lockstep every stage works on the same instant.
 Guidance's only time is the odometry stamp (it never reads ``/clock``: one callback per
 step less, docs/performance.md): a Path that arrives before the first odometry is held
 and planned from the first odometry's time; ``planned_path`` carries the newest
-odometry stamp. With ``trajectory.start: first_odometry`` (``qgc-bringup --plant
-mavlink`` sets it) an analytic plan (helix, circle, lemniscate, hover) starts at the first
-odometry's time — t_start (and a finite t_end) shifted by it — so that on the wall clock
-of a real vehicle (epoch seconds) the helix starts where it does at t = 0 in simulation,
-not ~1.7e9 s into it. The default ``zero`` keeps t = 0 of the graph's clock as the origin
-(a guidance node restarted mid-flight continues the same plan).
+odometry stamp. ``trajectory.start``: ``zero`` keeps t = 0 of the graph's clock as the
+origin (a guidance node restarted mid-flight continues the same plan);
+``first_odometry`` starts an analytic plan (helix, circle, lemniscate, hover) at the
+first odometry's time, so that on the wall clock of a real vehicle (epoch seconds) the
+helix starts where it does at t = 0 in simulation; ``takeoff`` (``qgc-bringup --plant
+mavlink``) flies core/takeoff.py's climb and join once the bridge's ``offboard_state``
+says ``active``, and holds Paths until the takeoff is done.
 
-Paths are planned off the odometry callback, on core.guidance.Replanner's worker thread
-(issue 13: a large Path planned in the callback stalled the chain): converting the Path,
-planning it and building ``planned_path`` and the markers all happen there, while the
-current plan keeps answering odometry. The new plan takes over at its switch time, from
-the reference state there; what happened to each Path (in force, rejected and why,
-superseded) is logged from the odometry callback. A Path with more than
-``planning.max_poses`` poses is rejected at once.
+Paths are planned off the odometry callback, on core.guidance.Replanner's worker thread:
+the Path's CDR is decoded (wire/cdr.path), converted and planned there, and its
+``planned_path`` and markers built, while the current plan keeps answering odometry. The
+new plan takes over at its switch time; what happened to each Path (in force, rejected
+and why, superseded) is logged from the odometry callback. A Path with more than
+``planning.max_poses`` poses is rejected at once, before decoding.
 """
 from __future__ import annotations
 
+import sys
+
 import numpy as np
-from nav_msgs.msg import Odometry, Path
 from rclpy.serialization import serialize_message
-from std_msgs.msg import String
-from visualization_msgs.msg import Marker, MarkerArray
 
 from ..core.guidance import Guidance, Replanner, vehicle_accel_limit
 from ..core.params import geofence_from
 from ..core.takeoff import TakeoffJoin
 from ..core.trajectory import ANALYTIC_TYPES, trajectory_from_config
-from . import cdr
-from . import conversions as cv
-from . import qos
-from .node_base import QgcNode, StampCache, run_node
+from .params import QgcNode
+from .runtime import run_node, wall_now
+from .stamp_join import ODOM_TIMEOUT_S, InputWatch, StampCache, start_watchdog, take
+from .wire import cdr
+from .wire import conversions as cv
+from .wire import topics as T
 
 PLANNED_PATH_SAMPLES = 200
 ANALYTIC_PREVIEW_S = 10.0  # how much of an endless analytic plan planned_path shows
 
 
 class GuidanceNode(QgcNode):
+    # applied at run time (on_scenario_changed); the plan itself (trajectory.*, takeoff.*)
+    # is read at start: a new plan comes as a Path on ``waypoints``
+    LIVE = frozenset({'v_max', 'a_max', 'default_yaw', 'trajectory.order',
+                      'planning.max_poses', 'planning.merge_distance', 'planning.max_distance',
+                      'planning.lead_s', 'planning.timeout_s', 'geofence.enabled',
+                      'geofence.max_horizontal', 'geofence.altitude_min',
+                      'geofence.altitude_max'})
+
     def __init__(self, **kwargs):
-        super().__init__('guidance', 'guidance', reads_clock=False, **kwargs)
+        super().__init__('guidance', wall_clock=True, **kwargs)
         self.guidance = self._make_guidance()
         gd = self.scenario.guidance
         self.replanner = Replanner(self.guidance, gd['planning.lead_s'], gd['planning.timeout_s'],
-                                   prepare=self._prepare_plan)
+                                   prepare=lambda plan, _pts: self._plan_messages(
+                                       plan.trajectory, plan.trajectory.t_start, plan.waypoints))
         self._cache = StampCache()
         self._last_odom_ns: int | None = None
-        self._last_odom_wall: float | None = None
-        self._pending_path: bytes | None = None  # waypoints that came before any odom
-        self.pub_ref = self.create_publisher(cv.MultiDOFJointTrajectory, 'reference', qos.STATE)
-        self.pub_path = self.create_publisher(Path, 'planned_path', qos.LATCHED)
-        self.pub_markers = self.create_publisher(MarkerArray, 'waypoint_markers', qos.LATCHED)
-        self.create_subscription(Odometry, 'odom', self._on_odom, qos.STATE,
-                                 raw=True)   # CDR in and out: ros/cdr.py
-        self.create_subscription(Path, 'waypoints', self._on_waypoints, qos.LATCHED,
-                                 raw=True)   # decoded on the planning worker (cdr.path)
-        # trajectory.start takeoff: the bridge's state ('active' = the vehicle follows us)
+        self._pending_path: bytes | None = None   # waypoints that came before any odom
+        self.pub_ref = T.publisher(self, T.REFERENCE)
+        self.pub_path = T.publisher(self, T.PLANNED_PATH)
+        self.pub_markers = T.publisher(self, T.WAYPOINT_MARKERS)
+        self._decode_odom = T.ODOM.decode
+        T.subscription(self, T.ODOM, self._on_odom, raw=True)  # CDR in and out: wire/cdr.py
+        T.subscription(self, T.WAYPOINTS, self._on_waypoints, raw=True)  # decoded on the worker
+        self._takeoff_mode = gd['trajectory.start'] == 'takeoff'
         self.takeoff: TakeoffJoin | None = None
-        self._vehicle_active = False
+        self._vehicle_active = False    # the bridge's offboard_state: the vehicle follows us
         self._events_logged = 0
-        self._shift_logged = False
-        if self.scenario.guidance['trajectory.start'] == 'takeoff':
-            self.create_subscription(String, 'offboard_state', self._on_offboard_state,
-                                     qos.LATCHED)
-        self.start_watchdog(2.0, lambda: self._last_odom_wall, 'odom')
+        if self._takeoff_mode:
+            T.subscription(self, T.OFFBOARD_STATE, self._on_offboard_state)
+        self.watch_odom = InputWatch(self, T.ODOM.name, 2.0 * ODOM_TIMEOUT_S,
+                                     'publishing no reference until it returns')
+        start_watchdog(self, (self.watch_odom,))
         self._publish_plan(t0=0.0)
         self.get_logger().info(f'guidance ready: plan {self.scenario.trajectory["type"]}')
 
@@ -82,20 +90,23 @@ class GuidanceNode(QgcNode):
             cfg['t_start'] = float(cfg.get('t_start', 0.0)) + t0
             if 't_end' in cfg:
                 cfg['t_end'] = float(cfg['t_end']) + t0
-        traj = trajectory_from_config(cfg)
         sc = self.scenario
         a_vehicle = vehicle_accel_limit(sc.position.f_max, sc.vehicle.mass, sc.vehicle.g)
-        return Guidance(traj, gd['v_max'], gd['a_max'], gd['default_yaw'],
-                        gd['trajectory.order'], a_vehicle=a_vehicle,
-                        merge_m=gd['planning.merge_distance'],
-                        max_distance_m=gd['planning.max_distance'],
-                        max_poses=int(gd['planning.max_poses']), geofence=geofence_from(gd))
+        g = Guidance(trajectory_from_config(cfg), gd['v_max'], gd['a_max'], gd['default_yaw'],
+                     gd['trajectory.order'], a_vehicle=a_vehicle)
+        self._set_limits(g)
+        return g
 
-    def on_scenario_changed(self) -> None:
-        gd, g = self.scenario.guidance, self.guidance
-        g.v_max, g.a_max = gd['v_max'], gd['a_max']
+    def _set_limits(self, g: Guidance) -> None:
+        gd = self.scenario.guidance
+        g.v_max, g.a_max, g.default_yaw = gd['v_max'], gd['a_max'], gd['default_yaw']
+        g.order = gd['trajectory.order']
         g.merge_m, g.max_distance_m = gd['planning.merge_distance'], gd['planning.max_distance']
         g.max_poses, g.geofence = int(gd['planning.max_poses']), geofence_from(gd)
+
+    def on_scenario_changed(self) -> None:
+        gd = self.scenario.guidance
+        self._set_limits(self.guidance)
         self.replanner.lead_s, self.replanner.timeout_s = (gd['planning.lead_s'],
                                                            gd['planning.timeout_s'])
 
@@ -104,64 +115,63 @@ class GuidanceNode(QgcNode):
         return super().destroy_node()
 
     # -- callbacks ----------------------------------------------------------------------
-    def _on_offboard_state(self, msg: String) -> None:
+    def _on_offboard_state(self, msg) -> None:
         active = msg.data == 'active'
         if active != self._vehicle_active:
             self.get_logger().info(f'vehicle {"follows" if active else "does not follow"} '
                                    f'our setpoints (bridge: {msg.data})')
         self._vehicle_active = active
 
-    def _start_takeoff(self) -> None:
-        sc = self.scenario
-        gd = sc.guidance
-        self.takeoff = TakeoffJoin(trajectory_from_config(dict(sc.trajectory)), gd['v_max'],
-                                   self.guidance.a_limit, min_height=gd['takeoff.min_height'],
-                                   horizon_s=gd['takeoff.horizon_s'], join_s=gd['takeoff.join_s'])
-        self.guidance.trajectory = self.takeoff
-
     def _on_odom(self, raw: bytes) -> None:
-        # the plan is open loop (only the stamp counts), except for the takeoff
-        convert = (lambda m: None) if self.takeoff is None and \
-            self.scenario.guidance['trajectory.start'] != 'takeoff' else cv.state_from_odom
-        got = self.take(raw, cdr.odometry, convert, 'odom')
+        # the plan is open loop (only the stamp counts), except during a takeoff
+        got = take(self, raw, self._decode_odom,
+                   cv.state_from_odom if self._takeoff_mode else (lambda m: None), T.ODOM.name)
         if got is None:
             return
-        t_ns = got[0]
-        if self.scenario.guidance['trajectory.start'] == 'takeoff' and got[1] is not None:
-            if self.takeoff is None and self.guidance.plans == 1:
-                self._start_takeoff()
-            if self.guidance.trajectory is self.takeoff:
-                self.takeoff.update(cv.ns_to_s(t_ns), got[1].b, got[1].v, self._vehicle_active)
-                if self.takeoff.shift_reason and not self._shift_logged:
-                    self.get_logger().warning(f'takeoff: {self.takeoff.shift_reason}')
-                    self._shift_logged = True
-                for _, what in self.takeoff.events[self._events_logged:]:
-                    self.get_logger().info(f'takeoff: {what}')
-                self._events_logged = len(self.takeoff.events)
-        self._last_odom_wall = self.wall_now()
-        cached = self._cache.hit(t_ns)
+        t_ns, state = got
+        self.watch_odom.seen(wall_now())
+        if self._takeoff_mode and state is not None:
+            self._fly_takeoff(cv.ns_to_s(t_ns), state)
         if self._last_odom_ns is None and self.guidance.plans == 1 \
                 and self.scenario.guidance['trajectory.start'] == 'first_odometry' \
                 and self.scenario.trajectory['type'] in ANALYTIC_TYPES:
             t0 = cv.ns_to_s(t_ns)
-            self.guidance = self._make_guidance(t0)
-            self.replanner.guidance = self.guidance
+            self.guidance = self.replanner.guidance = self._make_guidance(t0)
             self.get_logger().info(f'{self.scenario.trajectory["type"]} plan starts at the '
                                    f'first odometry, t = {t0:.3f} s')
             self._publish_plan(t0=t0)
-        events = ()
+        cached, events = self._cache.hit(t_ns), ()
         if cached is None:
             self._last_odom_ns = t_ns
             events = self.replanner.step(cv.ns_to_s(t_ns))   # a new plan may take over
-            ref = self.guidance.sample(cv.ns_to_s(t_ns))
-            cached = cdr.reference(ref, t_ns)
+            cached = cdr.reference(self.guidance.sample(cv.ns_to_s(t_ns)), t_ns)
             self._cache.store(t_ns, cached)
         self.pub_ref.publish(cached)
         for event in events:                                  # after the reference is out
             self._log_event(event)
         if self._pending_path is not None and not self._taking_off():
-            msg, self._pending_path = self._pending_path, None
-            self._on_waypoints(msg)
+            raw_path, self._pending_path = self._pending_path, None
+            self._on_waypoints(raw_path)
+
+    def _fly_takeoff(self, t: float, state) -> None:
+        """trajectory.start takeoff: start it at the first odometry, feed it the vehicle's
+        state, log what it did (core/takeoff.py decides)."""
+        if self.takeoff is None and self.guidance.plans == 1:
+            sc, gd = self.scenario, self.scenario.guidance
+            self.takeoff = TakeoffJoin(trajectory_from_config(dict(sc.trajectory)), gd['v_max'],
+                                       self.guidance.a_limit, min_height=gd['takeoff.min_height'],
+                                       horizon_s=gd['takeoff.horizon_s'],
+                                       join_s=gd['takeoff.join_s'])
+            self.guidance.trajectory = self.takeoff
+            self.takeoff.update(t, state.b, state.v, self._vehicle_active)   # places it
+            if self.takeoff.shift_reason:
+                self.get_logger().warning(f'takeoff: {self.takeoff.shift_reason}')
+        elif self.takeoff is not None and self.guidance.trajectory is self.takeoff:
+            self.takeoff.update(t, state.b, state.v, self._vehicle_active)
+        if self.takeoff is not None:
+            for _, what in self.takeoff.events[self._events_logged:]:
+                self.get_logger().info(f'takeoff: {what}')
+            self._events_logged = len(self.takeoff.events)
 
     def _taking_off(self) -> bool:
         return (self.takeoff is not None and self.guidance.trajectory is self.takeoff
@@ -198,11 +208,9 @@ class GuidanceNode(QgcNode):
         if event.kind == 'rejected':
             log.error(f'waypoints rejected, current plan keeps flying: {event.message}')
             return
-        if event.kind == 'retrying':
-            log.warning(f'waypoints #{event.request} {event.message}')
-            return
-        if event.kind == 'superseded':
-            log.info(f'waypoints #{event.request} {event.message}')
+        if event.kind in ('retrying', 'superseded'):
+            (log.warning if event.kind == 'retrying' else log.info)(
+                f'waypoints #{event.request} {event.message}')
             return
         traj = event.plan.trajectory
         log.info(f'new plan #{self.guidance.plans}: {len(event.plan.waypoints)} waypoints, '
@@ -217,35 +225,18 @@ class GuidanceNode(QgcNode):
         self.pub_path.publish(path)
         self.pub_markers.publish(markers)
 
-    def _prepare_plan(self, plan, points_ned):
-        """On the replanner's worker: the plan's planned_path and markers."""
-        return self._plan_messages(plan.trajectory, plan.trajectory.t_start, plan.waypoints)
-
     # -- visualisation ------------------------------------------------------------------
-    def _publish_plan(self, t0: float, waypoints=None) -> None:
-        path, markers = self._plan_messages(self.guidance.trajectory, t0, waypoints)
+    def _publish_plan(self, t0: float) -> None:
+        path, markers = self._plan_messages(self.guidance.trajectory, t0)
         self.pub_path.publish(path)
         self.pub_markers.publish(markers)
 
-    def _plan_messages(self, traj, t0: float, waypoints=None):
+    def _plan_messages(self, traj, t0: float, waypoints=()):
         """(planned_path, waypoint_markers) of a plan from t0 on."""
         t_end = traj.t_end if np.isfinite(traj.t_end) else t0 + ANALYTIC_PREVIEW_S
-        ts = np.linspace(max(t0, traj.t_start), t_end, PLANNED_PATH_SAMPLES)
-        s = traj.sample_many(ts)
-        stamp = self._last_odom_ns or 0
-        path = cv.path_msg(s['b'], stamp_ns_=stamp)
-        markers = MarkerArray()
-        for i, p in enumerate([] if waypoints is None else waypoints):
-            m = Marker()
-            m.header.frame_id = cv.WORLD_FRAME
-            m.ns, m.id, m.type, m.action = 'waypoints', i, Marker.SPHERE, Marker.ADD
-            e = cv.frames.enu_from_ned(p)
-            m.pose.position.x, m.pose.position.y, m.pose.position.z = map(float, e)
-            m.pose.orientation.w = 1.0
-            m.scale.x = m.scale.y = m.scale.z = 0.1
-            m.color.g, m.color.a = 1.0, 1.0
-            markers.markers.append(m)
-        return path, markers
+        s = traj.sample_many(np.linspace(max(t0, traj.t_start), t_end, PLANNED_PATH_SAMPLES))
+        return (cv.path_msg(s['b'], stamp_ns_=self._last_odom_ns or 0),
+                cv.waypoint_markers(waypoints))
 
 
 def main(args=None):
@@ -253,4 +244,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -2,34 +2,44 @@
 
 Subscribes ``wrench_cmd`` (WrenchStamped, base_link FLU); publishes ``rotor_cmd``
 (sensor_msgs/JointState: rotor_1..rotor_4, velocity = ω̄_i rad/s, effort = rotor thrust
-k_f ω̄_i² N) with the same stamp. Logs (throttled) when the command had to be saturated.
+k_f ω̄_i² N) with the same stamp. Logs (throttled) when the command had to be saturated,
+and when ``wrench_cmd`` stops for ``input_timeout_s``: the mixer has no state of its own
+to hold (no attitude), so it can only say so — in lockstep the simulator then waits, in
+free-running mode it holds the last rotor command (and logs that too), a PX4 would fail
+safe.
 """
 from __future__ import annotations
 
-from geometry_msgs.msg import WrenchStamped
-from sensor_msgs.msg import JointState
+import sys
 
 from ..core.laws.mixer import FastMixer
-from . import cdr
-from . import conversions as cv
-from . import qos
-from .node_base import LogThrottle, QgcNode, run_node
+from .params import QgcNode
+from .runtime import LogThrottle, run_node, wall_now
+from .stamp_join import InputWatch, start_watchdog, take
+from .wire import cdr
+from .wire import conversions as cv
+from .wire import topics as T
 
 
 class MixerNode(QgcNode):
     def __init__(self, **kwargs):
-        super().__init__('mixer', None, reads_clock=False, **kwargs)
+        super().__init__('mixer', wall_clock=True, **kwargs)
         self.mixer = FastMixer(self.scenario.vehicle.rotor)
         self.saturated_count = 0
         self._saturation_log = LogThrottle(2.0)
-        self.pub = self.create_publisher(JointState, 'rotor_cmd', qos.STATE)
-        self.create_subscription(WrenchStamped, 'wrench_cmd', self._on_wrench, qos.STATE,
-                                 raw=True)   # CDR in and out: ros/cdr.py
+        self.pub = T.publisher(self, T.ROTOR_CMD)
+        self._decode = T.WRENCH_CMD.decode
+        T.subscription(self, T.WRENCH_CMD, self._on_wrench, raw=True)  # CDR in and out
+        self.watch = InputWatch(self, T.WRENCH_CMD.name,
+                                self.scenario.flat['shared']['input_timeout_s'],
+                                'no rotor command to give until it returns')
+        start_watchdog(self, (self.watch,))
 
     def _on_wrench(self, raw: bytes) -> None:
-        got = self.take(raw, cdr.wrench_stamped, cv.wrench_from_msg, 'wrench_cmd')
+        got = take(self, raw, self._decode, cv.wrench_from_msg, T.WRENCH_CMD.name)
         if got is None:
             return
+        self.watch.seen(wall_now())
         t_ns, (f, tau) = got
         res = self.mixer.mix(f, tau)
         if res.saturated:
@@ -48,4 +58,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -10,7 +10,7 @@ NED/FRD, SI), one row per control instant t_k: the distinct ``odom`` header stam
 which every stage answered (reference, attitude_target, wrench_cmd, rotor_cmd carry the
 same stamp in lockstep). Re-published duplicates of a stamp are dropped (the first copy
 is kept; copies whose contents differ are counted). Messages are deserialised with rclpy's own
-classes and converted with ``ros/conversions.py``; Φ and ω from ``core.laws.attitude
+classes and converted with ``ros/wire/conversions.py``; Φ and ω from ``core.laws.attitude
 .attitude_errors`` and ``core.so3.principal_angle``; the produced wrench K ω̄² and the
 unsaturated K⁻¹[f, τ] from ``core.laws.mixer.Mixer`` — hence the vehicle parameters come from a
 scenario file (``--scenario``; default the package's ``config/paper_helix.yaml``).
@@ -170,7 +170,7 @@ def _scan_sqlite(path: Path, file: Path) -> BagContents:
 def recover_bag(src, dst=None, storage: str | None = None) -> Path:
     """Rewrite a bag (typically one a killed recorder left) as a complete new bag at
     ``dst`` (default ``<src>_recovered``): index, footer, metadata.yaml. Returns dst."""
-    from ..ros.recorder_node import BagSink
+    from ..ros.bag import BagSink
     contents = read_bag(src)
     dst = Path(dst) if dst is not None else Path(str(contents.path) + '_recovered')
     sink = BagSink(dst, storage or contents.storage)
@@ -202,8 +202,9 @@ def _namespace(contents: BagContents, namespace: str | None) -> str:
     if namespace is not None:
         ns = '/' + namespace.strip('/')
         return '' if ns == '/' else ns
+    from ..ros.wire import topics as T
     cands = sorted(t.rsplit('/', 1)[0] for t, bt in contents.topics.items()
-                   if t.endswith('/odom') and bt.msgtype == 'nav_msgs/msg/Odometry')
+                   if t.endswith('/' + T.ODOM.name) and bt.msgtype == T.ODOM.type_name)
     if len(cands) != 1:
         raise AnalysisError(f'{contents.path}: {"no" if not cands else "several"} odom topics '
                             f'({[c + "/odom" for c in cands]}); name one with --namespace')
@@ -224,8 +225,8 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
     from ..core.laws.mixer import Mixer
     from ..core.plant.vehicle import Plant
     from ..core.so3 import principal_angle
-    from ..ros import conversions as cv
-    from ..ros.recorder_node import message_class
+    from ..ros.wire import conversions as cv
+    from ..ros.wire import topics as T
 
     from ..core.laws.position import thrust_magnitude
 
@@ -239,7 +240,7 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
         topic = f'{ns}/{name}'
         if topic not in contents.topics:
             raise AnalysisError(f'{contents.path}: topic {topic} is not in the bag')
-        cls = message_class(contents.topics[topic].msgtype)
+        cls = T.message_class(contents.topics[topic].msgtype)
         by_stamp: dict[int, tuple] = {}
         n = diff = 0
         for m in contents.on(topic):
@@ -307,7 +308,7 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
         'duplicates_dropped': {t: raw_counts[t] - len(first[n])
                                for n, t in ((n, f'{ns}/{n}') for n in chain)},
         'duplicates_differing': differing,
-        'odom_stamps_incomplete': len(first['odom']) - N1,
+        'odom_stamps_incomplete': len(first[T.ODOM.name]) - N1,
         'stamp_step_s': float(np.median(dt)) if dt.size else None,
         'waypoints_ned': _waypoints(contents, ns),
     }
@@ -324,15 +325,16 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
 
 def _waypoints(contents: BagContents, ns: str):
     """NED waypoints of the last ``waypoints`` Path in the bag, or None."""
-    from nav_msgs.msg import Path as PathMsg
     from rclpy.serialization import deserialize_message
 
-    from ..ros import conversions as cv
-    msgs = contents.on(f'{ns}/waypoints')
+    from ..ros.wire import conversions as cv
+    from ..ros.wire import topics as T
+    msgs = contents.on(f'{ns}/{T.WAYPOINTS.name}')
     if not msgs:
         return None
     try:
-        pts, _, _ = cv.waypoints_from_path(deserialize_message(msgs[-1].raw, PathMsg))
+        pts, _, _ = cv.waypoints_from_path(deserialize_message(msgs[-1].raw,
+                                                               T.WAYPOINTS.msg_type))
     except cv.MessageError:
         return None
     return pts

@@ -43,7 +43,10 @@ NODE_MODULES = {
     'simulator': 'quad_geometric_control.ros.simulator_node',
     'recorder': 'quad_geometric_control.ros.recorder_node',
     'mavlink_bridge': 'quad_geometric_control.ros.mavlink_bridge_node',
+    'control_chain': 'quad_geometric_control.ros.control_chain',   # composed mode
 }
+# the nodes the composed process (ros/control_chain.py) can hold, in chain order
+CHAIN_NODES = ('guidance', 'position_control', 'attitude_control', 'mixer')
 VEHICLE_MODULE = 'quad_geometric_control.sim.vehicle_endpoint'
 STOP_GRACE_S = 10.0
 POLL_S = 0.05
@@ -83,32 +86,41 @@ class Proc:
 
 
 def node_command(name: str, scenario: str, namespace: str, params: dict,
-                 override_dir: Path | None = None) -> list:
-    """The command line of one node: ``python -m MODULE --ros-args --params-file ...``.
+                 override_dir: Path | None = None, composed: list | None = None) -> list:
+    """The command line of one node: ``python -m MODULE --ros-args --params-file ...``,
+    or with ``composed`` (node names) of the composed chain, ``name`` =
+    ``'control_chain'`` (``params`` then maps each node name to its overrides).
 
     ``params`` override the scenario. They go in a second parameter file under the key
     ``/**/<name>`` (written into ``override_dir``): ``-p name:=value`` would lose against
     the scenario's node-specific block, and a node-specific ``-p`` does not follow a
     namespace.
     """
-    cmd = [sys.executable, '-m', NODE_MODULES[name], '--ros-args', '--params-file',
-           str(scenario)]
-    if params:
+    cmd = [sys.executable, '-m', NODE_MODULES[name]]
+    if composed is not None:
+        cmd += ['--nodes', ','.join(composed)]
+    cmd += ['--ros-args', '--params-file', str(scenario)]
+    by_node = {n: p for n, p in (params.items() if composed is not None
+                                 else [(name, params)]) if p}
+    if by_node:
         if override_dir is None:
             raise ValueError('override_dir is needed to pass parameters')
         path = write_override_file(Path(override_dir) / f'{name}{namespace.replace("/", "_")}'
-                                   '.params.yaml', name, params)
+                                   '.params.yaml', by_node)
         cmd += ['--params-file', str(path)]
     if namespace:
         cmd += ['-r', f'__ns:={namespace}']
     return cmd
 
 
-def write_override_file(path: Path, node_name: str, params: dict) -> Path:
-    """A ROS 2 parameter file holding ``params`` for ``/**/node_name``."""
+def write_override_file(path: Path, params_by_node: dict) -> Path:
+    """A ROS 2 parameter file holding, for each node name, its parameters under
+    ``/**/<node name>`` (``core/param_yaml.py``: rcl reads back the same values and
+    types)."""
     from ..core.param_yaml import dump_ros_params
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(dump_ros_params({f'/**/{node_name}': params}))
+    path.write_text(dump_ros_params({f'/**/{node_name}': params
+                                     for node_name, params in params_by_node.items()}))
     return path
 
 
@@ -186,17 +198,21 @@ class Supervisor:
                 p.popen.wait()
 
 
-def start_gate(record: bool, extra_odom: int = 0, ideal: bool = False) -> dict:
+def start_gate(record: bool, compose: bool = False, extra_odom: int = 0,
+               ideal: bool = False) -> dict:
     """The simulator's ``start_gate`` and ``start_settle_s`` for the sim-plant graph: it
     leaves t_0 only when every stage (and the recorder, if ``record``) subscribes to its
     inputs (odom: guidance, position_control, attitude_control; one reader of each other
-    chain topic, and the simulator's own input: rotor_cmd, or wrench_cmd with ``ideal``
-    actuators, core/plant), then waits ``start_settle_s`` for the rest of the discovery.
-    Used by bring-up and launch/helix.launch.py."""
+    chain topic; composed: one odom reader for the process, the chain's own topics
+    delivered inside it, ros/local_bus.py) and the simulator's own input (rotor_cmd, or
+    wrench_cmd with ``ideal`` actuators, core/plant), then waits ``start_settle_s`` for
+    the rest of the discovery. Used by bring-up and launch/helix.launch.py."""
     rec = 1 if record else 0
     sim_in = 1 if ideal else 0
-    gate = (f'odom:{3 + rec + extra_odom},reference:{1 + rec},attitude_target:{1 + rec},'
-            f'wrench_cmd:{1 + rec + sim_in},rotor_cmd:{rec + 1 - sim_in}')
+    odom, inner = (1, 0) if compose else (3, 1)
+    gate = (f'odom:{odom + rec + extra_odom},reference:{inner + rec},'
+            f'attitude_target:{inner + rec},wrench_cmd:{inner + rec + sim_in},'
+            f'rotor_cmd:{rec + 1 - sim_in}')
     return {'start_gate': gate, 'start_settle_s': 1.0 if rec else 0.0}
 
 
@@ -215,24 +231,20 @@ def mavlink_bridge_params(args, sc, out: Path) -> dict:
               # a flight: the plan on the vehicle's clock, the hover thrust estimated
               'odom_clock': 'vehicle', 'hover_thrust_estimate': True,
               'duration': float(args.duration if args.duration is not None else sc.sim.T),
-              'stats_file': str((out / 'bridge_stats.json').resolve()),
-              'vehicle.mass': float(sc.vehicle.mass), 'vehicle.gravity': float(sc.vehicle.g)}
+              'stats_file': str((out / 'bridge_stats.json').resolve())}
     if args.bridge_mode:
         params['mode'] = args.bridge_mode
     return params
 
 
-def vehicle_command(port: int, sc, scenario_path, actuators: str = 'ideal') -> list:
+def vehicle_command(port: int, sc, actuators: str = 'ideal') -> list:
     """The PX4-like test vehicle (sim/vehicle_endpoint.py) sending to our port, with
     the mass and the thrust model the scenario gives the bridge (so that the bridge's
     normalised thrust means the same force to the vehicle). ``actuators``: ``'ideal'``
     (the vehicle's default: its PX4-like inner loop's wrench is applied exactly) or
     ``'scenario'`` (the scenario's ``vehicle.actuators``, rotor constants and limits, motor
     time constant and rate limit: the core mixer and rotor model inside the vehicle)."""
-    from ..core.params import read_param_file
-    from ..ros.mavlink_bridge_node import PARAMETERS
-    bridge = {n: d for n, d, _, _ in PARAMETERS}
-    bridge.update(read_param_file(scenario_path).get('mavlink_bridge', {}))
+    bridge = sc.flat['mavlink_bridge']     # the schema's defaults and the scenario's block
     m, g = float(sc.vehicle.mass), float(sc.vehicle.g)
     hover = (float(bridge['hover_thrust']) if bridge['thrust_model'] == 'hover'
              else m * g / float(bridge['thrust_max_N']))
@@ -261,6 +273,9 @@ def main(argv=None) -> int:
     ap.add_argument('--no-record', action='store_true', help='do not record a bag')
     ap.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     ap.add_argument('--respawn', action='store_true', help='restart a node that dies')
+    ap.add_argument('--compose', action='store_true',
+                    help='run guidance, position_control, attitude_control and mixer as nodes '
+                         'of one process on one executor (ros/control_chain.py), not four')
     ap.add_argument('--domain-id', type=int, default=None, help='ROS_DOMAIN_ID for the graph')
     ap.add_argument('--timeout', type=float, default=None, help='wall-clock limit [s]')
     ap.add_argument('--mavlink-port', type=int, default=14540,
@@ -308,7 +323,7 @@ def main(argv=None) -> int:
     if args.duration is not None:
         sim_params['duration'] = float(args.duration)
     # Leave t_0 only when every stage (and the recorder) subscribes to its inputs.
-    sim_params.update(start_gate(record=not args.no_record,
+    sim_params.update(start_gate(record=not args.no_record, compose=args.compose,
                                  extra_odom=args.extra_odom_subscribers,
                                  ideal=sc.vehicle.actuators == 'ideal'))
     if args.plant == 'sim':
@@ -326,6 +341,7 @@ def main(argv=None) -> int:
             print(f'qgc-bringup: {message}', file=sys.stderr)
             return 2
     procs = []
+    by_node = {}
     for n in names:
         params = {}
         if n == 'simulator':
@@ -338,11 +354,21 @@ def main(argv=None) -> int:
                 params['trajectory.start'] = 'takeoff'
         if n == 'mavlink_bridge':
             params.update(mavlink_bridge_params(args, sc, out))
-        procs.append(Proc(n, node_command(n, args.scenario, args.namespace, params,
-                                          override_dir=out / 'params'),
-                          out / 'logs' / f'{n}.log', env))
+        by_node[n] = params
+    chain = [n for n in names if n in CHAIN_NODES] if args.compose else []
+    for n in names:
+        if n in chain:
+            if n != chain[0]:
+                continue
+            n, cmd = 'control_chain', node_command('control_chain', args.scenario,
+                                                   args.namespace, {c: by_node[c] for c in chain},
+                                                   override_dir=out / 'params', composed=chain)
+        else:
+            cmd = node_command(n, args.scenario, args.namespace, by_node[n],
+                               override_dir=out / 'params')
+        procs.append(Proc(n, cmd, out / 'logs' / f'{n}.log', env))
     if args.plant == 'mavlink' and not args.external_vehicle:
-        procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc, args.scenario,
+        procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc,
                                                      args.vehicle_actuators),
                           out / 'logs' / 'vehicle.log', env))
 

@@ -26,16 +26,17 @@ import math
 from types import SimpleNamespace
 
 import numpy as np
-from builtin_interfaces.msg import Duration, Time
+from builtin_interfaces.msg import Time
 from geometry_msgs.msg import (Point, Pose, PoseStamped, Quaternion, Transform, Twist,
-                               Vector3, WrenchStamped)
+                               WrenchStamped)
 from nav_msgs.msg import Odometry, Path
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
+from visualization_msgs.msg import Marker, MarkerArray
 
-from ..core import frames
-from ..core.so3 import quat_wxyz_from_elements, unit_quat_wxyz
-from ..core.types import AttitudeTarget, FlatOutput, RigidBodyState
+from ...core import frames
+from ...core.so3 import quat_wxyz_from_elements, unit_quat_wxyz
+from ...core.types import AttitudeTarget, FlatOutput, RigidBodyState
 
 WORLD_FRAME = 'map'
 BODY_FRAME = 'base_link'
@@ -355,6 +356,22 @@ def path_msg(points_ned, t_ns_list=None, yaws_ned=None, stamp_ns_=0,
         ps.pose.orientation = yaw_quat_enu(yaw_enu)
         msg.poses.append(ps)
     return msg
+
+
+def waypoint_markers(points_ned, frame_id: str = WORLD_FRAME) -> MarkerArray:
+    """visualization_msgs/MarkerArray: a green 0.1 m sphere at each NED waypoint (ENU)."""
+    markers = MarkerArray()
+    for i, p in enumerate(np.asarray(points_ned, dtype=float).reshape(-1, 3)):
+        m = Marker()
+        m.header.frame_id = frame_id
+        m.ns, m.id, m.type, m.action = 'waypoints', i, Marker.SPHERE, Marker.ADD
+        e = frames.enu_from_ned(p)
+        m.pose.position.x, m.pose.position.y, m.pose.position.z = map(float, e)
+        m.pose.orientation.w = 1.0
+        m.scale.x = m.scale.y = m.scale.z = 0.1
+        m.color.g, m.color.a = 1.0, 1.0
+        markers.markers.append(m)
+    return markers
 
 
 def waypoints_from_path(msg: Path, frame_id: str = WORLD_FRAME):
