@@ -186,7 +186,7 @@ def test_waypoint_flight_replan_and_rejection(tmp_path, domain):
     refs = [probe.ref[s] for s in stamps]
     # reference continuity across both replans: position, velocity, acceleration change by
     # no more than what one step of bounded jerk allows (between consecutive steps: the
-    # writer keeps its last 10 samples (qos.STATE) and the probe is not in the lockstep
+    # writer keeps its last 100 samples (qos.STATE) and the probe is not in the lockstep
     # loop, so a loaded probe can miss some; a difference across a gap is not one step's)
     v = np.array([r.v for r in refs])
     a = np.array([r.a for r in refs])

@@ -55,8 +55,8 @@ def _publish_waypoints(domain: int, namespace: str, points_ned, wait_s: float = 
     import rclpy
     from rclpy.context import Context
 
-    from ..ros import conversions as cv
-    from ..ros import qos
+    from ..ros.wire import conversions as cv
+    from ..ros.wire import qos
 
     ctx = Context()
     rclpy.init(context=ctx, domain_id=domain)

@@ -1,8 +1,15 @@
 """The QoS profiles of the graph, named once (STYLE habit 5).
 
 * ``STATE`` — what the graph publishes on odom, reference, attitude_target, wrench_cmd,
-  rotor_cmd: reliable, so that a reliable reader (the recorder) loses nothing; a short
-  history so a slow subscriber does not stall the publisher.
+  rotor_cmd: reliable, so that a reliable reader (the recorder) loses nothing. A reliable
+  KEEP_LAST writer drops a sample a reader has not acknowledged once ``depth`` newer ones
+  are written, so the depth is the longest stall of a reader it rides out: 100 samples,
+  1 s at 100 Hz (measured: a 10-minute free-running soak at a load of 7–12 with depth 10
+  lost 47 of 58,910 ``reference`` samples in the bag that another reader received). A
+  writer never blocks on it; the stages' own readers keep their short histories
+  (``STATE_INPUT``, ``STATE_HOP``), so nothing works through a backlog.
+* ``STATE_HOP`` — our subscriptions to the chain's inner hops (reference, wrench_cmd,
+  rotor_cmd): reliable, depth 10.
 * ``STATE_INPUT`` — our subscriptions to ``odom`` and ``attitude_target``, the two inputs
   that may come from outside the graph (odometry from MAVROS or a PX4 bridge, sensor-data
   QoS; a target from another position controller): best effort, which matches reliable
@@ -14,8 +21,7 @@
   the newest sample — in lockstep there is never more than one new, in free-running mode
   an older one is stale, and a backlog of ten would add up to ten steps to the chain's
   latency when a stage falls behind (measured on the loaded 2-core machine: the composed
-  chain's median went from 2–40 ms to 1.9–7.6 ms). The chain's inner hops (reference,
-  wrench_cmd, rotor_cmd) stay reliable, depth 10.
+  chain's median went from 2–40 ms to 1.9–7.6 ms).
 * ``LATCHED`` — waypoints, planned_path, markers: reliable + transient local, so a
   late-joining guidance node (or RViz) still gets the last plan. ``ros2 topic pub``
   needs ``--qos-durability transient_local --qos-reliability reliable`` to match.
@@ -32,7 +38,8 @@ def _keep_last(depth: int, reliability=ReliabilityPolicy.RELIABLE,
                       durability=durability)
 
 
-STATE = _keep_last(10)
+STATE = _keep_last(100)
+STATE_HOP = _keep_last(10)
 STATE_INPUT = _keep_last(1, ReliabilityPolicy.BEST_EFFORT)
 LATCHED = _keep_last(1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # Subscriptions of observers that must see every message (test probes, tools): a deep

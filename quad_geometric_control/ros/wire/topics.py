@@ -48,11 +48,12 @@ def message_class(type_name: str):
 
 
 ODOM = Topic('odom', 'nav_msgs/msg/Odometry', Q.STATE, Q.STATE_INPUT)
-REFERENCE = Topic('reference', 'trajectory_msgs/msg/MultiDOFJointTrajectory', Q.STATE)
+REFERENCE = Topic('reference', 'trajectory_msgs/msg/MultiDOFJointTrajectory', Q.STATE,
+                  Q.STATE_HOP)
 ATTITUDE_TARGET = Topic('attitude_target', 'trajectory_msgs/msg/MultiDOFJointTrajectory',
                         Q.STATE, Q.STATE_INPUT)
-WRENCH_CMD = Topic('wrench_cmd', 'geometry_msgs/msg/WrenchStamped', Q.STATE)
-ROTOR_CMD = Topic('rotor_cmd', 'sensor_msgs/msg/JointState', Q.STATE)
+WRENCH_CMD = Topic('wrench_cmd', 'geometry_msgs/msg/WrenchStamped', Q.STATE, Q.STATE_HOP)
+ROTOR_CMD = Topic('rotor_cmd', 'sensor_msgs/msg/JointState', Q.STATE, Q.STATE_HOP)
 WAYPOINTS = Topic('waypoints', 'nav_msgs/msg/Path', Q.LATCHED)
 PLANNED_PATH = Topic('planned_path', 'nav_msgs/msg/Path', Q.LATCHED)
 WAYPOINT_MARKERS = Topic('waypoint_markers', 'visualization_msgs/msg/MarkerArray', Q.LATCHED)
