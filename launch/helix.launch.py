@@ -112,7 +112,8 @@ def generate_launch_description():
                for name, (default, text, choices) in ARGUMENTS.items()]
     actions += [
         _node('recorder', IfCondition(recording),
-              {'output_dir': arg['bag_dir'], 'storage': arg['storage']}),
+              {'output_dir': arg['bag_dir'], 'storage': arg['storage'],
+               'scenario_file': arg['scenario']}),
         _node('guidance', sim_separate),
         _node('guidance', mavlink_separate, wall_clock, takeoff),
         _node('position_control', sim_separate),

@@ -186,3 +186,10 @@ def test_waypoint_flight_through_bridge_to_the_test_vehicle(tmp_path, mode):
     info = json.loads((tmp_path / 'whole' / 'bag_info.json').read_text())
     assert info['window'] == 'offboard_state active'
     assert whole['T_s'] == pytest.approx(FLIGHT_S, abs=3.0)
+    # the bag describes itself: bring-up had the recorder write the scenario file into it,
+    # and the analysis without --scenario uses that one (the same figures as above)
+    own = analyze_bag(out / 'bag', tmp_path / 'own', window=(t_start, t_end), plots=False)
+    assert json.loads((tmp_path / 'own' / 'bag_info.json').read_text())['scenario'] == \
+        'recorded in the bag'
+    assert (tmp_path / 'own' / 'scenario.yaml').read_text() == SCENARIO.read_text()
+    assert own['rms_position_error_m'] == metrics['rms_position_error_m']

@@ -323,6 +323,9 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('discovery_period_s', 0.5, 'look for publishers of not-yet-typed topics every '
            '(wall)', 's', True, 1e-3),
         _S('min_free_mb', 16.0, 'refuse to start with less free disk space', 'MB', True, 0.0),
+        _S('scenario_file', '', "a parameter file recorded into the bag as its first message, "
+           "on 'scenario' (std_msgs/String, the file's text): qgc-analyze then needs no "
+           '--scenario (empty: none)', read_only=True),
     ),
 }
 

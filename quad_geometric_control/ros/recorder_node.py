@@ -8,7 +8,10 @@ Parameters (``core/params.py``, group ``recorder``, all read once at start): ``t
 (empty: every topic of the graph, ``wire/topics.GRAPH``; relative names resolve in the
 node's namespace; a topic the graph does not define is typed from the graph when a
 publisher appears), ``output_dir`` (required, must not exist), ``storage``,
-``flush_period_s``, ``fsync``, ``queue_depth``, ``discovery_period_s``, ``min_free_mb``.
+``flush_period_s``, ``fsync``, ``queue_depth``, ``discovery_period_s``, ``min_free_mb``,
+``scenario_file`` (the bag describes itself: the file's text is the bag's first message,
+on ``scenario`` (std_msgs/String), so that it survives a killed recorder too;
+``qgc-analyze`` reads the vehicle and the step from it).
 
 Time: sim time under ``use_sim_time`` — the newest of rclpy's time source and the node's
 own /clock subscription, so a message that overtakes its /clock is not stamped 0 or one
@@ -21,6 +24,7 @@ from __future__ import annotations
 import shutil
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import rclpy
 from rclpy.clock import Clock, ClockType
@@ -47,6 +51,7 @@ class RecorderConfig:
     queue_depth: int
     discovery_period_s: float
     min_free_mb: float
+    scenario_file: str = ''
 
     def __post_init__(self):
         if not self.output_dir:
@@ -65,6 +70,8 @@ class RecorderNode(SchemaNode):
         try:
             self.rec = Recording(self, self.sink, cfg.queue_depth,
                                  bool(self.get_parameter('use_sim_time').value), self._fail)
+            if cfg.scenario_file:
+                self._record_scenario(cfg.scenario_file)
             self.rec.record(cfg.topics)
             steady = Clock(clock_type=ClockType.STEADY_TIME)
             self.create_timer(cfg.flush_period_s, self._flush, clock=steady)
@@ -85,6 +92,20 @@ class RecorderNode(SchemaNode):
     def build(self, values: dict) -> RecorderConfig:
         values = dict(values, topics=tuple(values['topics'] or (t.name for t in T.GRAPH)))
         return RecorderConfig(**values)
+
+    def _record_scenario(self, path: str) -> None:
+        """The scenario file's text as the bag's first message, on ``scenario``."""
+        from rclpy.serialization import serialize_message
+        from std_msgs.msg import String
+        try:
+            text = Path(path).read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ParameterError(f'scenario_file: cannot read {path}: {exc}') from None
+        topic = self.resolve_topic_name(T.SCENARIO.name)
+        self.sink.add_topic(topic, T.SCENARIO.type_name, [T.SCENARIO.qos])
+        self.sink.write(topic, self.get_clock().now().nanoseconds,
+                        serialize_message(String(data=text)))
+        self.get_logger().info(f'{topic}: {path} recorded ({len(text)} characters)')
 
     @property
     def failed(self) -> bool:

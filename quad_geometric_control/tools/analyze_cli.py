@@ -5,8 +5,9 @@ metadata.yaml) and writes ``DIR/metrics.json`` (the keys of ``qgc-sim``, DESIGN 
 ``DIR/results.npz``, ``DIR/bag_info.json`` and ``DIR/*.png`` (Figures 2–5, rotor speeds).
 A bag of a MAVLink flight (no wrench_cmd / rotor_cmd) gives the tracking error and lag,
 attitude target vs attitude, thrust and latency instead (docs/mavlink.md).
-The vehicle parameters (mass, rotor constants) and the step h come from ``--scenario``
-(default: the package's config/paper_helix.yaml). ``--recover OUT_BAG`` also rewrites
+The vehicle parameters (mass, rotor constants) and the step h come from the scenario
+the recorder wrote into the bag (qgc-bringup records it), or ``--scenario`` (default
+without one in the bag: the package's config/paper_helix.yaml). ``--recover OUT_BAG`` also rewrites
 the bag complete (index, metadata.yaml) for ``ros2 bag`` and Foxglove.
 """
 from __future__ import annotations
@@ -28,7 +29,8 @@ def main(argv=None) -> int:
     ap.add_argument('--out', required=True, help='output directory')
     ap.add_argument('--scenario', default=None,
                     help='scenario YAML with the vehicle parameters, a path or a name in the '
-                         "package's config/ (default: paper_helix.yaml)")
+                         "package's config/ (default: the one recorded in the bag, else "
+                         'paper_helix.yaml)')
     ap.add_argument('--namespace', default=None,
                     help='namespace of the vehicle (default: the only one with an odom topic)')
     ap.add_argument('--no-plots', action='store_true', help='skip the PNG figures')

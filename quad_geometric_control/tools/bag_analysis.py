@@ -399,14 +399,26 @@ def mavlink_metrics(log: dict, chain_latency_ms=None, bridge_stats: dict | None 
 
 
 # -- the whole analysis ----------------------------------------------------------------------
+def recorded_scenario(contents: BagContents, namespace: str | None = None) -> str | None:
+    """The scenario file's text the recorder wrote into the bag (``scenario_file``), or
+    None when the bag has none."""
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import String
+
+    ns = _namespace(contents, namespace)
+    msgs = contents.on(f'{ns}/scenario')
+    return deserialize_message(msgs[0].raw, String).data if msgs else None
+
+
 def analyze_bag(bag, out_dir, scenario=None, namespace: str | None = None,
                 plots: bool = True, window=None) -> dict:
     """Bag → ``out_dir/metrics.json`` (the DESIGN §8 keys of ``qgc-sim``, plus ``bag_*``),
     ``out_dir/results.npz`` (the log), ``out_dir/bag_info.json`` (counts, duplicates,
     namespace, scenario used) and the figures of ``tools.plots.FIGURES``. Returns metrics.
 
-    ``scenario``: a scenario file (default :func:`default_scenario_path`) or a
-    ``core.params.Scenario``; it supplies the vehicle (mass, rotors) and the step h.
+    ``scenario``: a scenario file or a ``core.params.Scenario``; it supplies the vehicle
+    (mass, rotors) and the step h. Default: the one the recorder wrote into the bag
+    (written out as ``out_dir/scenario.yaml``), else :func:`default_scenario_path`.
     ``window``: (t0, t1) s of the stamps to analyse (default all; a MAVLink flight: the
     time the vehicle followed our setpoints, when ``offboard_state`` was recorded).
     """
@@ -414,12 +426,18 @@ def analyze_bag(bag, out_dir, scenario=None, namespace: str | None = None,
     from ..core.params import Scenario, load_scenario
     from .plots import write_figures
 
+    contents = read_bag(bag)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    text = recorded_scenario(contents, namespace) if scenario is None else None
     if isinstance(scenario, Scenario):
         sc, sc_name = scenario, scenario.name
+    elif text is not None:
+        (out / 'scenario.yaml').write_text(text)
+        sc, sc_name = load_scenario(out / 'scenario.yaml'), 'recorded in the bag'
     else:
         sc_path = Path(scenario) if scenario is not None else default_scenario_path()
         sc, sc_name = load_scenario(sc_path), str(sc_path)
-    contents = read_bag(bag)
     log, info = log_from_bag(contents, sc, namespace)
     rx = info.pop('_rx_ns')
     rows = np.ones(info['rows'], dtype=bool)
@@ -451,8 +469,6 @@ def analyze_bag(bag, out_dir, scenario=None, namespace: str | None = None,
     wps = info.pop('waypoints_ned')
     info['waypoints'] = None if wps is None else np.asarray(wps).tolist()
     info['scenario'] = sc_name
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(out / 'results.npz', **log)
     (out / 'metrics.json').write_text(json.dumps(metrics, indent=2, sort_keys=True) + '\n')
     (out / 'bag_info.json').write_text(json.dumps(info, indent=2, sort_keys=True) + '\n')

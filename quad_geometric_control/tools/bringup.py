@@ -347,7 +347,8 @@ def main(argv=None) -> int:
         if n == 'simulator':
             params = sim_params
         elif n == 'recorder':
-            params = {'output_dir': str(bag_dir.resolve()), 'storage': args.storage}
+            params = {'output_dir': str(bag_dir.resolve()), 'storage': args.storage,
+                      'scenario_file': str(Path(args.scenario).resolve())}  # in the bag
         if args.plant == 'mavlink':
             params['use_sim_time'] = False     # no /clock: PX4 runs in real time
             if n == 'guidance':      # take off from where the vehicle is, join the plan

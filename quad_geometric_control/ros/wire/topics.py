@@ -59,6 +59,8 @@ PLANNED_PATH = Topic('planned_path', 'nav_msgs/msg/Path', Q.LATCHED)
 WAYPOINT_MARKERS = Topic('waypoint_markers', 'visualization_msgs/msg/MarkerArray', Q.LATCHED)
 OFFBOARD_STATE = Topic('offboard_state', 'std_msgs/msg/String', Q.LATCHED)
 CLOCK = Topic('/clock', 'rosgraph_msgs/msg/Clock', Q.CLOCK)
+#: the scenario file's text, written into a bag by the recorder itself (not a DDS topic)
+SCENARIO = Topic('scenario', 'std_msgs/msg/String', Q.LATCHED)
 
 #: the control chain, in the order a step flows through it
 CHAIN = (ODOM, REFERENCE, ATTITUDE_TARGET, WRENCH_CMD, ROTOR_CMD)
