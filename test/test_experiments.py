@@ -15,7 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from quad_geometric_control.core.laws.lee import LEE_NOMINAL
-from quad_geometric_control.tools.experiments import doa_study, matched_gains
+from quad_geometric_control.tools.experiments import doa_study, matched_gains, motor_lag
 
 
 
@@ -79,3 +79,36 @@ def test_compare_courses_waypoints_converted_to_ned():
     traj = trajectory_from_config(wp.trajectory)
     assert wp.sim.T >= traj.t_end + 3.0
     assert np.allclose(traj.sample(traj.t_end).b, [0.0, 0.0, -1.0])
+
+
+# ------------------------------------------------------------------ motor-lag sweep
+def test_motor_lag_starts_are_one_metre_off_tilted_and_at_rest():
+    sc = motor_lag.lag_scenario('waypoint_flight.yaml', 0.02)
+    assert sc.vehicle.actuators == 'rotors' and sc.vehicle.motor_time_constant == 0.02
+    st = motor_lag.start_states(sc, 60.0)
+    assert st.n == 56
+    b_d0 = np.asarray(sc.sim.b0, float)  # waypoint_flight: the hover point is the start
+    assert np.allclose(np.linalg.norm(st.b - b_d0, axis=1), motor_lag.OFFSET_M, atol=1e-12)
+    # b3 is 60 degrees from the vertical for every start, R a rotation
+    assert np.allclose(st.R[:, 2, 2], math.cos(math.radians(60.0)), atol=1e-12)
+    assert np.allclose(np.einsum('nji,njk->nik', st.R, st.R), np.eye(3), atol=1e-12)
+    assert not st.v.any() and not st.Omega.any()
+
+
+def test_motor_lag_sweep_row_and_table():
+    """waypoint_flight's gains with a 20 ms motor lag from the 56 starts tilted 60 deg: no
+    divergence, the peak excursion within 1.5x the initial 1 m, back on the hover point
+    (docs/plant.md table: 1.24x, 1.6e-5 m), and the table marks a failing row."""
+    sc = motor_lag.lag_scenario('waypoint_flight.yaml', 0.02)
+    row = motor_lag.fly(sc, motor_lag.start_states(sc, 60.0))
+    assert row['diverged'] == 0
+    assert 1.0 <= row['peak_ratio'] <= motor_lag.PEAK_RATIO_MAX
+    assert row['final_m'] < 1e-3
+    good = {'config': 'a.yaml', 'tilt_deg': 30.0, 'tau_m_s': 0.0, 'peak_ratio': 1.1,
+            'phi_after_deg': 0.5, 'final_m': 1e-4, 'diverged': 0, 'starts': 56}
+    bad = dict(good, tau_m_s=0.05, phi_after_deg=3.0)
+    for r in (good, bad):
+        r['pass'] = motor_lag.passes(r)
+    assert good['pass'] and not bad['pass']
+    table = motor_lag.markdown_table([good, bad])
+    assert '| a | tilted 30° | 1.10×, 0.5°, 0.0001 m | **fail** 1.10×, 3°, 0.0001 m |' in table

@@ -28,7 +28,9 @@ Default scenario: config/waypoint_flight.yaml (hover 1 m up; heading-based s_d, 
 torque-to-thrust ratio raised to c_τf = 0.016 m (``--c-tauf``): with Lee et al.'s
 8.004e-4 m the rotors give only ~0.033 N·m of yaw torque at hover, and a large heading
 error then takes tens of seconds to remove whatever the law (NOTES.md item 14; the
-numbers are in docs/performance.md).
+numbers are in docs/performance.md). ``--motor-time-constant TAU`` flies the rotors with
+that first-order motor lag (core/plant; default the config's ``vehicle.motor_time_constant``):
+the study's τ_m dimension.
 """
 from __future__ import annotations
 
@@ -51,8 +53,10 @@ BINS_DEG = (0.0, 90.0, 150.0, 179.0, 179.9, 180.0 + 1e-9)
 
 
 def study_scenario(config=DEFAULT_CONFIG, reference: str = 'hover', c_tauf: float | None = 0.016,
-                   horizon: float = 10.0):
-    """The scenario of the study: ``config`` with the reference, c_τf and horizon set."""
+                   horizon: float = 10.0, motor_time_constant: float | None = None):
+    """The scenario of the study: ``config`` with the reference, c_τf and horizon set, and
+    (unless None) the rotors' motor time constant τ_m, s (core/plant; the config's
+    ``vehicle.actuators`` must be ``rotors``)."""
     from ...core.params import read_param_file, scenario_from_flat, validated_groups
 
     if config == DEFAULT_CONFIG or (not Path(config).exists() and Path(config).name == config):
@@ -60,6 +64,8 @@ def study_scenario(config=DEFAULT_CONFIG, reference: str = 'hover', c_tauf: floa
     raw = read_param_file(config)
     if c_tauf is not None:
         raw.setdefault('shared', {})['vehicle.c_tauf'] = float(c_tauf)
+    if motor_time_constant is not None:
+        raw.setdefault('shared', {})['vehicle.motor_time_constant'] = float(motor_time_constant)
     gd = raw.setdefault('guidance', {})
     if reference == 'helix':
         for k in [k for k in gd if k.startswith('trajectory.')]:
@@ -237,9 +243,9 @@ def run_study(n: int, seed: int, horizon: float = 10.0, config=DEFAULT_CONFIG,
               reference: str = 'hover', c_tauf: float | None = 0.016, near_pi: float = 0.05,
               omega_max: float = 2.0, pos_max: float = 1.0, vel_max: float = 1.0,
               phi_tol_deg: float = 1.0, pos_tol: float = 0.05, dwell: float = 1.0,
-              progress: bool | None = None):
+              progress: bool | None = None, motor_time_constant: float | None = None):
     """The whole study; returns (summary dict, per-law raw outputs, Φ(0) in degrees)."""
-    sc = study_scenario(config, reference, c_tauf, horizon)
+    sc = study_scenario(config, reference, c_tauf, horizon, motor_time_constant)
     rng = np.random.default_rng(seed)
     ic = sample_initial_conditions(rng, n, near_pi, omega_max, pos_max, vel_max)
     state0 = initial_states(sc, ic)
@@ -252,6 +258,7 @@ def run_study(n: int, seed: int, horizon: float = 10.0, config=DEFAULT_CONFIG,
     summary = {
         'config': str(config), 'reference': reference, 'n': n, 'seed': seed,
         'horizon_s': horizon, 'h_s': sc.sim.h, 'c_tauf_m': sc.vehicle.rotor.c_tauf,
+        'actuators': sc.vehicle.actuators, 'motor_time_constant_s': sc.vehicle.motor_time_constant,
         'sampling': {'near_pi_fraction': near_pi, 'omega_max_rad_s': omega_max,
                      'pos_max_m': pos_max, 'vel_max_m_s': vel_max},
         'criterion': {'phi_tol_deg': phi_tol_deg, 'pos_tol_m': pos_tol, 'dwell_s': dwell},
@@ -276,6 +283,8 @@ def main(argv=None) -> int:
     ap.add_argument('--reference', choices=('hover', 'helix'), default='hover')
     ap.add_argument('--c-tauf', type=float, default=0.016,
                     help='rotor torque-to-thrust ratio, m (default 0.016; <= 0: keep the config)')
+    ap.add_argument('--motor-time-constant', type=float, default=None,
+                    help="rotors' motor time constant tau_m, s (default: the config's)")
     ap.add_argument('--near-pi', type=float, default=0.05,
                     help='fraction of samples with an error within 0.1 deg of 180 deg')
     ap.add_argument('--omega-max', type=float, default=2.0, help='|Omega(0)| bound, rad/s')
@@ -296,7 +305,7 @@ def main(argv=None) -> int:
             args.n, args.seed, args.horizon, args.config, args.reference,
             args.c_tauf if args.c_tauf > 0 else None, args.near_pi, args.omega_max,
             args.pos_max, args.vel_max, args.phi_tol, args.pos_tol, args.dwell,
-            True if args.progress else None)
+            True if args.progress else None, args.motor_time_constant)
     except (ParameterError, ValueError) as exc:
         print(f'qgc-doa: {exc}', file=sys.stderr)
         return 2
@@ -304,7 +313,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / 'doa.json').write_text(json.dumps(summary, indent=2) + '\n')
     title = (f"{summary['reference']} reference, N = {args.n}, seed {args.seed}, T = "
-             f"{args.horizon} s, c_tauf = {summary['c_tauf_m']} m; converged: Φ < "
+             f"{args.horizon} s, c_tauf = {summary['c_tauf_m']} m, tau_m = "
+             f"{1e3 * summary['motor_time_constant_s']:g} ms; converged: Φ < "
              f"{args.phi_tol}°, |b̃| < {args.pos_tol} m for the last {args.dwell} s or more")
     write_plot(out / 'doa.png', outs, phi0, args.horizon, title)
     for law, s in summary['laws'].items():

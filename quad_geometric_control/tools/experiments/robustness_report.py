@@ -1,4 +1,4 @@
-"""``qgc-robustness --out DIR [--quick]``: the robustness matrix of issue 7, offline.
+"""``qgc-robustness --out DIR [--quick | --motor-lag]``: the robustness matrix, offline.
 
 Runs every case of :data:`CASES` (wind, gusts, torque disturbance, ±20 % mass and inertia
 error, odometry noise and delay, tight rotor limits, a combination) on the paper's helix
@@ -12,7 +12,9 @@ see core/plant/disturbances.py), so any of them can be flown through the ROS gra
 
 Writes DIR/robustness.md (table), DIR/robustness.json (every number) and PNG plots
 (position error against time per scenario and law; RMS error per case). ``--quick``
-flies the paper helix and the waypoint course only (≤ 30 s). Progress on stderr.
+flies the paper helix and the waypoint course only (≤ 30 s). ``--motor-lag`` runs the
+motor-lag sweep instead (tools/experiments/motor_lag.py: DIR/motor_lag.md, motor_lag.json).
+Progress on stderr.
 
 Columns: max and RMS of ‖b − b_d‖ over the last half of the run (the window of the
 DESIGN §8 RMS metric: the helix starts 1 m off its path and converges in ~2 s), max Φ after
@@ -264,9 +266,15 @@ def main(argv=None) -> int:
     ap.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
     ap.add_argument('--config-dir', default=None, help='where the scenario YAMLs are '
                                                        '(default: the package config/)')
+    ap.add_argument('--motor-lag', action='store_true',
+                    help='instead of the matrix: the motor-lag sweep (tools/experiments/'
+                         'motor_lag.py: tuned gain sets x tau_m in {0, 20, 50} ms x starts '
+                         '1 m off, tilted 30/60/120 deg) -> DIR/motor_lag.md, motor_lag.json')
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.motor_lag:
+        return motor_lag_main(out, Path(args.config_dir) if args.config_dir else None)
     scenarios = (['paper_helix', 'waypoints'] if args.quick
                  else ['helix_tuned', 'paper_helix', 'waypoints'])
     laws = {'finite-time': None}
@@ -298,6 +306,30 @@ def main(argv=None) -> int:
     n_div = sum(r['diverged'] for r in rows)
     print(f'qgc-robustness: {len(rows)} runs, {n_div} diverged, {elapsed:.1f} s; wrote '
           f'{out}/robustness.md, robustness.json' + ('' if args.no_plots else ', *.png'))
+    return 0
+
+
+def motor_lag_main(out: Path, cfg_dir: Path | None = None) -> int:
+    """``qgc-robustness --motor-lag``: the sweep of tools/experiments/motor_lag.py."""
+    from . import motor_lag as ml
+    t0 = time.perf_counter()
+    rows = ml.sweep(cfg_dir=cfg_dir, progress=lambda k, n, lab: _bar(k, n, lab, sys.stderr))
+    elapsed = time.perf_counter() - t0
+    doc = {'rows': rows, 'taus_s': list(ml.TAUS_S), 'tilts_deg': list(ml.TILTS_DEG),
+           'offset_m': ml.OFFSET_M, 'peak_ratio_max': ml.PEAK_RATIO_MAX,
+           'phi_after_s': ml.PHI_AFTER_S, 'phi_max_deg': ml.PHI_MAX_DEG,
+           'wall_time_s': elapsed}
+    (out / 'motor_lag.json').write_text(json.dumps(doc, indent=2) + '\n')
+    md = ['# Motor-lag sweep (qgc-robustness --motor-lag)\n',
+          f'Cells: peak ‖b − b_d‖ over the run as a multiple of the initial {ml.OFFSET_M:g} m '
+          f'(required ≤ {ml.PEAK_RATIO_MAX:g}), max Φ for t ≥ {ml.PHI_AFTER_S:g} s (required '
+          f'< {ml.PHI_MAX_DEG:g}°), final ‖b − b_d‖; the worst of '
+          f'{rows[0]["starts"]} starts each. Wall time {elapsed:.1f} s.\n',
+          ml.markdown_table(rows)]
+    (out / 'motor_lag.md').write_text('\n'.join(md))
+    n_fail = sum(not r['pass'] for r in rows)
+    print(f'qgc-robustness --motor-lag: {len(rows)} rows, {n_fail} failing, {elapsed:.1f} s; '
+          f'wrote {out}/motor_lag.md, motor_lag.json')
     return 0
 
 
