@@ -272,8 +272,11 @@ def main(argv=None) -> int:
                     help="--plant mavlink: the test vehicle's actuators: ideal (its PX4-like "
                          "inner loop's wrench applied exactly; default) or the scenario's "
                          '(vehicle.actuators, rotor limits, motor lag: core/plant)')
-    ap.add_argument('--bridge-mode', choices=('attitude', 'body_rates'), default=None,
-                    help='--plant mavlink: setpoint kind (default: the scenario\'s)')
+    ap.add_argument('--bridge-mode', choices=('attitude', 'body_rates', 'position'),
+                    default=None,
+                    help="--plant mavlink: setpoint kind (default: the scenario's); "
+                         "'position' hands the reference to PX4's own position controller "
+                         '(the comparison, qgc-px4-compare)')
     ap.add_argument('--extra-odom-subscribers', type=int, default=0,
                     help='lockstep: also wait for this many more odom subscribers (e.g. a '
                          'tool of yours) before leaving t_0')

@@ -23,8 +23,9 @@ def _plt():
 
 
 def write_figures(log: dict, out_dir, title: str = '', waypoints_ned=None,
-                  rotor_band=None) -> list[Path]:
-    """Write the figures of :data:`FIGURES` into ``out_dir``; return their paths.
+                  rotor_band=None, rotors: bool = True) -> list[Path]:
+    """Write the figures of :data:`FIGURES` into ``out_dir`` (the first four only without
+    ``rotors``: a MAVLink flight, where PX4 mixes); return their paths.
 
     ``rotor_band``: (ω_min, ω_max) rad/s of the mixer, drawn in the feasibility figure."""
     plt = _plt()
@@ -92,6 +93,8 @@ def write_figures(log: dict, out_dir, title: str = '', waypoints_ned=None,
         a.grid(True, alpha=0.3)
     paths.append(_save(fig, out / FIGURES[3], plt))
 
+    if not rotors:
+        return paths
     plant_w = log.get('rotor_speed_plant')
     simulated = plant_w is not None and bool(np.all(np.isfinite(plant_w)))
     fig, ax = plt.subplots(figsize=(8, 4))
