@@ -121,7 +121,7 @@ def test_every_parameter_passed_is_declared_by_its_node():
     sim = [names for exe, _, names in _node_calls() if exe == 'simulator'][0]
     assert {'mode', 'start_gate', 'start_settle_s'} <= set(sim)
     rec = [names for exe, _, names in _node_calls() if exe == 'recorder'][0]
-    assert set(rec) == {'output_dir', 'storage'}
+    assert set(rec) == {'output_dir', 'storage', 'scenario_file'}   # the bag carries its scenario
 
 
 def test_start_gate_is_bringups():
