@@ -16,6 +16,7 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 
 from graph_util import CONFIG, REPO, Graph, fresh_domain_id, graph_env, spin_until
+from quad_geometric_control.ros.wire import cdr
 from quad_geometric_control.ros.wire import conversions as cv
 from quad_geometric_control.ros.wire import qos
 
@@ -200,3 +201,53 @@ def test_respawned_node_resumes_without_a_jump(tmp_path):
     err = np.max(np.linalg.norm(b - log['b'][idx], axis=1))
     assert err < 1e-6, f'respawn changed the flight by {err:.3e} m'
     assert np.ptp(b[:, 0]) > 0.5  # the vehicle was flying the helix, not sitting still
+
+
+def _diverging_scenario(tmp_path, **simulator):
+    """The paper's helix with a roll torque of 50 N·m on the plant: ~6× what the rotors
+    can answer (the mixer's roll authority is ~7.8 N·m), so the vehicle spins up at
+    ~550 rad/s² and no controller can stop it."""
+    from quad_geometric_control.core.param_yaml import dump_ros_params, read_ros_param_file
+    doc = read_ros_param_file(CONFIG / 'paper_helix.yaml')
+    doc['/**/simulator'].update({'disturbance.torque_frd': [50.0, 0.0, 0.0], **simulator})
+    path = tmp_path / 'diverging.yaml'
+    path.write_text(dump_ros_params(doc))
+    return path
+
+
+@pytest.mark.parametrize('simulator, reason', [
+    ({}, 'beyond divergence.max_rate = 50'),
+    # the envelope opened wide, and a start the implicit LGVI cannot step from (the paper
+    # helix flies the explicit one): 112 rad/s about an axis off the principal ones,
+    # h |Omega| = 1.1 rad per step, where its Newton solve does not converge
+    ({'divergence.max_rate': 1e6, 'initial.omega_frd': [100.0, 50.0, 0.0],
+      'integrator': 'implicit'},
+     'the LGVI step failed: LGVI Newton solve for F did not converge'),
+])
+def test_a_diverging_vehicle_ends_the_run_cleanly_and_the_bag_keeps_it(tmp_path, simulator,
+                                                                      reason):
+    """Issue 13: the simulator reports the diverging vehicle and stops (exit status 3, the
+    reason in its log and statistics) instead of dying inside the Newton solve; bring-up
+    returns that status and the recorder closes a bag that holds the run up to there."""
+    from quad_geometric_control.tools.bag_analysis import read_bag
+    domain = fresh_domain_id()
+    cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup',
+           str(_diverging_scenario(tmp_path, **simulator)), '--out', str(tmp_path / 'run'),
+           '--duration', '5.0', '--domain-id', str(domain), '--timeout', '150']
+    r = subprocess.run(cmd, capture_output=True, text=True, env=graph_env(domain), cwd=REPO,
+                       timeout=240)
+    out = r.stdout + r.stderr
+    assert r.returncode == 3, out
+    log = (tmp_path / 'run' / 'logs' / 'simulator.log').read_text()
+    assert 'vehicle diverged stepping from t = ' in log and reason in log, log
+    assert 'Traceback' not in log, log
+    stats = json.loads((tmp_path / 'run' / 'sim_stats.json').read_text())
+    assert reason in stats['diverged']
+    # it ended long before the 5 s run: ~0.1 s of a 550 rad/s² spin-up reach 50 rad/s
+    assert stats['steps'] < 200, stats
+    bag = read_bag(tmp_path / 'run' / 'bag')
+    assert bag.complete                   # closed by the recorder (metadata.yaml written)
+    stamps = {cv.stamp_ns(cdr.odometry(m.raw).header.stamp) for m in bag.on('/odom')}
+    # every step up to the divergence is in the bag, the last one the last good state
+    assert stamps == {k * 10_000_000 for k in range(stats['steps'] + 1)}, \
+        (len(stamps), stats['steps'])

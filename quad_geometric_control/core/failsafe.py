@@ -11,6 +11,10 @@ below instead, and says so. These are our additions; the paper has no failure ha
   the current heading, Ω_d = Ω̇_d = 0, φ̄_c = m g e3 (the thrust of hover). Without the
   position loop nothing holds the position; the vehicle stays level and keeps roughly
   its vertical speed, which is as much as the attitude stage alone can do.
+* :func:`plant_divergence` — the simulator's check that its vehicle is still in an
+  envelope worth simulating (a chain that stopped commanding, or a bad command, can
+  send it away): a run that leaves it ends with a clear reason instead of integrating
+  until the LGVI's Newton solve fails.
 """
 from __future__ import annotations
 
@@ -42,3 +46,23 @@ def level_target(R, mass: float, g: float, t: float) -> AttitudeTarget:
     z = np.zeros(3)
     return AttitudeTarget(R_d=R_d, Omega_d=z, dOmega_d=z, phi_c=mass * g * _E3,
                           f=mass * g, t=t)
+
+
+def plant_divergence(state, max_distance_m: float, max_speed_mps: float,
+                     max_rate_radps: float) -> str | None:
+    """Why the plant ``state`` (NED position b, velocity v, FRD body rate Ω) has left the
+    envelope — a non-finite state, ‖b‖ > ``max_distance_m`` from the origin, ‖v‖ >
+    ``max_speed_mps``, ‖Ω‖ > ``max_rate_radps`` — or None while it is inside."""
+    b, v, w = (np.asarray(x, dtype=float) for x in (state.b, state.v, state.Omega))
+    if not (np.all(np.isfinite(b)) and np.all(np.isfinite(v)) and np.all(np.isfinite(w))
+            and np.all(np.isfinite(state.R))):
+        return 'the state is not finite'
+    for what, x, limit, name, unit in (
+            ('is', float(np.linalg.norm(b)), max_distance_m, 'max_distance', 'm from the '
+             'origin'),
+            ('moves at', float(np.linalg.norm(v)), max_speed_mps, 'max_speed', 'm/s'),
+            ('turns at', float(np.linalg.norm(w)), max_rate_radps, 'max_rate', 'rad/s')):
+        if x > limit:
+            return (f'the vehicle {what} {x:.4g} {unit}, beyond divergence.{name} = '
+                    f'{limit:g}')
+    return None

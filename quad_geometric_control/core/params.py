@@ -207,6 +207,14 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('linger_s', 1.0, 'stay up this long after the last step before exiting, so reliable '
            'subscribers (recorder, tools) receive the final messages', 's', min=0.0),
         _S('stats_file', '', 'write run statistics (speed, latency) as JSON here on exit'),
+        _S('divergence.max_distance', 1000.0, 'end the run (exit status 3) when the vehicle '
+           'is farther than this from the origin of map', 'm', True, 1e-3),
+        _S('divergence.max_speed', 100.0, 'end the run (exit status 3) when the vehicle is '
+           'faster than this', 'm/s', True, 1e-3),
+        _S('divergence.max_rate', 50.0, 'end the run (exit status 3) when the vehicle turns '
+           'faster than this: h |Omega| = 0.5 rad per step at h = 0.01 s, beyond which a step '
+           "no longer resolves the rotation (the implicit LGVI's Newton solve fails near "
+           '1 rad per step)', 'rad/s', True, 1e-3),
         _S('start_gate', '', 'do not leave t_0 before these subscriptions exist, e.g. '
            '"odom:4,reference:2" (topic:count, relative names); empty: no gate'),
         _S('start_settle_s', 0.0, 'after the gate opens, wait this long (wall) for the rest '

@@ -20,6 +20,12 @@ Modes (parameter ``mode``):
 With ``duration`` > 0 the run ends after the command for t_N (N = duration/h) arrives (or
 at t_N in free-running mode); with ``exit_at_end`` the node then exits, so a bring-up can
 stop the graph. ``stats_file`` receives a JSON summary on exit.
+
+A vehicle that leaves the envelope of ``divergence.*`` (distance from the origin, speed,
+body rate: core/failsafe.plant_divergence), or a step the LGVI cannot take (its Newton
+solve fails), ends the run at once: one error line with the time and the reason, no
+further step or odometry (the last odometry is the last good state), ``diverged`` in the
+statistics and, with ``exit_at_end``, exit status 3 — a recorder keeps what it recorded.
 """
 from __future__ import annotations
 
@@ -34,6 +40,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from ..core import disturbances as dist
 from ..core.closed_loop import initial_state
+from ..core.failsafe import plant_divergence
 from ..core.lgvi import LGVI
 from ..core.laws.mixer import Mixer
 from ..core.metrics import latency_stats
@@ -47,6 +54,7 @@ from .wire import topics as T
 
 LATENCY_WINDOW_STEPS = 200  # odom publish times kept for matching rotor_cmd answers
 LATENCY_SAMPLES = 100_000   # statistics window (newest samples)
+EXIT_DIVERGED = 3           # the vehicle left the divergence envelope, or a step failed
 
 
 class SimulatorNode(QgcNode):
@@ -72,6 +80,11 @@ class SimulatorNode(QgcNode):
         self.exit_at_end = sm['exit_at_end']
         self.linger_s = sm['linger_s']
         self.stats_file = sm['stats_file']
+        self._envelope = (sm['divergence.max_distance'], sm['divergence.max_speed'],
+                          sm['divergence.max_rate'])
+        #: the process's exit status (run_node returns it): 0, or EXIT_DIVERGED
+        self.exit_status = 0
+        self.diverged: str | None = None
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._published_wall = {}   # k -> wall time odom k was first published
         # the newest latency samples only: an endless run must not grow without bound
@@ -112,25 +125,45 @@ class SimulatorNode(QgcNode):
         if self._t_start_wall is None:
             self._t_start_wall = now
 
-    def _step(self, omega) -> None:
+    def _step(self, omega) -> bool:
+        """Integrate to t_k+1 with rotor speeds ``omega``; False (the run ended) if the
+        step fails or leaves the divergence envelope."""
         omega = dist.clip_rotor_speeds(omega, self.world_cfg)
         f, tau = self.mixer.wrench_from_omega_sq(np.square(omega))
         fe, te = self.world.external_wrench(self.state.t, self.state)
-        self.state = self.plant.step(self.state, f, tau, force_ext_ned=fe, torque_ext_frd=te)
+        try:
+            new = self.plant.step(self.state, f, tau, force_ext_ned=fe, torque_ext_frd=te)
+        except (RuntimeError, ValueError) as exc:   # Newton's failure, a non-finite input
+            return self._diverge(f'the LGVI step failed: {exc}')
+        why = plant_divergence(new, *self._envelope)
+        if why is not None:
+            return self._diverge(why)
+        self.state = new
         self.k += 1
         self.state = replace(self.state, t=cv.ns_to_s(self.t_ns(self.k)))
         self._odom_state = self.world.measure(self.state)
         # Keep a window of publish times: in free-running mode an answer more than two
         # steps late must still count in the latency statistics, not vanish from them.
         self._published_wall.pop(self.k - LATENCY_WINDOW_STEPS, None)
+        return True
+
+    def _diverge(self, why: str) -> bool:
+        self.diverged, self.exit_status = why, EXIT_DIVERGED
+        self.get_logger().error(
+            f'vehicle diverged stepping from t = {cv.ns_to_s(self.t_ns(self.k)):.3f} s: {why}; '
+            'the run ends here (the last odometry is the last good state)')
+        self._finish()
+        return False
 
     def _finish(self) -> None:
         self.done = True
         if self.mode != 'lockstep':
             self._watch.stop()      # no more commands are expected
         self._t_end_wall = wall_now()
-        self.get_logger().info(f'run complete: {self.k} steps, t = '
-                               f'{cv.ns_to_s(self.t_ns(self.k)):.3f} s; {self.stats_summary()}')
+        if self.diverged is None:
+            self.get_logger().info(f'run complete: {self.k} steps, t = '
+                                   f'{cv.ns_to_s(self.t_ns(self.k)):.3f} s; '
+                                   f'{self.stats_summary()}')
         self.write_stats()
         if self.exit_at_end:
             # Exiting at once would drop samples still being (re)sent to slow reliable
@@ -173,8 +206,8 @@ class SimulatorNode(QgcNode):
         if self.N is not None and self.k >= self.N:
             self._finish()
             return
-        self._step(omega)
-        self._publish_state()
+        if self._step(omega):
+            self._publish_state()
 
     def _retry(self) -> None:
         if self.done:
@@ -200,8 +233,8 @@ class SimulatorNode(QgcNode):
                 self._publish_state()   # t_0 again: wait for the graph and its first answer
                 return
             self._t_start_wall = wall_now()     # the run's speed from the first step
-        self._step(self._last_cmd)
-        self._publish_state()
+        if self._step(self._last_cmd):
+            self._publish_state()
 
     # -- statistics ---------------------------------------------------------------------
     def stats(self) -> dict:
@@ -212,6 +245,8 @@ class SimulatorNode(QgcNode):
                'sim_time_s': sim_t, 'wall_time_s': wall,
                'realtime_factor': sim_t / wall if wall > 0 else None,
                'latency_samples': len(self.latencies_s)}
+        if self.diverged is not None:
+            out['diverged'] = self.diverged
         out.update(latency_stats([x * 1e3 for x in self.latencies_s]))
         return out
 

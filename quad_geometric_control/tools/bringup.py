@@ -8,8 +8,17 @@ mixer and the simulator, each its own process over DDS with the scenario as its
   other nodes get SIGINT, the recorder closes the bag, then the bag is analysed into
   ``DIR/metrics.json`` and the paper's figures;
 * any other node exiting is reported with its status and the tail of its log; the run
-  stops (or, with ``--respawn``, the node is started again);
+  stops (or, with ``--respawn``, the node is started again after a backoff that doubles
+  from 0.5 s to at most 8 s, at most ``--max-restarts`` times per node; then the run
+  stops). A respawned recorder records into a new bag segment (``DIR/bag.1``,
+  ``DIR/bag.2``...: a bag directory is never reused), the first segment is analysed;
 * Ctrl-C / SIGTERM stops everything.
+
+Exit status: 0 a complete run; the end node's status when it fails (the simulator's 3: the
+vehicle diverged; the bridge's 2/3/4, ros/mavlink_bridge_node.py); 1 another node died (and
+was not or no longer respawned); 2 a bad start (arguments, scenario, missing dependency);
+3 timeout; 5 the run completed but its recording did not (a recorder that died, a bag
+without its metadata, or more than one segment: the summary line says which); 130 Ctrl-C.
 
 With ``--plant mavlink`` the plant is a PX4 vehicle over MAVLink instead: guidance and
 position_control feed the ``mavlink_bridge`` (PX4 runs the attitude and rate loops and the
@@ -50,6 +59,9 @@ CHAIN_NODES = ('guidance', 'position_control', 'attitude_control', 'mixer')
 VEHICLE_MODULE = 'quad_geometric_control.mavlink.vehicle_endpoint'
 STOP_GRACE_S = 10.0
 POLL_S = 0.05
+RESPAWN_BACKOFF_S = (0.5, 8.0)   # first wait before a respawn, the most it doubles to
+MAX_RESTARTS = 5                 # per node (--max-restarts)
+EXIT_RECORDING_INCOMPLETE = 5
 
 
 @dataclass
@@ -60,6 +72,9 @@ class Proc:
     env: dict
     popen: subprocess.Popen | None = None
     restarts: int = 0
+    #: the command of restart k (k = 1, 2, ...), if it differs from ``cmd``
+    restart_cmd: object = None
+    respawn_at: float | None = None     # monotonic time of a scheduled respawn
     _log: object = field(default=None, repr=False)
 
     def start(self) -> None:
@@ -127,9 +142,12 @@ def write_override_file(path: Path, params_by_node: dict) -> Path:
 class Supervisor:
     """Start, watch and stop a set of node processes."""
 
-    def __init__(self, procs: list[Proc], respawn: bool = False, log=print):
+    def __init__(self, procs: list[Proc], respawn: bool = False, log=print,
+                 max_restarts: int = MAX_RESTARTS, backoff_s: tuple = RESPAWN_BACKOFF_S):
         self.procs = procs
         self.respawn = respawn
+        self.max_restarts = max_restarts
+        self.backoff_s = backoff_s
         self.log = log
         self._stop = False
 
@@ -144,7 +162,8 @@ class Supervisor:
 
     def run(self, end_node: str, timeout_s: float | None = None) -> int:
         """Supervise until ``end_node`` exits 0 (success), another node dies, Ctrl-C or
-        timeout. Returns 0 on a complete run."""
+        timeout. Returns 0 on a complete run, the end node's status when it fails, 1 when
+        another node dies, 3 on timeout, 130 on a stop request."""
         t0 = time.monotonic()
         status = 0
         while True:
@@ -156,7 +175,18 @@ class Supervisor:
                 self.log(f'timeout after {timeout_s:.0f} s: shutting down')
                 status = 3
                 break
-            dead = [(p, p.poll()) for p in self.procs if p.poll() is not None]
+            now = time.monotonic()
+            for p in self.procs:                     # respawns whose backoff is over
+                if p.respawn_at is not None and now >= p.respawn_at:
+                    p.respawn_at = None
+                    p.restarts += 1
+                    if p.restart_cmd is not None:
+                        p.cmd = p.restart_cmd(p.restarts)
+                    p.start()
+                    self.log(f'respawned {p.name} (pid {p.popen.pid}, restart {p.restarts} '
+                             f'of at most {self.max_restarts})')
+            dead = [(p, p.poll()) for p in self.procs
+                    if p.poll() is not None and p.respawn_at is None]
             done = False
             for p, rc in dead:
                 if p.name == end_node and rc == 0:
@@ -165,11 +195,17 @@ class Supervisor:
                     continue
                 self.log(f'node {p.name} died with status {rc}; its log ends:\n{p.tail()}')
                 if self.respawn and p.name != end_node:
-                    p.restarts += 1
-                    p.start()
-                    self.log(f'respawned {p.name} (pid {p.popen.pid}, restart {p.restarts})')
-                    continue
-                status = 1
+                    if p.restarts < self.max_restarts:
+                        first, most = self.backoff_s
+                        wait = min(first * 2.0 ** p.restarts, most)
+                        p.respawn_at = now + wait
+                        self.log(f'respawning {p.name} in {wait:.1f} s')
+                        continue
+                    self.log(f'{p.name} died {p.restarts + 1} times: no more respawns '
+                             f'(--max-restarts {self.max_restarts})')
+                # the end node's own status says how the run ended (simulator: 3 diverged;
+                # bridge: 2 no link, 3 not completed, 4 end unconfirmed); another node: 1
+                status = rc if p.name == end_node and rc > 0 else 1
             if done or status:
                 break
             time.sleep(POLL_S)
@@ -196,6 +232,24 @@ class Supervisor:
                 self.log(f'{p.name} did not stop in {STOP_GRACE_S:.0f} s: killing it')
                 p.popen.kill()
                 p.popen.wait()
+
+
+def segment(bag_dir: Path, k: int) -> Path:
+    """The bag directory of the recorder's k-th restart (k = 0: ``bag_dir`` itself)."""
+    return bag_dir if k == 0 else bag_dir.with_name(f'{bag_dir.name}.{k}')
+
+
+def recording_incomplete(bag_dir: Path, recorder: Proc) -> str | None:
+    """Why the run's recording is not one complete bag, or None: the recorder restarted
+    (its segments), or the bag was not closed (no metadata.yaml: the recorder died)."""
+    parts = [segment(bag_dir, k) for k in range(recorder.restarts + 1)]
+    if recorder.restarts:
+        return (f'the recorder was restarted {recorder.restarts} time(s): the run is split '
+                f'over {", ".join(str(p) for p in parts)}, with the gaps of its restarts')
+    if not (bag_dir / 'metadata.yaml').exists():
+        return (f'{bag_dir} was not closed by the recorder (no metadata.yaml; status '
+                f'{recorder.poll()}): it holds what was flushed before the recorder stopped')
+    return None
 
 
 def start_gate(record: bool, compose: bool = False, extra_odom: int = 0) -> dict:
@@ -257,6 +311,8 @@ def main(argv=None) -> int:
     ap.add_argument('--no-record', action='store_true', help='do not record a bag')
     ap.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap')
     ap.add_argument('--respawn', action='store_true', help='restart a node that dies')
+    ap.add_argument('--max-restarts', type=int, default=MAX_RESTARTS,
+                    help=f'--respawn: restarts per node at most (default {MAX_RESTARTS})')
     ap.add_argument('--compose', action='store_true',
                     help='run guidance, position_control, attitude_control and mixer as nodes '
                          'of one process on one executor (ros/control_chain.py), not four')
@@ -343,6 +399,11 @@ def main(argv=None) -> int:
             cmd = node_command(n, args.scenario, args.namespace, by_node[n],
                                override_dir=out / 'params')
         procs.append(Proc(n, cmd, out / 'logs' / f'{n}.log', env))
+        if n == 'recorder':      # a respawned recorder records into a new segment
+            procs[-1].restart_cmd = lambda k: node_command(
+                'recorder', args.scenario, args.namespace,
+                dict(by_node['recorder'], output_dir=str(segment(bag_dir, k).resolve())),
+                override_dir=out / 'params')
     if args.plant == 'mavlink' and not args.external_vehicle:
         procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc),
                           out / 'logs' / 'vehicle.log', env))
@@ -351,7 +412,7 @@ def main(argv=None) -> int:
         print(f'[qgc-bringup] MAVLink plant on udp 127.0.0.1:{args.mavlink_port}'
               + (' (external vehicle)' if args.external_vehicle else ' (test vehicle)'),
               flush=True)
-    sup = Supervisor(procs, respawn=args.respawn,
+    sup = Supervisor(procs, respawn=args.respawn, max_restarts=args.max_restarts,
                      log=lambda m: print(f'[qgc-bringup] {m}', flush=True))
     signal.signal(signal.SIGINT, sup.request_stop)
     signal.signal(signal.SIGTERM, sup.request_stop)
@@ -361,26 +422,34 @@ def main(argv=None) -> int:
                             ('mavlink_bridge', out / 'bridge_stats.json')):
         if stats_path.exists():
             print(f'[qgc-bringup] {who}: {stats_path.read_text().strip()}')
+    incomplete = None if args.no_record else recording_incomplete(
+        bag_dir, next(p for p in procs if p.name == 'recorder'))
+    if incomplete:
+        print(f'[qgc-bringup] recording incomplete: {incomplete}', flush=True)
     if status != 0:
         print(f'[qgc-bringup] run did not complete (status {status}); logs in {out / "logs"}')
         return status
+    done = EXIT_RECORDING_INCOMPLETE if incomplete else 0
     if not args.no_record:
         try:
             from .bag_analysis import analyze_bag
         except ImportError as exc:  # analysis not available
             print(f'[qgc-bringup] bag written to {bag_dir}; analysis unavailable: {exc}')
-            return 0
+            return done
         if args.plant == 'mavlink':
             # no wrench_cmd/rotor_cmd (PX4 mixes): the figures and metrics of the
             # simulator plant do not apply; the bag holds odom, reference, attitude_target
             print(f'[qgc-bringup] bag: {bag_dir}')
-            return 0
+            return done
         metrics = analyze_bag(bag_dir, out, scenario=args.scenario, namespace=args.namespace)
         print(json.dumps({k: metrics.get(k) for k in ('final_position_error_m', 'max_thrust_N',
                                                       'max_torque_Nm')}))
         print(f'[qgc-bringup] bag: {bag_dir}\n[qgc-bringup] metrics: {out / "metrics.json"}\n'
               f'[qgc-bringup] figures: {out}/*.png')
-    return 0
+        if incomplete:
+            print(f'[qgc-bringup] the metrics cover only what the first segment holds; '
+                  f'exiting with status {done}')
+    return done
 
 
 if __name__ == '__main__':
