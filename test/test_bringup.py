@@ -251,3 +251,45 @@ def test_a_diverging_vehicle_ends_the_run_cleanly_and_the_bag_keeps_it(tmp_path,
     # every step up to the divergence is in the bag, the last one the last good state
     assert stamps == {k * 10_000_000 for k in range(stats['steps'] + 1)}, \
         (len(stamps), stats['steps'])
+
+
+def test_a_killed_recorder_continues_in_a_new_segment_and_the_run_says_so(tmp_path):
+    """Issue 13 item 7: under --respawn a SIGKILLed recorder is started again into a new
+    bag segment (not into the existing bag, which it would refuse), the run completes, and
+    bring-up's summary and exit status (5) say the recording is incomplete."""
+    from quad_geometric_control.tools.bag_analysis import read_bag
+    domain = fresh_domain_id()
+    run = tmp_path / 'run'
+    cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup',
+           str(CONFIG / 'paper_helix.yaml'), '--out', str(run), '--respawn', '--mode',
+           'free_running', '--duration', '12.0', '--domain-id', str(domain), '--timeout', '150']
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         env=graph_env(domain), cwd=REPO)
+    try:
+        log = run / 'logs' / 'recorder.log'
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not (
+                log.exists() and '/rotor_cmd: 1 publisher(s) matched' in log.read_text()):
+            time.sleep(0.2)              # the graph is complete: the run starts
+        time.sleep(1.5)                  # recording it for a while (flushed every 0.2 s)
+        r = subprocess.run(['pgrep', '-P', str(p.pid), '-f', 'recorder_node'],
+                           capture_output=True, text=True)
+        pids = [int(x) for x in r.stdout.split()]
+        assert pids, 'recorder process not found'
+        os.kill(pids[0], signal.SIGKILL)
+        out, _ = p.communicate(timeout=150)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 5, out
+    assert 'node recorder died with status -9' in out and 'respawned recorder' in out, out
+    assert 'simulator finished the run' in out
+    assert '[qgc-bringup] recording incomplete: the recorder was restarted 1 time(s)' in out
+    # the first segment holds what was flushed before the kill, the second the rest of the
+    # run, closed at its end
+    a, b = read_bag(run / 'bag'), read_bag(run / 'bag.1')
+    assert not a.complete and b.complete, out
+    stamps = [{cv.stamp_ns(cdr.odometry(m.raw).header.stamp) for m in seg.on('/odom')}
+              for seg in (a, b)]
+    assert stamps[0] and stamps[1] and max(stamps[0]) < max(stamps[1])
+    assert max(stamps[1]) == 1200 * 10_000_000         # the end of the run is recorded
