@@ -31,6 +31,26 @@ def _bringup(tmp_path, domain, *extra):
                             env=graph_env(domain), cwd=REPO)
 
 
+def _kill_mid_run(bringup: subprocess.Popen, log, line: str, after_s: float, module: str,
+                  timeout_s: float) -> str:
+    """Once the log file ``log`` holds ``line`` (within 90 s) and ``after_s`` later, SIGKILL
+    bring-up's node process whose command line names ``module``; bring-up's output."""
+    try:
+        deadline = time.monotonic() + 90.0
+        while time.monotonic() < deadline and not (log.exists() and line in log.read_text()):
+            time.sleep(0.2)
+        time.sleep(after_s)
+        r = subprocess.run(['pgrep', '-P', str(bringup.pid), '-f', module],
+                           capture_output=True, text=True)
+        pids = [int(x) for x in r.stdout.split()]
+        assert pids, f'{module} process not found'
+        os.kill(pids[0], signal.SIGKILL)
+        return bringup.communicate(timeout=timeout_s)[0]
+    finally:
+        if bringup.poll() is None:
+            bringup.kill()
+
+
 def test_bringup_completes_a_run(tmp_path):
     p = _bringup(tmp_path, fresh_domain_id(), '--duration', '0.5', '--timeout', '120')
     out, _ = p.communicate(timeout=180)
@@ -42,25 +62,8 @@ def test_bringup_completes_a_run(tmp_path):
 
 def test_bringup_reports_a_killed_node_and_stops(tmp_path):
     p = _bringup(tmp_path, fresh_domain_id(), '--duration', '1000', '--timeout', '120')
-    try:
-        log = tmp_path / 'run' / 'logs' / 'simulator.log'
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (log.exists() and 'ready' in log.read_text()):
-            time.sleep(0.2)
-        time.sleep(1.0)
-        r = subprocess.run(['pgrep', '-f', 'quad_geometric_control.ros.mixer_node.*'
-                            + str(tmp_path)], capture_output=True, text=True)
-        pids = [int(x) for x in r.stdout.split()]
-        if not pids:  # the mixer command line does not carry tmp_path: find it by parent
-            r = subprocess.run(['pgrep', '-P', str(p.pid), '-f', 'mixer_node'],
-                               capture_output=True, text=True)
-            pids = [int(x) for x in r.stdout.split()]
-        assert pids, 'mixer process not found'
-        os.kill(pids[0], signal.SIGKILL)
-        out, _ = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
+    out = _kill_mid_run(p, tmp_path / 'run' / 'logs' / 'simulator.log', 'ready', 1.0,
+                        'mixer_node', 60.0)
     assert p.returncode == 1, out
     assert 'node mixer died with status -9' in out
     # everything else was stopped: no child left
@@ -256,31 +259,21 @@ def test_a_diverging_vehicle_ends_the_run_cleanly_and_the_bag_keeps_it(tmp_path,
 def test_a_killed_recorder_continues_in_a_new_segment_and_the_run_says_so(tmp_path):
     """Issue 13 item 7: under --respawn a SIGKILLed recorder is started again into a new
     bag segment (not into the existing bag, which it would refuse), the run completes, and
-    bring-up's summary and exit status (5) say the recording is incomplete."""
+    bring-up's summary and exit status (5) say the recording is incomplete. (30 s of wall
+    time: the respawned recorder must be up before the free-running run ends, and starting
+    a Python ROS process took > 10 s at a load of 10 on the 2 cores.)"""
     from quad_geometric_control.tools.bag_analysis import read_bag
     domain = fresh_domain_id()
     run = tmp_path / 'run'
     cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup',
            str(CONFIG / 'paper_helix.yaml'), '--out', str(run), '--respawn', '--mode',
-           'free_running', '--duration', '12.0', '--domain-id', str(domain), '--timeout', '150']
+           'free_running', '--duration', '30.0', '--domain-id', str(domain), '--timeout', '150']
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          env=graph_env(domain), cwd=REPO)
-    try:
-        log = run / 'logs' / 'recorder.log'
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and not (
-                log.exists() and '/rotor_cmd: 1 publisher(s) matched' in log.read_text()):
-            time.sleep(0.2)              # the graph is complete: the run starts
-        time.sleep(1.5)                  # recording it for a while (flushed every 0.2 s)
-        r = subprocess.run(['pgrep', '-P', str(p.pid), '-f', 'recorder_node'],
-                           capture_output=True, text=True)
-        pids = [int(x) for x in r.stdout.split()]
-        assert pids, 'recorder process not found'
-        os.kill(pids[0], signal.SIGKILL)
-        out, _ = p.communicate(timeout=150)
-    finally:
-        if p.poll() is None:
-            p.kill()
+    # once the graph is complete (the run starts) and recorded for a while (flushed every
+    # 0.2 s)
+    out = _kill_mid_run(p, run / 'logs' / 'recorder.log', '/rotor_cmd: 1 publisher(s) matched',
+                        1.5, 'recorder_node', 150.0)
     assert p.returncode == 5, out
     assert 'node recorder died with status -9' in out and 'respawned recorder' in out, out
     assert 'simulator finished the run' in out
@@ -292,4 +285,4 @@ def test_a_killed_recorder_continues_in_a_new_segment_and_the_run_says_so(tmp_pa
     stamps = [{cv.stamp_ns(cdr.odometry(m.raw).header.stamp) for m in seg.on('/odom')}
               for seg in (a, b)]
     assert stamps[0] and stamps[1] and max(stamps[0]) < max(stamps[1])
-    assert max(stamps[1]) == 1200 * 10_000_000         # the end of the run is recorded
+    assert max(stamps[1]) == 3000 * 10_000_000         # the end of the run is recorded

@@ -149,6 +149,10 @@ def test_large_paths_never_stall_the_chain(tmp_path, domain):
     refs = set(probe.ref)
     missing = [k for k in odom if k not in refs]
     planning_s = [float(x) for x in re.findall(r'planned in ([\d.]+) s', g.log('guidance'))]
+    # on a loaded machine planning may hit its wall-time limit and be rejected: the chain
+    # then kept answering for that long
+    planning_s += [float(x) for x in re.findall(
+        r'planning took longer than planning.timeout_s = ([\d.]+) s', g.log('guidance'))]
     # the chain kept answering while the Path was decoded, checked and planned: a chain
     # that waited for planning would miss ~planning_s / h stamps in a row. The stages take
     # the newest odometry sample (best effort, depth 1: wire/qos.py), so on a loaded
