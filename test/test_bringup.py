@@ -16,6 +16,7 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 
 from graph_util import CONFIG, REPO, Graph, fresh_domain_id, graph_env, spin_until
+from quad_geometric_control.ros.wire import cdr
 from quad_geometric_control.ros.wire import conversions as cv
 from quad_geometric_control.ros.wire import qos
 
@@ -30,6 +31,26 @@ def _bringup(tmp_path, domain, *extra):
                             env=graph_env(domain), cwd=REPO)
 
 
+def _kill_mid_run(bringup: subprocess.Popen, log, line: str, after_s: float, module: str,
+                  timeout_s: float) -> str:
+    """Once the log file ``log`` holds ``line`` (within 90 s) and ``after_s`` later, SIGKILL
+    bring-up's node process whose command line names ``module``; bring-up's output."""
+    try:
+        deadline = time.monotonic() + 90.0
+        while time.monotonic() < deadline and not (log.exists() and line in log.read_text()):
+            time.sleep(0.2)
+        time.sleep(after_s)
+        r = subprocess.run(['pgrep', '-P', str(bringup.pid), '-f', module],
+                           capture_output=True, text=True)
+        pids = [int(x) for x in r.stdout.split()]
+        assert pids, f'{module} process not found'
+        os.kill(pids[0], signal.SIGKILL)
+        return bringup.communicate(timeout=timeout_s)[0]
+    finally:
+        if bringup.poll() is None:
+            bringup.kill()
+
+
 def test_bringup_completes_a_run(tmp_path):
     p = _bringup(tmp_path, fresh_domain_id(), '--duration', '0.5', '--timeout', '120')
     out, _ = p.communicate(timeout=180)
@@ -41,25 +62,8 @@ def test_bringup_completes_a_run(tmp_path):
 
 def test_bringup_reports_a_killed_node_and_stops(tmp_path):
     p = _bringup(tmp_path, fresh_domain_id(), '--duration', '1000', '--timeout', '120')
-    try:
-        log = tmp_path / 'run' / 'logs' / 'simulator.log'
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not (log.exists() and 'ready' in log.read_text()):
-            time.sleep(0.2)
-        time.sleep(1.0)
-        r = subprocess.run(['pgrep', '-f', 'quad_geometric_control.ros.mixer_node.*'
-                            + str(tmp_path)], capture_output=True, text=True)
-        pids = [int(x) for x in r.stdout.split()]
-        if not pids:  # the mixer command line does not carry tmp_path: find it by parent
-            r = subprocess.run(['pgrep', '-P', str(p.pid), '-f', 'mixer_node'],
-                               capture_output=True, text=True)
-            pids = [int(x) for x in r.stdout.split()]
-        assert pids, 'mixer process not found'
-        os.kill(pids[0], signal.SIGKILL)
-        out, _ = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
+    out = _kill_mid_run(p, tmp_path / 'run' / 'logs' / 'simulator.log', 'ready', 1.0,
+                        'mixer_node', 60.0)
     assert p.returncode == 1, out
     assert 'node mixer died with status -9' in out
     # everything else was stopped: no child left
@@ -202,3 +206,85 @@ def test_respawned_node_resumes_without_a_jump(tmp_path):
     err = np.max(np.linalg.norm(b - log['b'][idx], axis=1))
     assert err < 1e-6, f'respawn changed the flight by {err:.3e} m'
     assert np.ptp(b[:, 0]) > 0.5  # the vehicle was flying the helix, not sitting still
+
+
+def _diverging_scenario(tmp_path, **simulator):
+    """The paper's helix with a roll torque of 50 N·m on the plant: ~6× what the rotors
+    can answer (the mixer's roll authority is ~7.8 N·m), so the vehicle spins up at
+    ~550 rad/s² and no controller can stop it."""
+    from quad_geometric_control.core.param_yaml import dump_ros_params, read_ros_param_file
+    doc = read_ros_param_file(CONFIG / 'paper_helix.yaml')
+    doc['/**/simulator'].update({'disturbance.torque_frd': [50.0, 0.0, 0.0], **simulator})
+    path = tmp_path / 'diverging.yaml'
+    path.write_text(dump_ros_params(doc))
+    return path
+
+
+@pytest.mark.parametrize('simulator, reason', [
+    ({}, 'beyond divergence.max_rate = 50'),
+    # the envelope opened wide, and a start the implicit LGVI cannot step from (the paper
+    # helix flies the explicit one): 112 rad/s about an axis off the principal ones,
+    # h |Omega| = 1.1 rad per step, where its Newton solve does not converge
+    ({'divergence.max_rate': 1e6, 'initial.omega_frd': [100.0, 50.0, 0.0],
+      'integrator': 'implicit'},
+     'the LGVI step failed: LGVI Newton solve for F did not converge'),
+])
+def test_a_diverging_vehicle_ends_the_run_cleanly_and_the_bag_keeps_it(tmp_path, simulator,
+                                                                      reason):
+    """Issue 13: the simulator reports the diverging vehicle and stops (exit status 3, the
+    reason in its log and statistics) instead of dying inside the Newton solve; bring-up
+    returns that status and the recorder closes a bag that holds the run up to there."""
+    from quad_geometric_control.tools.bag_analysis import read_bag
+    domain = fresh_domain_id()
+    cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup',
+           str(_diverging_scenario(tmp_path, **simulator)), '--out', str(tmp_path / 'run'),
+           '--duration', '5.0', '--domain-id', str(domain), '--timeout', '150']
+    r = subprocess.run(cmd, capture_output=True, text=True, env=graph_env(domain), cwd=REPO,
+                       timeout=240)
+    out = r.stdout + r.stderr
+    assert r.returncode == 3, out
+    log = (tmp_path / 'run' / 'logs' / 'simulator.log').read_text()
+    assert 'vehicle diverged stepping from t = ' in log and reason in log, log
+    assert 'Traceback' not in log, log
+    stats = json.loads((tmp_path / 'run' / 'sim_stats.json').read_text())
+    assert reason in stats['diverged']
+    # it ended long before the 5 s run: ~0.1 s of a 550 rad/s² spin-up reach 50 rad/s
+    assert stats['steps'] < 200, stats
+    bag = read_bag(tmp_path / 'run' / 'bag')
+    assert bag.complete                   # closed by the recorder (metadata.yaml written)
+    stamps = {cv.stamp_ns(cdr.odometry(m.raw).header.stamp) for m in bag.on('/odom')}
+    # every step up to the divergence is in the bag, the last one the last good state
+    assert stamps == {k * 10_000_000 for k in range(stats['steps'] + 1)}, \
+        (len(stamps), stats['steps'])
+
+
+def test_a_killed_recorder_continues_in_a_new_segment_and_the_run_says_so(tmp_path):
+    """Issue 13 item 7: under --respawn a SIGKILLed recorder is started again into a new
+    bag segment (not into the existing bag, which it would refuse), the run completes, and
+    bring-up's summary and exit status (5) say the recording is incomplete. (30 s of wall
+    time: the respawned recorder must be up before the free-running run ends, and starting
+    a Python ROS process took > 10 s at a load of 10 on the 2 cores.)"""
+    from quad_geometric_control.tools.bag_analysis import read_bag
+    domain = fresh_domain_id()
+    run = tmp_path / 'run'
+    cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup',
+           str(CONFIG / 'paper_helix.yaml'), '--out', str(run), '--respawn', '--mode',
+           'free_running', '--duration', '30.0', '--domain-id', str(domain), '--timeout', '150']
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         env=graph_env(domain), cwd=REPO)
+    # once the graph is complete (the run starts) and recorded for a while (flushed every
+    # 0.2 s)
+    out = _kill_mid_run(p, run / 'logs' / 'recorder.log', '/rotor_cmd: 1 publisher(s) matched',
+                        1.5, 'recorder_node', 150.0)
+    assert p.returncode == 5, out
+    assert 'node recorder died with status -9' in out and 'respawned recorder' in out, out
+    assert 'simulator finished the run' in out
+    assert '[qgc-bringup] recording incomplete: the recorder was restarted 1 time(s)' in out
+    # the first segment holds what was flushed before the kill, the second the rest of the
+    # run, closed at its end
+    a, b = read_bag(run / 'bag'), read_bag(run / 'bag.1')
+    assert not a.complete and b.complete, out
+    stamps = [{cv.stamp_ns(cdr.odometry(m.raw).header.stamp) for m in seg.on('/odom')}
+              for seg in (a, b)]
+    assert stamps[0] and stamps[1] and max(stamps[0]) < max(stamps[1])
+    assert max(stamps[1]) == 3000 * 10_000_000         # the end of the run is recorded
