@@ -267,8 +267,10 @@ def test_a_killed_recorder_continues_in_a_new_segment_and_the_run_says_so(tmp_pa
     from quad_geometric_control.tools.bag_analysis import read_bag
     domain = fresh_domain_id()
     run = tmp_path / 'run'
+    # the rotor-limited helix: with ideal actuators the unregularised law (ε = 0) spins up
+    # past the divergence envelope when a loaded machine stalls the free-running chain
     cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup',
-           str(CONFIG / 'paper_helix.yaml'), '--out', str(run), '--respawn', '--mode',
+           str(CONFIG / 'paper_helix_rotors.yaml'), '--out', str(run), '--respawn', '--mode',
            'free_running', '--duration', '30.0', '--domain-id', str(domain), '--timeout', '150']
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          env=graph_env(domain), cwd=REPO)
