@@ -205,7 +205,8 @@ def test_sigkill_keeps_what_was_flushed(tmp_path, storage):
         assert r.message_count == 2000
         assert [c.msgtype for c in r.connections] == ['nav_msgs/msg/Odometry']
         qos = r.connections[0].ext.offered_qos_profiles[0]
-        assert qos.reliability.name == 'RELIABLE' and qos.depth == 10
+        # the profile the writer offered, as it was registered (the graph's odom writer)
+        assert qos.reliability.name == 'RELIABLE' and qos.depth == T.ODOM.qos.depth
     if storage == 'mcap':
         from mcap_ros2.reader import read_ros2_messages
         assert sum(1 for _ in read_ros2_messages(str(fixed / 'fixed.mcap'))) == 2000
