@@ -49,3 +49,24 @@ def test_a_respawned_node_gets_its_restart_command(tmp_path):
     # and the recording is reported incomplete, naming the segments
     why = recording_incomplete(tmp_path / 'bag', rec)
     assert why.startswith('the recorder was restarted 1 time(s)') and 'bag.1' in why
+
+
+def test_bringup_gives_bridge_and_test_vehicle_the_signing_key(tmp_path):
+    """--signing-key-file reaches both ends of the MAVLink link (the bridge's parameter and
+    the test vehicle's option), as an absolute path."""
+    from types import SimpleNamespace
+
+    from quad_geometric_control.configs import config_path
+    from quad_geometric_control.core.params import load_scenario
+    from quad_geometric_control.tools.bringup import mavlink_bridge_params, vehicle_command
+    key = tmp_path / 'key'
+    key.write_bytes(bytes(range(32)))
+    sc = load_scenario(config_path('waypoint_flight.yaml'))
+    args = SimpleNamespace(mavlink_port=14540, duration=5.0, bridge_mode=None,
+                           signing_key_file=str(key))
+    assert mavlink_bridge_params(args, sc, tmp_path)['signing_key_file'] == str(key.resolve())
+    cmd = vehicle_command(14540, sc, signing_key_file=str(key))
+    assert cmd[cmd.index('--signing-key-file') + 1] == str(key.resolve())
+    args.signing_key_file = None
+    assert 'signing_key_file' not in mavlink_bridge_params(args, sc, tmp_path)
+    assert '--signing-key-file' not in vehicle_command(14540, sc)

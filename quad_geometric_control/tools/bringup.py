@@ -288,22 +288,28 @@ def mavlink_bridge_params(args, sc, out: Path) -> dict:
               'stats_file': str((out / 'bridge_stats.json').resolve())}
     if args.bridge_mode:
         params['mode'] = args.bridge_mode
+    if getattr(args, 'signing_key_file', None):   # both ends sign (MAVLink 2)
+        params['signing_key_file'] = str(Path(args.signing_key_file).resolve())
     return params
 
 
-def vehicle_command(port: int, sc, actuators: str = 'ideal') -> list:
+def vehicle_command(port: int, sc, actuators: str = 'ideal',
+                    signing_key_file: str | None = None) -> list:
     """The PX4-like test vehicle (sim/vehicle_endpoint.py) sending to our port, with
     the mass and the thrust model the scenario gives the bridge (so that the bridge's
     normalised thrust means the same force to the vehicle). ``actuators``: ``'ideal'``
     (the vehicle's default: its PX4-like inner loop's wrench is applied exactly) or
     ``'scenario'`` (the scenario's ``vehicle.actuators``, rotor constants and limits, motor
-    time constant and rate limit: the core mixer and rotor model inside the vehicle)."""
+    time constant and rate limit: the core mixer and rotor model inside the vehicle).
+    ``signing_key_file``: the vehicle signs and accepts only signed messages with it."""
     bridge = sc.flat['mavlink_bridge']     # the schema's defaults and the scenario's block
     m, g = float(sc.vehicle.mass), float(sc.vehicle.g)
     hover = (float(bridge['hover_thrust']) if bridge['thrust_model'] == 'hover'
              else m * g / float(bridge['thrust_max_N']))
     cmd = [sys.executable, '-m', VEHICLE_MODULE, '--url', f'udpout:127.0.0.1:{port}',
            '--mass', repr(m), '--hover-thrust', repr(hover)]
+    if signing_key_file:
+        cmd += ['--signing-key-file', str(Path(signing_key_file).resolve())]
     if actuators == 'ideal':
         return cmd
     v, r = sc.vehicle, sc.vehicle.rotor
@@ -339,6 +345,10 @@ def main(argv=None) -> int:
                          '(default 14540, PX4 SITL\'s)')
     ap.add_argument('--external-vehicle', action='store_true',
                     help='--plant mavlink: do not start the test vehicle (fly a PX4 SITL)')
+    ap.add_argument('--signing-key-file', default=None,
+                    help='--plant mavlink: a file with the 32-byte MAVLink 2 signing key; the '
+                         'bridge and the test vehicle sign with it and refuse what is not '
+                         'signed with it')
     ap.add_argument('--vehicle-actuators', choices=('ideal', 'scenario'), default='ideal',
                     help="--plant mavlink: the test vehicle's actuators: ideal (its PX4-like "
                          "inner loop's wrench applied exactly; default) or the scenario's "
@@ -431,7 +441,8 @@ def main(argv=None) -> int:
                 override_dir=out / 'params')
     if args.plant == 'mavlink' and not args.external_vehicle:
         procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc,
-                                                     args.vehicle_actuators),
+                                                     args.vehicle_actuators,
+                                                     args.signing_key_file),
                           out / 'logs' / 'vehicle.log', env))
 
     if args.plant == 'mavlink':
