@@ -27,7 +27,8 @@ from quad_geometric_control.ros.wire import conversions as cv
 
 pytestmark = pytest.mark.slow
 
-SCEN = CONFIG / 'paper_helix.yaml'
+# the rotor-limited helix: the simulator reads rotor_cmd (with ideal actuators, wrench_cmd)
+SCEN = CONFIG / 'paper_helix_rotors.yaml'
 GATE = 'odom:4,reference:2'      # the three stages and the probe; position control and probe
 H = 0.01
 STEP_PERIOD_S = 0.05
@@ -140,5 +141,6 @@ def test_missing_wrench_is_logged_by_the_mixer_and_the_simulator(graph):
     assert probe.spin_until(lambda: 'wrench_cmd stale' in g.log('mixer')
                             and 'rotor_cmd stale' in g.log('simulator'), 60.0), \
         g.log('mixer') + g.log('simulator')
-    assert 'holding the last rotor command' in g.log('simulator')
+    assert 'rotor_cmd stale' in g.log('simulator') and 'holding the last command' in \
+        g.log('simulator')
     assert probe.latest_t() > t_kill     # the plant's time went on: free running
