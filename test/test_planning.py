@@ -213,8 +213,12 @@ def test_every_plan_stays_within_its_bound_of_the_hull(wps, start):
     try:
         plan = plan_waypoints(start, wps, None, None, LIMITS)
     except PlanRejected as exc:
-        # only a Path whose every waypoint is where a resting vehicle already is
-        assert 'merge_distance' in str(exc) and not np.any(start.v)
+        # only a Path whose every waypoint is where a resting vehicle already is; at rest
+        # for planning also when the start's derivatives are so small that braking from
+        # them ends within a micrometre (e.g. v ~ 1e-199 m/s, j ~ 1e-17 m/s³)
+        at_rest = not np.any(np.concatenate([start.v, start.a, start.j])) or \
+            braking_manoeuvre(start, V_MAX, A_MAX, 'snap', False).trajectory is None
+        assert 'merge_distance' in str(exc) and at_rest, (str(exc), start)
         assert np.all(np.linalg.norm(wps - HOVER, axis=1) < 0.01 + 1e-9)
         return
     assert_within_bound(plan, start, wps)
