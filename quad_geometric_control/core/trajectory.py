@@ -723,7 +723,8 @@ def neighbour_floor(durations: np.ndarray, ratio: float) -> np.ndarray:
     logT = np.log(T)
     fwd = np.maximum.accumulate(logT - k * lr) + k * lr             # max_{j ≤ k}
     bwd = (np.maximum.accumulate((logT + k * lr)[::-1]))[::-1] - k * lr  # max_{j ≥ k}
-    return np.exp(np.maximum(fwd, bwd))
+    # exp(log T) can come back an ulp below T: the floor never shortens a duration
+    return np.maximum(np.exp(np.maximum(fwd, bwd)), T)
 
 
 def _parts(n: int, stops: tuple[int, ...]) -> list[tuple[int, int]]:
