@@ -366,13 +366,22 @@ class BridgeRun:
         if len(self._rx_of_stamp) > STAMPS_KEPT:
             self._rx_of_stamp.popitem(last=False)
 
-    def _check_age(self, stamp_ns: int, now_ns: int) -> tuple[float, str | None]:
+    def _admit(self, value, stamp_ns: int, now_ns: int) -> tuple[float | None, str | None]:
+        """Count an input and check it: (its age in s, None) when it is to be taken, else
+        (None, why) — why None before any telemetry (nothing is taken then), else the
+        conversion's error or a stamp beyond the age limit (both counted rejected)."""
+        self.targets_received += 1
+        if self.link.latest is None:
+            return None, None
+        if isinstance(value, Exception):
+            self.targets_rejected += 1
+            return None, str(value)
         age = (now_ns - stamp_ns) * 1e-9
         if -self.max_target_age_s <= age <= self.max_target_age_s:
             return age, None
         self.targets_rejected += 1
-        return age, (f'its stamp is {age:+.3f} s from now (beyond ±{self.max_target_age_s} s: '
-                     'stale, replayed or on another clock)')
+        return None, (f'its stamp is {age:+.3f} s from now (beyond ±{self.max_target_age_s} s: '
+                      'stale, replayed or on another clock)')
 
     def _sent_for(self, stamp_ns: int, t_in: float, now: float) -> None:
         seen = self._rx_of_stamp.pop(stamp_ns, None)
@@ -387,14 +396,8 @@ class BridgeRun:
         guidance's reference (a FlatOutput, or the exception its conversion raised) as
         SET_POSITION_TARGET_LOCAL_NED with velocity and acceleration feed-forward. The
         same checks and return as :meth:`on_target`."""
-        self.targets_received += 1
-        if self.link.latest is None:
-            return None
-        if isinstance(ref, Exception):
-            self.targets_rejected += 1
-            return str(ref)
-        age, why = self._check_age(stamp_ns, now_ns)
-        if why is not None:
+        age, why = self._admit(ref, stamp_ns, now_ns)
+        if age is None:
             return why
         now = time.monotonic()
         try:
@@ -412,17 +415,10 @@ class BridgeRun:
         monotonic ``t_in``:
         hand its setpoint to the controller. Returns why it was not taken (invalid,
         stale, replayed, on another clock), or None. Nothing is taken before telemetry."""
-        self.targets_received += 1
-        s = self.link.latest
-        if s is None:
-            return None
-        if isinstance(target, Exception):
-            self.targets_rejected += 1
-            return str(target)
-        age, why = self._check_age(stamp_ns, now_ns)
-        if why is not None:
+        age, why = self._admit(target, stamp_ns, now_ns)
+        if age is None:
             return why
-        kind, value, f = setpoint_of_target(target, s.state.R, self.config.mode,
+        kind, value, f = setpoint_of_target(target, self.link.latest.state.R, self.config.mode,
                                             self.config.gains)
         now = time.monotonic()
         born = now - max(age, 0.0)      # the setpoint's age counts from its stamp
