@@ -15,8 +15,8 @@ rm -rf "$out"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 for run in ideal:paper_helix rotors:paper_helix_rotors; do
   name="${run%%:*}"; cfg="config/${run#*:}.yaml"
-  "$venv/bin/qgc-bringup" "$cfg" --out "$out/$name" --timeout 600
-  "$venv/bin/qgc-sim" "$cfg" --out "$out/$name/offline"
+  "$venv/bin/python" -m quad_geometric_control.tools.bringup "$cfg" --out "$out/$name" --timeout 600
+  "$venv/bin/python" -m quad_geometric_control.tools.sim_cli "$cfg" --out "$out/$name/offline"
 done
 "$venv/bin/python" -m quad_geometric_control.tools.side_by_side "$out/ideal" "$out/rotors" \
   --labels "paper as printed (ideal actuators)" "with rotor limits" --out "$out"
