@@ -99,3 +99,25 @@ def spin_until(executor, predicate, timeout_s: float, step_s: float = 0.02) -> b
             return True
         executor.spin_once(timeout_sec=step_s)
     return predicate()
+
+
+def seen_tail(stamps, step_ns: int, last_ns: int | None = None, at_least: int = 20) -> list[int]:
+    """The step indices of what a test-side reader received of a stream published once per
+    step, checked to be one unbroken run up to the end (``last_ns``, when given).
+
+    A volatile reader receives only what is written after it knows the writer; discovery
+    is two-sided and, on a loaded 2-core machine, the reader may learn of the writer more
+    than a second after the writer learnt of the reader (so after a start gate opened).
+    The head of a run may therefore be missing (CI once saw the last 30 of 200 steps of a
+    composed lockstep run, which takes well under a second). Once matched, a reliable
+    reader misses nothing: a gap after the first sample is an error, and so is a missing
+    end. Callers compare every step that arrived."""
+    s = sorted(stamps)
+    assert len(s) >= at_least, f'the reader saw {len(s)} samples (< {at_least})'
+    assert all(x % step_ns == 0 for x in s), 'a stamp off the step grid'
+    idx = [x // step_ns for x in s]
+    assert idx == list(range(idx[0], idx[-1] + 1)), \
+        f'a gap in what the reader saw: {len(idx)} samples over {idx[0]}..{idx[-1]}'
+    if last_ns is not None:
+        assert s[-1] == last_ns, f'the last sample is at {s[-1]} ns, not {last_ns}'
+    return idx

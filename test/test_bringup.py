@@ -15,7 +15,7 @@ from nav_msgs.msg import Odometry
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 
-from graph_util import CONFIG, REPO, Graph, fresh_domain_id, graph_env, spin_until
+from graph_util import CONFIG, REPO, Graph, fresh_domain_id, graph_env, seen_tail, spin_until
 from quad_geometric_control.ros.wire import cdr
 from quad_geometric_control.ros.wire import conversions as cv
 from quad_geometric_control.ros.wire import qos
@@ -144,8 +144,7 @@ def test_two_vehicles_in_namespaces_do_not_cross_talk(tmp_path):
         sc = replace(base, sim=replace(base.sim, T=1.0, b0=np.array(start)))
         log, _ = run_closed_loop(sc)
         stamps = sorted(got[ns])
-        assert stamps[-1] == 100 * 10_000_000 and len(stamps) >= 80
-        idx = [s_ // 10_000_000 for s_ in stamps]
+        idx = seen_tail(stamps, 10_000_000, last_ns=100 * 10_000_000)
         b = np.array([got[ns][s_] for s_ in stamps])
         np.testing.assert_allclose(b, log['b'][idx], atol=1e-6, err_msg=ns)
 
@@ -267,10 +266,11 @@ def test_a_killed_recorder_continues_in_a_new_segment_and_the_run_says_so(tmp_pa
     from quad_geometric_control.tools.bag_analysis import read_bag
     domain = fresh_domain_id()
     run = tmp_path / 'run'
-    # the rotor-limited helix: with ideal actuators the unregularised law (ε = 0) spins up
-    # past the divergence envelope when a loaded machine stalls the free-running chain
+    # a hover: free-running, the simulator holds the last command while the chain stalls
+    # (starting the respawned recorder's Python stalled it for 1.2 s in CI), which a
+    # hovering vehicle rides out; a helix flown on a held command diverged (exit 3)
     cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup',
-           str(CONFIG / 'paper_helix_rotors.yaml'), '--out', str(run), '--respawn', '--mode',
+           str(CONFIG / 'waypoint_flight.yaml'), '--out', str(run), '--respawn', '--mode',
            'free_running', '--duration', '30.0', '--domain-id', str(domain), '--timeout', '150']
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          env=graph_env(domain), cwd=REPO)

@@ -24,7 +24,7 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from trajectory_msgs.msg import MultiDOFJointTrajectory
 
-from graph_util import CONFIG, Graph, fresh_domain_id, spin_until
+from graph_util import CONFIG, Graph, fresh_domain_id, seen_tail, spin_until
 from quad_geometric_control.core.closed_loop import run_closed_loop
 from quad_geometric_control.core.params import load_scenario
 from quad_geometric_control.ros.wire import conversions as cv
@@ -70,7 +70,7 @@ class Probe:
 PROBE_GATE = 'odom:4,reference:2'
 # ... and then waits this long: the writer may know the probe's reader before the reader
 # knows the writer, and samples sent in that window never reach it.
-PROBE_SETTLE_S = 1.0
+PROBE_SETTLE_S = 2.0
 
 
 @pytest.fixture
@@ -116,22 +116,19 @@ def test_helix_lockstep_equals_offline(tmp_path, domain, case, composed):
     finally:
         g.close()
         probe.close()
+    # the probe is one more DDS participant: it may have matched a few steps late; it is
+    # checked on every stamp it saw
     stamps = sorted(probe.odom)
-    # the probe is one more DDS participant: under load it may match a few steps late
-    # (and a reliable KEEP_LAST writer may drop a sample for a reader that lags), so it is
-    # checked on every stamp it saw — at least all but 20
-    assert stamps[-1] == N * 10_000_000 and len(stamps) >= N - 20
-    assert all(s_ % 10_000_000 == 0 for s_ in stamps)
-    idx = [s // 10_000_000 for s in stamps]
+    idx = seen_tail(stamps, 10_000_000, last_ns=N * 10_000_000)
     b_graph = np.array([probe.odom[s].b for s in stamps])
     err = np.max(np.linalg.norm(b_graph - log['b'][idx], axis=1))
     assert err < 1e-6, f'graph and offline differ by {err:.3e} m'
     # the reference still goes out on its topic (composed: to the probe, outside the
     # process), one per step, the offline run's
+    # (the probe stops at odom t_N, maybe before ref t_N)
     ref_stamps = sorted(probe.ref)
-    assert len(ref_stamps) >= N - 20   # (the probe stops at odom t_N, maybe before ref t_N)
     b_d = np.array([probe.ref[s].b for s in ref_stamps])
-    assert np.max(np.abs(b_d - log['b_d'][[s // 10_000_000 for s in ref_stamps]])) < 1e-9
+    assert np.max(np.abs(b_d - log['b_d'][seen_tail(ref_stamps, 10_000_000)])) < 1e-9
     # and the run actually did something: it converged toward the helix
     assert np.linalg.norm(log['pos_err'][-1]) < 0.2 < np.linalg.norm(log['pos_err'][0])
     if case == 'rotors_motor_lag':   # ... with the rotors lagging their command

@@ -102,14 +102,17 @@ def wait_for(pred, timeout_s: float, probe=None) -> bool:
 
 
 def wait_until_quiet(probe, quiet_s: float = 1.0, timeout_s: float = 60.0) -> int:
-    """Spin ``probe`` until no new /clock arrived for ``quiet_s`` (a paused simulator's
-    last messages have all been delivered, however loaded the machine); its /clock."""
-    last, t_last = probe.sim_ns(), time.monotonic()
+    """Spin ``probe`` until no new /clock or /odom arrived for ``quiet_s`` (a paused
+    simulator's last messages have all been delivered, however loaded the machine); the
+    newest simulation time of the two. (Both: the simulator publishes a step's odom before
+    its /clock, and a SIGSTOP between the two left /clock a step behind in CI.)"""
+    newest = lambda: max(probe.sim_ns(), probe.odom_ns())   # noqa: E731
+    last, t_last = newest(), time.monotonic()
     deadline = t_last + timeout_s
     while time.monotonic() < deadline and time.monotonic() - t_last < quiet_s:
         probe.spin(0.05)
-        if probe.sim_ns() != last:
-            last, t_last = probe.sim_ns(), time.monotonic()
+        if newest() != last:
+            last, t_last = newest(), time.monotonic()
     return last
 
 
@@ -154,6 +157,10 @@ class RawProbe:
 
     def sim_ns(self) -> int:
         return self.clock_wall[-1][1] if self.clock_wall else -1
+
+    def odom_ns(self) -> int:
+        """Stamp of the newest odometry received."""
+        return odom_stamp(self.raw['/odom'][-1]) if self.raw['/odom'] else -1
 
     def sim_ns_at(self, wall: float) -> int:
         """Newest /clock the probe had at wall time ``wall``."""
@@ -395,8 +402,11 @@ def test_signals_mid_flight_leave_readable_bags(tmp_path, fast_discovery):
         assert 'bag closed' in log_of(tmp_path, n)
         last = max(odom_stamp(m.raw) for m in c.on('/odom'))
         # within one control step of the simulator's time at the signal (in fact equal:
-        # nothing the recorder had received is dropped when it closes)
-        assert t_stop - H_NS <= last <= t_stop, (n, last, t_stop)
+        # nothing the recorder had received is dropped when it closes). t_stop is the
+        # probe's view of the paused simulator, which may be a step behind a recorder's: a
+        # stopped writer cannot repair a sample one reader missed (CI: the probe's last
+        # /clock 0.78 s, the recorders' last odom 0.79 s)
+        assert t_stop - H_NS <= last <= t_stop + H_NS, (n, last, t_stop)
         stamps = sorted({odom_stamp(m.raw) for m in c.on('/odom')})
         assert stamps == list(range(0, last + 1, H_NS))
     for n in ('kill_mcap', 'kill_sqlite'):

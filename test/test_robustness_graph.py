@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from graph_util import CONFIG, Graph, fresh_domain_id
+from graph_util import CONFIG, Graph, fresh_domain_id, seen_tail
 from quad_geometric_control.core.plant import disturbances as dist
 from quad_geometric_control.core.closed_loop import run_closed_loop
 from quad_geometric_control.core.params import read_param_file, validated_groups
@@ -61,8 +61,7 @@ def test_disturbed_helix_graph_equals_offline(tmp_path):
         g.close()
         probe.close()
     stamps = sorted(probe.odom)
-    idx = [s // 10_000_000 for s in stamps]
-    assert len(idx) >= N - 20
+    idx = seen_tail(stamps, 10_000_000, last_ns=N * 10_000_000)
     b_graph = np.array([probe.odom[s].b for s in stamps])
     err = np.max(np.linalg.norm(b_graph - meas[idx], axis=1))
     assert err < 1e-6, f'graph and offline differ by {err:.3e} m'
