@@ -3,7 +3,8 @@
 The core uses the paper's convention: inertial frame with e3 **down** (NED: x north,
 y east, z down; gravity is +m g e3) and body frame FRD (x forward, y right, z down),
 thrust along −b3. PX4 uses the same NED/FRD, so a MAVLink pose enters the core with
-no conversion. ROS topics use REP-103/105: world ENU (`map`), body FLU (`base_link`).
+no conversion. ROS topics use REP-103/105: world ENU (``map`` by default, or ``odom``:
+parameter ``world_frame``, :data:`WORLD_FRAMES`), body FLU (``base_link``).
 
     v_enu = A v_ned,   A = [[0,1,0],[1,0,0],[0,0,-1]]   (A = Aᵀ = A⁻¹)
     v_flu = B v_frd,   B = diag(1, -1, -1)              (B = Bᵀ = B⁻¹)
@@ -15,6 +16,11 @@ directions are spelled out so that call sites read with the frame in the name.
 from __future__ import annotations
 
 import numpy as np
+
+#: the world frames odometry may be given in (REP-105): ``map`` (the default) or ``odom``
+#: (the continuous local frame). Both are ENU; the name is the only difference.
+WORLD_FRAMES = ('map', 'odom')
+BODY_FRAME = 'base_link'
 
 A_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 B_FLU_FRD = np.diag([1.0, -1.0, -1.0])

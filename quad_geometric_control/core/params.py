@@ -37,6 +37,7 @@ from .laws.position import OMEGA_D_METHODS, S_D_METHODS, PositionGains
 from .param_yaml import ParamFileError, read_ros_param_file
 from .planning import Geofence
 from .plant.vehicle import ACTUATORS
+from .frames import WORLD_FRAMES
 from .so3 import unit_quat_wxyz
 
 __all__ = [
@@ -121,6 +122,13 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('input_timeout_s', 0.25, 'a stage whose second input (reference, attitude_target) '
            'is this much older than the odometry (plant time), or missing this long (wall), '
            'logs it and holds a safe state (core/failsafe.py); > 2 h', 's', True, 1e-3),
+        _S('world_frame', WORLD_FRAMES[0], 'frame_id of odometry and of everything the nodes '
+           'publish or accept in the world frame (reference, attitude_target, waypoints, '
+           'planned_path, markers, TF parent): map or odom (REP-105); all ENU',
+           read_only=True, choices=WORLD_FRAMES),
+        _S('publish_tf', True, 'the simulator and the MAVLink bridge broadcast world_frame -> '
+           'base_link on /tf with each odometry (needs tf2_msgs; without it one log line '
+           'says TF is off)', read_only=True),
     ),
     'guidance': (
         _S('trajectory.type', 'helix', 'helix | circle | lemniscate | hover | waypoints',

@@ -3,7 +3,8 @@
 Subscribes ``odom`` (nav_msgs/Odometry) and ``waypoints`` (nav_msgs/Path, latched).
 Publishes ``reference`` (MultiDOFJointTrajectory; see wire/conversions.py), ``planned_path``
 (nav_msgs/Path, the plan sampled for RViz/Foxglove) and ``waypoint_markers``
-(visualization_msgs/MarkerArray). The reference for stamp t_k is published when odom t_k
+(visualization_msgs/MarkerArray). All of them are in ``world_frame`` (map or odom): a
+Path or odometry in another frame is rejected with the reason. The reference for stamp t_k is published when odom t_k
 arrives, so in lockstep every stage works on the same instant.
 
 Guidance's only time is the odometry stamp (it never reads ``/clock``: one callback per
@@ -26,6 +27,7 @@ and why, superseded) is logged from the odometry callback. A Path with more than
 """
 from __future__ import annotations
 
+import functools
 import sys
 
 import numpy as np
@@ -72,6 +74,8 @@ class GuidanceNode(QgcNode):
         T.subscription(self, T.ODOM, self._on_odom, raw=True)  # CDR in and out: wire/cdr.py
         T.subscription(self, T.WAYPOINTS, self._on_waypoints, raw=True)  # decoded on the worker
         self._takeoff_mode = gd['trajectory.start'] == 'takeoff'
+        wf = self.world_frame
+        self._odom_state = functools.partial(cv.state_from_odom, frame_id=wf)
         self.takeoff: TakeoffJoin | None = None
         self._vehicle_active = False    # the bridge's offboard_state: the vehicle follows us
         self._events_logged = 0
@@ -125,7 +129,7 @@ class GuidanceNode(QgcNode):
     def _on_odom(self, raw: bytes) -> None:
         # the plan is open loop (only the stamp counts), except during a takeoff
         got = take(self, raw, self._decode_odom,
-                   cv.state_from_odom if self._takeoff_mode else (lambda m: None), T.ODOM.name)
+                   self._odom_state if self._takeoff_mode else (lambda m: None), T.ODOM.name)
         if got is None:
             return
         t_ns, state = got
@@ -144,7 +148,8 @@ class GuidanceNode(QgcNode):
         if cached is None:
             self._last_odom_ns = t_ns
             events = self.replanner.step(cv.ns_to_s(t_ns))   # a new plan may take over
-            cached = cdr.reference(self.guidance.sample(cv.ns_to_s(t_ns)), t_ns)
+            cached = cdr.reference(self.guidance.sample(cv.ns_to_s(t_ns)), t_ns,
+                                   self.world_frame)
             self._cache.store(t_ns, cached)
         self.pub_ref.publish(cached)
         for event in events:                                  # after the reference is out
@@ -198,7 +203,8 @@ class GuidanceNode(QgcNode):
                 f'waypoints rejected, current plan keeps flying: waypoints: {n} poses, more '
                 f'than planning.max_poses = {self.guidance.max_poses}; split the Path')
             return
-        rid, t_switch = self.replanner.submit(lambda: cv.waypoints_from_path(cdr.path(raw)),
+        wf = self.world_frame
+        rid, t_switch = self.replanner.submit(lambda: cv.waypoints_from_path(cdr.path(raw), wf),
                                               cv.ns_to_s(self._last_odom_ns), n)
         self.get_logger().info(f'waypoints #{rid} ({n} poses): planning, to take over at '
                                f't = {t_switch:.3f} s')
@@ -235,8 +241,9 @@ class GuidanceNode(QgcNode):
         """(planned_path, waypoint_markers) of a plan from t0 on."""
         t_end = traj.t_end if np.isfinite(traj.t_end) else t0 + ANALYTIC_PREVIEW_S
         s = traj.sample_many(np.linspace(max(t0, traj.t_start), t_end, PLANNED_PATH_SAMPLES))
-        return (cv.path_msg(s['b'], stamp_ns_=self._last_odom_ns or 0),
-                cv.waypoint_markers(waypoints))
+        wf = self.world_frame
+        return (cv.path_msg(s['b'], stamp_ns_=self._last_odom_ns or 0, frame_id=wf),
+                cv.waypoint_markers(waypoints, wf))
 
 
 def main(args=None):

@@ -8,12 +8,15 @@ exit statuses 0/2/3/4):
   constructor); a steady-clock timer (PX4 runs in real time, never sim time) services it,
   and a reader thread wakes the executor (a guard condition) as soon as the socket is
   readable, so telemetry is not held for a tick;
-* telemetry → ``odom`` (nav_msgs/Odometry ENU/FLU, stamped with the wall clock's now, or
-  with ``odom_clock: vehicle`` with the vehicle's telemetry time placed at the local epoch);
+* telemetry → ``odom`` (nav_msgs/Odometry ENU/FLU in ``world_frame``, map or odom,
+  stamped with the wall clock's now, or with ``odom_clock: vehicle`` with the vehicle's
+  telemetry time placed at the local epoch) and, with ``publish_tf`` where tf2_msgs
+  exists, the same pose as ``world_frame → base_link`` on ``/tf`` (ros/odom_tf.py);
   the offboard state → ``offboard_state`` (std_msgs/String, latched: guidance's takeoff
   waits for ``active``);
   ``attitude_target`` → SET_ATTITUDE_TARGET (attitude + thrust, or body rates + thrust),
-  at once with ``send_on_update``; a target whose stamp is older than the setpoint age
+  at once with ``send_on_update`` (a target in another frame than ``world_frame`` is
+  rejected with the reason); a target whose stamp is older than the setpoint age
   limit on the odom clock (or from the future) is not sent;
 * ``mode: position`` is the comparison with PX4's own controller, not our law: the
   bridge reads ``reference`` instead (guidance's b_d, v_d, a_d, heading) and sends it as
@@ -21,8 +24,9 @@ exit statuses 0/2/3/4):
   mc_pos_control flies the same plan (``qgc-px4-compare``);
 * services (std_srvs/Trigger) ``~/start``, ``~/resume``, ``~/stop`` for the operator (the
   bridge never re-takes the vehicle on its own);
-* parameters: ``core/params.py`` group ``mavlink_bridge`` plus ``vehicle.mass``,
-  ``vehicle.gravity`` and the attitude law's ``K``, ``kappa``, ``p`` (body-rate mode), all
+* parameters: ``core/params.py`` group ``mavlink_bridge`` plus the shared ones
+  (``vehicle.mass``, ``vehicle.gravity``, ``world_frame``, ``publish_tf``, ...) and the
+  attitude law's ``K``, ``kappa``, ``p`` (body-rate mode), all
   read once at start; ``use_sim_time`` is forced false.
 """
 from __future__ import annotations
@@ -36,6 +40,7 @@ from std_srvs.srv import Trigger
 
 from ..mavlink.bridge import BridgeConfig, BridgeRun, SocketWatcher
 from ..mavlink.connection import TelemetrySample
+from .odom_tf import OdomTf
 from .params import SchemaNode
 from .runtime import run_node
 from .wire import conversions as cv
@@ -63,6 +68,8 @@ class MavlinkBridgeNode(SchemaNode):
                              on_state=self._on_state)
         self.run.link.add_state_listener(self._on_telemetry)
         self.pub_odom = T.publisher(self, T.ODOM)
+        self.world_frame = self.get_parameter('world_frame').value    # validated (build)
+        self._tf = OdomTf(self, self.get_parameter('publish_tf').value)
         self._on_state(self.run.ctl.state)
         if self.config.mode == 'position':       # the comparison: PX4 flies the reference
             T.subscription(self, T.REFERENCE, self._on_reference)
@@ -117,13 +124,15 @@ class MavlinkBridgeNode(SchemaNode):
 
     def _on_telemetry(self, sample: TelemetrySample) -> None:
         stamp = self.run.odom_stamp(sample, self.get_clock().now().nanoseconds)
-        self.pub_odom.publish(cv.odom_from_state(sample.state, stamp))
+        odom = cv.odom_from_state(sample.state, stamp, self.world_frame)
+        self.pub_odom.publish(odom)
+        self._tf.publish(odom)
         self.run.note_odom(stamp, sample.t_received)
 
     def _on_target(self, msg) -> None:
         t_in = time.monotonic()
         try:
-            target = cv.target_from_attitude_msg(msg, self.config.mass)
+            target = cv.target_from_attitude_msg(msg, self.config.mass, self.world_frame)
         except ValueError as exc:
             target = exc
         why = self.run.on_target(target, cv.stamp_ns(msg.header.stamp),
@@ -135,7 +144,7 @@ class MavlinkBridgeNode(SchemaNode):
     def _on_reference(self, msg) -> None:
         t_in = time.monotonic()
         try:
-            ref = cv.flat_from_reference(msg)
+            ref = cv.flat_from_reference(msg, self.world_frame)
         except ValueError as exc:
             ref = exc
         why = self.run.on_reference(ref, cv.stamp_ns(msg.header.stamp),

@@ -190,6 +190,12 @@ class QgcNode(SchemaNode):
     def scenario(self) -> Scenario:
         return self.config
 
+    @property
+    def world_frame(self) -> str:
+        """The frame_id of odometry and of what the node publishes in the world (ENU):
+        parameter ``world_frame``, map or odom (read once at start)."""
+        return self.config.flat['shared']['world_frame']
+
     def apply(self, config) -> None:
         self.on_scenario_changed()
 

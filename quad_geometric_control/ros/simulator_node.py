@@ -1,8 +1,10 @@
 """LGVI simulator node: the plant, and the owner of time in simulation.
 
-Publishes ``/clock`` (rosgraph_msgs/Clock) and ``odom`` (nav_msgs/Odometry, ENU/FLU);
-subscribes ``rotor_cmd`` (sensor_msgs/JointState) or, with ideal actuators,
-``wrench_cmd`` (geometry_msgs/WrenchStamped). The scenario's plant (core/plant) turns the
+Publishes ``/clock`` (rosgraph_msgs/Clock), ``odom`` (nav_msgs/Odometry, ENU/FLU, in
+``world_frame``: map or odom) and, with ``publish_tf`` where tf2_msgs exists, the same pose
+as ``world_frame → base_link`` on ``/tf`` (ros/odom_tf.py); subscribes ``rotor_cmd``
+(sensor_msgs/JointState) or, with ideal actuators, ``wrench_cmd``
+(geometry_msgs/WrenchStamped). The scenario's plant (core/plant) turns the
 command into the wrench (rotors: u = K ⟨ω̄²⟩ through the motor model, eq. 44) and advances
 the state by the LGVI (eq. 45, core/plant/lgvi.py).
 
@@ -46,6 +48,7 @@ from ..core.closed_loop import initial_state
 from ..core.failsafe import plant_divergence
 from ..core.plant.vehicle import Plant
 from ..core.metrics import latency_stats
+from .odom_tf import OdomTf
 from .params import QgcNode
 from .runtime import run_node, wall_now
 from .stamp_join import InputWatch, start_watchdog, take
@@ -97,6 +100,8 @@ class SimulatorNode(QgcNode):
 
         self.pub_clock = T.publisher(self, T.CLOCK)
         self.pub_odom = T.publisher(self, T.ODOM)
+        self._world_frame = sc.flat['shared']['world_frame']
+        self._tf = OdomTf(self, sc.flat['shared']['publish_tf'])
         self._gate = StartGate(self, self.pub_odom, sm['start_gate'], sm['start_settle_s'])
         self._decode = self._cmd.decode
         T.subscription(self, self._cmd, self._on_command, raw=True)  # CDR in and out
@@ -121,7 +126,9 @@ class SimulatorNode(QgcNode):
     def _publish_state(self) -> None:
         t_ns = self.t_ns(self.k)
         self.pub_clock.publish(ClockMsg(clock=cv.time_msg(t_ns)))
-        self.pub_odom.publish(cdr.odom(self.plant.odometry, t_ns))
+        odom = cdr.odom(self.plant.odometry, t_ns, self._world_frame)
+        self.pub_odom.publish(odom)
+        self._tf.publish(cdr.odometry(odom))    # the view odom was packed from
         now = wall_now()
         self._published_wall.setdefault(self.k, now)
         if self._t_start_wall is None:

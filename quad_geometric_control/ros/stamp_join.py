@@ -9,6 +9,8 @@ behind the plant's time holds a safe state (:meth:`StampedStage.hold`).
 """
 from __future__ import annotations
 
+import functools
+
 from rclpy.clock import Clock, ClockType
 
 from .params import QgcNode
@@ -139,8 +141,10 @@ class StampedStage(QgcNode):
         """Both inputs arrive as CDR bytes, decoded into views that
         ``cv.state_from_odom`` and ``other_convert`` read like messages; ``compute``
         returns the output as bytes (see wire/cdr.py for why). ``consequence`` says, in
-        the log, what the stage does while ``other`` is missing."""
+        the log, what the stage does while ``other`` is missing. Odometry must carry
+        the node's ``world_frame``."""
         self._cache = StampCache()
+        self._odom_convert = functools.partial(cv.state_from_odom, frame_id=self.world_frame)
         self._latest = {'odom': (None, None), 'other': (None, None)}
         self._other = other
         self._other_convert = other_convert
@@ -165,7 +169,7 @@ class StampedStage(QgcNode):
         raise NotImplementedError
 
     def _on_odom(self, raw: bytes) -> None:
-        got = take(self, raw, self._decode_odom, cv.state_from_odom, T.ODOM.name)
+        got = take(self, raw, self._decode_odom, self._odom_convert, T.ODOM.name)
         if got is not None:
             self.watch_odom.seen(wall_now())
             self._put('odom', *got)

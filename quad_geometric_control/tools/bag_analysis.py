@@ -264,10 +264,11 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
     rotors, speed = plant.rotors, plant.rotor_speed  # the simulated rotors, at t_0
     N1 = len(stamps)
     log = {k: np.zeros((N1,) + s) for k, s in LOG_FIELDS.items()}
+    wf = scenario.flat['shared']['world_frame']     # the frame the graph flew in
     for k, t_ns in enumerate(stamps):
-        state = cv.state_from_odom(first['odom'][t_ns][1])
-        ref = cv.flat_from_reference(first['reference'][t_ns][1])
-        target = cv.target_from_attitude_msg(first['attitude_target'][t_ns][1], veh.mass)
+        state = cv.state_from_odom(first['odom'][t_ns][1], wf)
+        ref = cv.flat_from_reference(first['reference'][t_ns][1], wf)
+        target = cv.target_from_attitude_msg(first['attitude_target'][t_ns][1], veh.mass, wf)
         if mavlink:       # the bridge sends f of eq. (18) on the measured R; no mixer here
             f, tau = thrust_magnitude(target.phi_c, state.R, 0.0, np.inf), np.full(3, np.nan)
             omega = w2 = w2_unsat = speed_k = np.full(4, np.nan)
@@ -310,7 +311,7 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
         'duplicates_differing': differing,
         'odom_stamps_incomplete': len(first[T.ODOM.name]) - N1,
         'stamp_step_s': float(np.median(dt)) if dt.size else None,
-        'waypoints_ned': _waypoints(contents, ns),
+        'waypoints_ned': _waypoints(contents, ns, wf),
     }
     # receive times (bag clock) of each row's odom and attitude_target: the chain's
     # latency as the recorder saw it, and the rows' place on the bag's clock
@@ -323,7 +324,7 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
     return log, info
 
 
-def _waypoints(contents: BagContents, ns: str):
+def _waypoints(contents: BagContents, ns: str, world_frame: str):
     """NED waypoints of the last ``waypoints`` Path in the bag, or None."""
     from rclpy.serialization import deserialize_message
 
@@ -334,7 +335,8 @@ def _waypoints(contents: BagContents, ns: str):
         return None
     try:
         pts, _, _ = cv.waypoints_from_path(deserialize_message(msgs[-1].raw,
-                                                               T.WAYPOINTS.msg_type))
+                                                               T.WAYPOINTS.msg_type),
+                                           world_frame)
     except cv.MessageError:
         return None
     return pts

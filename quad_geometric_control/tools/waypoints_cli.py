@@ -1,7 +1,8 @@
 """``qgc-waypoints``: publish a nav_msgs/Path on ``waypoints`` (what ``ros2 topic pub``
 would do, made convenient).
 
-Points are ENU (`map`, REP-103) by default, as on the topic:
+Points are ENU (REP-103), as on the topic, in frame ``map`` (``--frame-id odom`` for a
+graph whose ``world_frame`` is ``odom``; guidance rejects a Path in another frame):
 
     qgc-waypoints --point 1 0 1.5 --point 1 1 2 --point 0 1 1.5
     qgc-waypoints --file config/waypoints_square.yaml --namespace /uav1
@@ -23,6 +24,8 @@ import sys
 import time
 
 import yaml
+
+from ..core.frames import WORLD_FRAMES
 
 
 def parse_plan(args):
@@ -56,6 +59,8 @@ def main(argv=None) -> int:
     ap.add_argument('--yaw-deg', nargs='+', type=float, help='heading per point, ENU, deg')
     ap.add_argument('--times', nargs='+', type=float, help='arrival times from now, s')
     ap.add_argument('--namespace', default='', help='vehicle namespace, e.g. /uav1')
+    ap.add_argument('--frame-id', default=WORLD_FRAMES[0], choices=WORLD_FRAMES,
+                    help="the Path's frame: the graph's world_frame (default %(default)s)")
     ap.add_argument('--wait', type=float, default=10.0, help='wait this long for guidance [s]')
     ap.add_argument('--linger', type=float, default=1.0, help='stay up after publishing [s]')
     import rclpy
@@ -80,7 +85,8 @@ def main(argv=None) -> int:
         yaws_ned = None if yaws is None else [
             frames.yaw_ned_from_yaw_enu(math.radians(y)) for y in yaws]
         pts_ned = [frames.ned_from_enu(p) for p in points]
-        pub.publish(cv.path_msg(pts_ned, t_ns_list=t_ns, yaws_ned=yaws_ned, stamp_ns_=now_ns))
+        pub.publish(cv.path_msg(pts_ned, t_ns_list=t_ns, yaws_ned=yaws_ned, stamp_ns_=now_ns,
+                                frame_id=args.frame_id))
         node.get_logger().info(f'published {len(points)} waypoints on '
                                f'{pub.topic_name}')
         end = time.monotonic() + args.linger

@@ -376,21 +376,22 @@ VIEWS = _NS(
 
 
 # -- the chain's messages as bytes, from core types (conversions' builders on views) -------
-def odom(state, t_ns: int) -> bytes:
+def odom(state, t_ns: int, frame_id: str = _cv.WORLD_FRAME) -> bytes:
     """``odom`` of a core state: :func:`conversions.odom_from_state` as CDR."""
-    view = _cv.odom_from_state(state, t_ns, types=VIEWS)
+    view = _cv.odom_from_state(state, t_ns, frame_id, types=VIEWS)
     return _packed(odometry, pack_odometry(view), view)
 
 
-def reference(ref, t_ns: int) -> bytes:
+def reference(ref, t_ns: int, frame_id: str = _cv.WORLD_FRAME) -> bytes:
     """``reference`` of a sample: :func:`conversions.reference_msg` as CDR."""
-    view = _cv.reference_msg(ref, t_ns, types=VIEWS)
+    view = _cv.reference_msg(ref, t_ns, frame_id, types=VIEWS)
     return _packed(multi_dof_joint_trajectory, pack_multi_dof_joint_trajectory(view), view)
 
 
-def attitude_target(target, b_d_ned, mass: float, t_ns: int) -> bytes:
+def attitude_target(target, b_d_ned, mass: float, t_ns: int,
+                    frame_id: str = _cv.WORLD_FRAME) -> bytes:
     """``attitude_target``: :func:`conversions.attitude_target_msg` as CDR."""
-    view = _cv.attitude_target_msg(target, b_d_ned, mass, t_ns, types=VIEWS)
+    view = _cv.attitude_target_msg(target, b_d_ned, mass, t_ns, frame_id, types=VIEWS)
     return _packed(multi_dof_joint_trajectory, pack_multi_dof_joint_trajectory(view), view)
 
 

@@ -1,13 +1,18 @@
 """Messages ↔ core types: the only module that knows both (DESIGN §2–3).
 
-On the wire everything is REP-103/105: world ``map`` is ENU, body ``base_link`` is FLU.
-The core is NED/FRD (``core/frames.py``). Quaternions in messages are geometry_msgs'
-(x, y, z, w).
+On the wire everything is REP-103/105: the world frame is ENU, body ``base_link`` is FLU.
+The world frame's name is the nodes' ``world_frame`` parameter, ``map`` (the default,
+:data:`WORLD_FRAME`) or ``odom`` (``core.frames.WORLD_FRAMES``); every builder takes it
+as ``frame_id`` and every reader checks it. The core is NED/FRD (``core/frames.py``).
+Quaternions in messages are geometry_msgs' (x, y, z, w).
 
 Topic contents (the README's topic table is the reference):
 
-* ``odom`` nav_msgs/Odometry: pose of base_link in map (ENU); twist in base_link (FLU),
-  linear = body velocity, angular = body rate (nav_msgs convention: twist in child frame).
+* ``odom`` nav_msgs/Odometry: pose of base_link in the world frame (ENU); twist in
+  base_link (FLU), linear = body velocity, angular = body rate (nav_msgs convention:
+  twist in child frame).
+* ``/tf`` tf2_msgs/TFMessage: one geometry_msgs/TransformStamped per odometry, world
+  frame → base_link, the odometry's stamp and pose (:func:`transform_from_odom`).
 * ``reference`` trajectory_msgs/MultiDOFJointTrajectory, one point, two joints:
   joint ``base_link``: transform = (b_d, heading quaternion), velocity = (v_d, yaw rate
   about z), acceleration = (a_d, yaw acceleration); joint ``base_link_jerk_snap``:
@@ -18,7 +23,8 @@ Topic contents (the README's topic table is the reference):
 * ``wrench_cmd`` geometry_msgs/WrenchStamped in base_link: force = (0, 0, f) (thrust is
   along +z FLU, i.e. −b3 FRD), torque = τ (FLU).
 * ``rotor_cmd`` sensor_msgs/JointState: names rotor_1..rotor_4, velocity = ω̄_i (rad/s).
-* ``waypoints`` / ``planned_path`` nav_msgs/Path in map (ENU).
+* ``waypoints`` / ``planned_path`` nav_msgs/Path in the world frame (ENU); a waypoint
+  pose's own frame_id is the world frame or empty.
 """
 from __future__ import annotations
 
@@ -27,8 +33,8 @@ from types import SimpleNamespace
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import (Point, Pose, PoseStamped, Quaternion, Transform, Twist,
-                               WrenchStamped)
+from geometry_msgs.msg import (Point, Pose, PoseStamped, Quaternion, Transform,
+                               TransformStamped, Twist, WrenchStamped)
 from nav_msgs.msg import Odometry, Path
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import MultiDOFJointTrajectory, MultiDOFJointTrajectoryPoint
@@ -38,8 +44,8 @@ from ...core import frames
 from ...core.so3 import quat_wxyz_from_elements, unit_quat_wxyz
 from ...core.types import AttitudeTarget, FlatOutput, RigidBodyState
 
-WORLD_FRAME = 'map'
-BODY_FRAME = 'base_link'
+WORLD_FRAME = frames.WORLD_FRAMES[0]   # 'map', the default world_frame
+BODY_FRAME = frames.BODY_FRAME
 JERK_SNAP_JOINT = 'base_link_jerk_snap'
 ROTOR_NAMES = ('rotor_1', 'rotor_2', 'rotor_3', 'rotor_4')
 
@@ -189,6 +195,23 @@ def state_from_odom(msg: Odometry, frame_id: str = WORLD_FRAME,
         v=np.array([r00 * n0 + r01 * n1 + r02 * n2, r10 * n0 + r11 * n1 + r12 * n2,
                     r20 * n0 + r21 * n1 + r22 * n2]),              # v = R ν
         Omega=np.array([ax, -ay, -az]), t=ns_to_s(stamp_ns(msg.header.stamp)))
+
+
+def transform_from_odom(msg) -> TransformStamped:
+    """geometry_msgs/TransformStamped of an odometry (message or ``wire/cdr`` view): the
+    transform header.frame_id (the world frame, ENU) → child_frame_id (base_link, FLU),
+    stamped like the odometry, translation = pose position, rotation = pose orientation
+    (what tf2 needs to show base_link where the odometry puts it). The fields are copied,
+    not converted: the odometry is already ENU/FLU."""
+    tf = TransformStamped()
+    tf.header.stamp.sec, tf.header.stamp.nanosec = msg.header.stamp.sec, msg.header.stamp.nanosec
+    tf.header.frame_id = msg.header.frame_id
+    tf.child_frame_id = msg.child_frame_id
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    _set_vec(tf.transform.translation, p.x, p.y, p.z)
+    r = tf.transform.rotation
+    r.x, r.y, r.z, r.w = q.x, q.y, q.z, q.w
+    return tf
 
 
 # -- reference --------------------------------------------------------------------------

@@ -25,6 +25,8 @@
 * ``LATCHED`` — waypoints, planned_path, markers: reliable + transient local, so a
   late-joining guidance node (or RViz) still gets the last plan. ``ros2 topic pub``
   needs ``--qos-durability transient_local --qos-reliability reliable`` to match.
+* ``TF`` — the /tf broadcast: tf2_ros's ``DynamicBroadcasterQoS`` (reliable, volatile,
+  depth 100), which RViz and every tf2 listener subscribe with.
 * ``CLOCK`` — /clock publisher; rclpy's time source subscribes best-effort, depth 1.
 * ``SENSOR`` — the best-effort profile for a user's own odometry source (not used by
   our nodes by default).
@@ -47,6 +49,7 @@ LATCHED = _keep_last(1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # runs several times faster than real time.
 OBSERVER = _keep_last(1000)
 CLOCK = _keep_last(1)
+TF = _keep_last(100)
 SENSOR = qos_profile_sensor_data
 
 

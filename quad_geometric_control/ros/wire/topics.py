@@ -59,6 +59,10 @@ PLANNED_PATH = Topic('planned_path', 'nav_msgs/msg/Path', Q.LATCHED)
 WAYPOINT_MARKERS = Topic('waypoint_markers', 'visualization_msgs/msg/MarkerArray', Q.LATCHED)
 OFFBOARD_STATE = Topic('offboard_state', 'std_msgs/msg/String', Q.LATCHED)
 CLOCK = Topic('/clock', 'rosgraph_msgs/msg/Clock', Q.CLOCK)
+#: world_frame -> base_link with each odometry (ros/odom_tf.py); tf2_msgs is not among the
+#: interface packages every install has, so it is not part of GRAPH (not recorded by
+#: default; the recorder's ``topics`` can name it)
+TF = Topic('/tf', 'tf2_msgs/msg/TFMessage', Q.TF)
 #: the scenario file's text, written into a bag by the recorder itself (not a DDS topic)
 SCENARIO = Topic('scenario', 'std_msgs/msg/String', Q.LATCHED)
 
