@@ -175,3 +175,74 @@ def test_every_input_normalises_the_same_nearly_unit_quaternions(reader):
     R = got.R if reader == 'odom' else got.R_d
     expect = frames.R_ned_frd_from_R_enu_flu(Rotation.from_rotvec([0, 0, angle_enu]).as_matrix())
     np.testing.assert_allclose(R, expect, atol=1e-14)
+
+
+# -- the world frame (parameter world_frame: map or odom) and its TF ---------------------
+@pytest.mark.parametrize('world', frames.WORLD_FRAMES)
+def test_every_world_frame_message_carries_the_world_frame_and_readers_check_it(world):
+    """Odometry, reference, attitude target, planned path, markers and waypoints carry the
+    world frame they are built with; a reader expecting it accepts them, a reader
+    expecting the other world frame rejects each with the field and both names."""
+    other = next(f for f in frames.WORLD_FRAMES if f != world)
+    rng = np.random.default_rng(7)
+    st = _random_state(rng)
+    ref = FlatOutput(t=0.2, b=rng.normal(size=3), v=rng.normal(size=3), a=rng.normal(size=3),
+                     j=rng.normal(size=3), s=rng.normal(size=3), yaw=0.3)
+    tgt = AttitudeTarget(R_d=st.R, Omega_d=rng.normal(size=3), dOmega_d=rng.normal(size=3),
+                         phi_c=rng.normal(size=3) + [0, 0, 40.0], f=0.0, t=0.2)
+    odom = cv.odom_from_state(st, 200_000_000, world)
+    ref_msg = cv.reference_msg(ref, 200_000_000, world)
+    tgt_msg = cv.attitude_target_msg(tgt, ref.b, 4.34, 200_000_000, world)
+    path = cv.path_msg(np.array([[1.0, 0, -1], [2.0, 0, -1]]), frame_id=world)
+    markers = cv.waypoint_markers(np.array([[1.0, 0, -1]]), world)
+    assert [m.header.frame_id for m in (odom, ref_msg, tgt_msg, path)] == [world] * 4
+    assert {ps.header.frame_id for ps in path.poses} == {world}
+    assert markers.markers[0].header.frame_id == world
+    readers = [('odom', lambda f: cv.state_from_odom(odom, f)),
+               ('reference', lambda f: cv.flat_from_reference(ref_msg, f)),
+               ('attitude_target', lambda f: cv.target_from_attitude_msg(tgt_msg, 4.34, f)),
+               ('waypoints', lambda f: cv.waypoints_from_path(path, f))]
+    for name, read in readers:
+        read(world)
+        with pytest.raises(cv.MessageError,
+                           match=rf"{name}\.header\.frame_id must be '{other}', got '{world}'"):
+            read(other)
+    np.testing.assert_array_equal(cv.state_from_odom(odom, world).b, st.b)
+
+
+def test_a_waypoint_pose_in_another_frame_than_the_path_is_rejected():
+    path = cv.path_msg(np.array([[1.0, 0, -1], [2.0, 0, -1]]), frame_id='odom')
+    path.poses[1].header.frame_id = 'map'
+    with pytest.raises(cv.MessageError, match=r"poses\[1\]\.header\.frame_id must be 'odom'"):
+        cv.waypoints_from_path(path, 'odom')
+    path.poses[1].header.frame_id = ''          # empty: the Path's frame
+    cv.waypoints_from_path(path, 'odom')
+
+
+@pytest.mark.parametrize('world', frames.WORLD_FRAMES)
+def test_transform_from_odom_is_the_odometry_pose(world):
+    """The /tf transform of an odometry: world frame → base_link, the odometry's stamp,
+    translation = its position and rotation = its orientation, bit for bit (a copy); as
+    a transform it maps base_link's origin and axes where the pose puts them (checked
+    against scipy on the core state: b_enu = A b_ned, R_enu_flu = A R B, round-off
+    ~1e-16 per element). The same from a CDR view (what the simulator passes)."""
+    from quad_geometric_control.ros.wire import cdr
+    rng = np.random.default_rng(3)
+    for k in range(50):
+        st = _random_state(rng)
+        t_ns = 1_700_000_000_123_456_789 + k
+        odom = cv.odom_from_state(st, t_ns, world)
+        for src in (odom, cdr.odometry(cdr.odom(st, t_ns, world))):
+            tf = cv.transform_from_odom(src)
+            assert type(tf).__name__ == 'TransformStamped'
+            assert (tf.header.frame_id, tf.child_frame_id) == (world, 'base_link')
+            assert cv.stamp_ns(tf.header.stamp) == t_ns
+            p, q = odom.pose.pose.position, odom.pose.pose.orientation
+            tr, rot = tf.transform.translation, tf.transform.rotation
+            assert (tr.x, tr.y, tr.z) == (p.x, p.y, p.z)
+            assert (rot.x, rot.y, rot.z, rot.w) == (q.x, q.y, q.z, q.w)
+            np.testing.assert_allclose([tr.x, tr.y, tr.z], frames.enu_from_ned(st.b),
+                                       rtol=0, atol=1e-15)
+            R_tf = Rotation.from_quat([rot.x, rot.y, rot.z, rot.w]).as_matrix()
+            np.testing.assert_allclose(R_tf, frames.R_enu_flu_from_R_ned_frd(st.R),
+                                       rtol=0, atol=1e-14)

@@ -285,6 +285,8 @@ BAD_START = [
     ('attitude_control_node', 'p:=3.0', '[attitude_control] parameter error: p: must be <='),
     ('mixer_node', 'vehicle.mass:=-1.0', '[mixer] parameter error: vehicle.mass'),
     ('simulator_node', 'mode:=fast', '[simulator] parameter error: mode'),
+    ('simulator_node', 'world_frame:=earth',
+     "[simulator] parameter error: world_frame: must be one of ['map', 'odom'], got 'earth'"),
     ('mavlink_bridge_node', 'end_action:=crash', '[mavlink_bridge] parameter error: end_action'),
     ('recorder_node', 'storage:=rosbag1', '[recorder] cannot record: storage'),
     ('control_chain', 'kappa:=-1.0', '[attitude_control] parameter error: kappa'),

@@ -310,3 +310,80 @@ def test_parameter_validation_rejects_bad_values(ctx):
         assert r.successful and node.stage.gains.kappa == 2.0
     finally:
         node.destroy_node()
+
+
+def _tf2_msgs_importable() -> bool:
+    import importlib.util
+    return importlib.util.find_spec('tf2_msgs') is not None
+
+
+@pytest.mark.parametrize('publish_tf', [True, False])
+def test_simulator_publishes_odometry_in_the_world_frame_and_its_tf(ctx, capfd, publish_tf):
+    """world_frame: odom — the simulator's odometry carries it. TF (world_frame →
+    base_link, the odometry's stamp and pose) goes out on /tf where tf2_msgs is
+    importable; where it is not, or publish_tf is false, the node logs exactly one info
+    line saying TF is off and why, and runs on."""
+    from quad_geometric_control.ros.simulator_node import SimulatorNode
+    sc = load_scenario(SCEN)
+    node = SimulatorNode(context=ctx, parameter_overrides=_overrides(sc, 'simulator') + [
+        Parameter('world_frame', value='odom'), Parameter('publish_tf', value=publish_tf)])
+    h = Harness(ctx, node, 'odom', Odometry)
+    tfs = []
+    if _tf2_msgs_importable():
+        from tf2_msgs.msg import TFMessage
+        h.io.create_subscription(TFMessage, '/tf', tfs.append, qos.TF)
+    try:
+        p = h.pub('wrench_cmd', WrenchStamped)
+        h.wait_matched([p])
+        first = h.spin_for_output()                          # odom t_0
+        assert (first.header.frame_id, first.child_frame_id) == ('odom', 'base_link')
+        p.publish(cv.wrench_msg(42.0, np.zeros(3), 0))       # one step: odom t_1 comes
+        assert spin_until(h.ex, lambda: any(cv.stamp_ns(m.header.stamp) == 10_000_000
+                                            for m in h.got), 10.0)
+        assert {m.header.frame_id for m in h.got} == {'odom'}
+        if publish_tf and _tf2_msgs_importable():
+            assert spin_until(h.ex, lambda: len(tfs) >= 2, 10.0)
+            by_stamp = {cv.stamp_ns(m.header.stamp): m for m in h.got}
+            for msg in tfs:
+                (tf,) = msg.transforms
+                assert tf == cv.transform_from_odom(by_stamp[cv.stamp_ns(tf.header.stamp)])
+                assert (tf.header.frame_id, tf.child_frame_id) == ('odom', 'base_link')
+        else:
+            err = capfd.readouterr().err
+            why = ('tf2_msgs is not importable' if publish_tf else 'publish_tf is false')
+            lines = [ln for ln in err.splitlines() if 'TF off' in ln]
+            assert len(lines) == 1 and why in lines[0] and '[INFO]' in lines[0], err
+            assert node.k == 1                              # it stepped all the same
+    finally:
+        h.close()
+
+
+def test_stages_accept_their_world_frame_and_reject_the_other(ctx, capfd):
+    """world_frame: odom — position control answers odometry and reference in odom with an
+    attitude target in odom, and ignores (logs) odometry in map."""
+    from quad_geometric_control.ros.position_control_node import PositionControlNode
+    sc = load_scenario(SCEN)
+    node = PositionControlNode(context=ctx, parameter_overrides=_overrides(
+        sc, 'position_control') + [Parameter('world_frame', value='odom')])
+    h = Harness(ctx, node, 'attitude_target', MultiDOFJointTrajectory)
+    try:
+        p_odom, p_ref = h.pub('odom', Odometry), h.pub('reference', MultiDOFJointTrajectory)
+        h.wait_matched([p_odom, p_ref])
+        ref = with_heading(build_stages(sc).trajectory.sample(0.3), 0.0)
+        p_odom.publish(cv.odom_from_state(_state(), 300_000_000, 'map'))    # wrong frame
+        p_ref.publish(cv.reference_msg(ref, 300_000_000, 'odom'))
+        why = "odom ignored: odom.header.frame_id must be 'odom', got 'map'"
+        err = ''
+
+        def logged():
+            nonlocal err
+            err += capfd.readouterr().err
+            return why in err
+        assert spin_until(h.ex, logged, 10.0), err
+        assert h.got == []                                   # nothing from map odometry
+        p_odom.publish(cv.odom_from_state(_state(), 300_000_000, 'odom'))
+        out = h.spin_for_output()
+        assert out.header.frame_id == 'odom' and cv.stamp_ns(out.header.stamp) == 300_000_000
+        cv.target_from_attitude_msg(out, sc.vehicle.mass, 'odom')
+    finally:
+        h.close()

@@ -172,6 +172,9 @@ BAD = [
     ('simulator', 'initial.omega_frd', [0.0, 0.0], r'initial\.omega_frd: must have 3'),
     ('simulator', 'exit_at_end', 'yes', r'exit_at_end: must be true or false'),
     ('guidance', 'trajectory.type', 'spiral', r'trajectory\.type: must be one of'),
+    ('/**', 'world_frame', 'world', r"world_frame: must be one of \['map', 'odom'\], got 'world'"),
+    ('/**', 'world_frame', 'base_link', r"world_frame: must be one of \['map', 'odom'\]"),
+    ('/**', 'publish_tf', 'no', r'publish_tf: must be true or false'),
 ]
 
 
