@@ -8,9 +8,14 @@
   waypoint; a replan mid-flight keeps the reference continuous; an invalid Path is
   rejected and the flight continues;
 * stale odometry: the controllers say so and publish nothing.
+
+The composed run flies with ``world_frame: odom`` (REP-105's local frame): odometry,
+reference and planned_path carry it on the wire, and the run equals the offline one as
+the others do in ``map``.
 """
 from __future__ import annotations
 
+import importlib.util
 import math
 import time
 from dataclasses import replace
@@ -34,7 +39,9 @@ from quad_geometric_control.ros.wire import qos
 class Probe:
     """A test-side node in its own Context: records odom and reference by stamp."""
 
-    def __init__(self, domain_id: int, namespace: str = ''):
+    def __init__(self, domain_id: int, namespace: str = '', world_frame: str = 'map'):
+        self.world_frame = world_frame
+        self.frames: dict[str, set] = {'odom': set(), 'reference': set(), 'planned_path': set()}
         self.ctx = Context()
         rclpy.init(context=self.ctx, domain_id=domain_id)
         self.node = rclpy.create_node('probe', namespace=namespace or None, context=self.ctx)
@@ -45,13 +52,17 @@ class Probe:
         self.node.create_subscription(Odometry, 'odom', self._on_odom, qos.OBSERVER)
         self.node.create_subscription(MultiDOFJointTrajectory, 'reference', self._on_ref,
                                       qos.OBSERVER)
+        self.node.create_subscription(cv.Path, 'planned_path', lambda m: self.frames[
+            'planned_path'].add(m.header.frame_id), qos.LATCHED)
         self.pub_wp = self.node.create_publisher(cv.Path, 'waypoints', qos.LATCHED)
 
     def _on_odom(self, msg):
-        self.odom[cv.stamp_ns(msg.header.stamp)] = cv.state_from_odom(msg)
+        self.frames['odom'].add((msg.header.frame_id, msg.child_frame_id))
+        self.odom[cv.stamp_ns(msg.header.stamp)] = cv.state_from_odom(msg, self.world_frame)
 
     def _on_ref(self, msg):
-        self.ref[cv.stamp_ns(msg.header.stamp)] = cv.flat_from_reference(msg)
+        self.frames['reference'].add(msg.header.frame_id)
+        self.ref[cv.stamp_ns(msg.header.stamp)] = cv.flat_from_reference(msg, self.world_frame)
 
     def latest_t(self) -> float:
         return cv.ns_to_s(max(self.odom)) if self.odom else -1.0
@@ -87,12 +98,19 @@ MOTOR_LAG = {'motor_time_constant': 0.05, 'rotor_accel_max': 8000.0}
                          ids=['processes', 'composed', 'rotors_motor_lag'])
 def test_helix_lockstep_equals_offline(tmp_path, domain, case, composed):
     """Four stage processes, or the four stages composed in one process (one executor,
-    the same topics): the same run, to round-off, as the offline core loop."""
+    the same topics): the same run, to round-off, as the offline core loop. The composed
+    run's world frame is ``odom`` (the others: the default ``map``), and every message
+    in the world frame says so."""
     scen = CONFIG / 'paper_helix.yaml'
-    if case == 'rotors_motor_lag':
-        doc = yaml.safe_load((CONFIG / 'paper_helix_rotors.yaml').read_text())
-        doc['/**']['ros__parameters']['vehicle'].update(MOTOR_LAG)
-        scen = tmp_path / 'paper_helix_rotors_lag.yaml'
+    world = 'odom' if composed else 'map'
+    if case == 'rotors_motor_lag' or composed:
+        src = 'paper_helix_rotors.yaml' if case == 'rotors_motor_lag' else 'paper_helix.yaml'
+        doc = yaml.safe_load((CONFIG / src).read_text())
+        if case == 'rotors_motor_lag':
+            doc['/**']['ros__parameters']['vehicle'].update(MOTOR_LAG)
+        else:
+            doc['/**']['ros__parameters']['world_frame'] = world
+        scen = tmp_path / f'{case}_{world}.yaml'
         scen.write_text(yaml.safe_dump(doc))
     sc = load_scenario(scen)
     assert sc.vehicle.actuators == ('ideal' if case == 'ideal' else 'rotors')
@@ -100,7 +118,7 @@ def test_helix_lockstep_equals_offline(tmp_path, domain, case, composed):
     sc = replace(sc, sim=replace(sc.sim, T=duration))
     log, _ = run_closed_loop(sc)
     N = sc.sim.steps
-    probe = Probe(domain)
+    probe = Probe(domain, world_frame=world)
     g = Graph(domain, scen, tmp_path)
     try:
         g.start_controllers(composed)
@@ -113,9 +131,19 @@ def test_helix_lockstep_equals_offline(tmp_path, domain, case, composed):
             'simulator')
         g.procs['simulator'].wait(timeout=20)
         assert g.procs['simulator'].returncode == 0
+        assert probe.spin_until(lambda: probe.frames['planned_path'], 5.0)   # latched
     finally:
         g.close()
         probe.close()
+    assert probe.frames == {'odom': {(world, 'base_link')}, 'reference': {world},
+                            'planned_path': {world}}
+    # TF: one line says it is off where tf2_msgs is missing (this machine); a ROS
+    # install broadcasts it (test_nodes.py checks its contents)
+    tf_off = [ln for ln in g.log('simulator').splitlines() if 'TF off' in ln]
+    if importlib.util.find_spec('tf2_msgs') is None:
+        assert len(tf_off) == 1 and 'tf2_msgs is not importable' in tf_off[0], tf_off
+    else:
+        assert tf_off == []
     # the probe is one more DDS participant: it may have matched a few steps late; it is
     # checked on every stamp it saw
     stamps = sorted(probe.odom)
