@@ -6,6 +6,7 @@ node and a probe node (the test's stand-in for the position stage: an altitude P
 """
 from __future__ import annotations
 
+import importlib.util
 import time
 
 import numpy as np
@@ -268,5 +269,40 @@ def test_stale_or_future_targets_are_not_sent(ctx):
             assert spin_for(ex, lambda: bridge.run.targets_rejected >= k + 1, 3.0)
         spin_for(ex, lambda: False, 0.3)
         assert bridge.run.targets_rejected == 2
+    finally:
+        tear_down(ex, veh, bridge, probe)
+
+
+def test_bridge_publishes_odometry_in_its_world_frame_and_rejects_targets_in_another(
+        ctx, capfd):
+    """world_frame: odom — the bridge's odometry from PX4 carries it (and its TF where
+    tf2_msgs is importable; otherwise one info line says TF is off and why); an
+    attitude target in map is rejected with the reason, one in odom is taken."""
+    ex, veh, bridge, probe = _bridge_and_vehicle(ctx, autostart=False, world_frame='odom')
+    for t in probe.node.timers:          # the probe's own targets (map) would be rejected
+        t.cancel()
+    veh.start()
+    try:
+        assert spin_for(ex, lambda: len(probe.odom) >= 3, 10.0)
+        assert {(m.header.frame_id, m.child_frame_id) for m in probe.odom} == \
+            {('odom', 'base_link')}
+        cv.state_from_odom(probe.odom[-1], 'odom')
+        tgt = AttitudeTarget(R_d=np.eye(3), Omega_d=np.zeros(3), dOmega_d=np.zeros(3),
+                             phi_c=np.array([0.0, 0.0, MASS * G]), f=0.0, t=0.0)
+        now = bridge.get_clock().now().nanoseconds
+        probe.pub.publish(cv.attitude_target_msg(tgt, np.zeros(3), MASS, now, 'map'))
+        assert spin_for(ex, lambda: bridge.run.targets_rejected >= 1, 3.0)
+        assert bridge.run.ctl.command is None
+        now = bridge.get_clock().now().nanoseconds
+        probe.pub.publish(cv.attitude_target_msg(tgt, np.zeros(3), MASS, now, 'odom'))
+        assert spin_for(ex, lambda: bridge.run.ctl.command is not None, 3.0)
+        assert bridge.run.targets_rejected == 1
+        err = capfd.readouterr().err
+        assert "attitude_target.header.frame_id must be 'odom', got 'map'" in err, err
+        tf_off = [ln for ln in err.splitlines() if 'TF off' in ln]
+        if importlib.util.find_spec('tf2_msgs') is None:
+            assert len(tf_off) == 1 and 'tf2_msgs is not importable' in tf_off[0], err
+        else:
+            assert tf_off == []
     finally:
         tear_down(ex, veh, bridge, probe)
