@@ -26,6 +26,8 @@
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>trajectory_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
+  <!-- /tf for RViz (ros/odom_tf.py); a node without it logs that TF is off and runs on -->
+  <exec_depend>tf2_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>

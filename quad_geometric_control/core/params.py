@@ -232,7 +232,7 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
            'subscribers (recorder, tools) receive the final messages', 's', min=0.0),
         _S('stats_file', '', 'write run statistics (speed, latency) as JSON here on exit'),
         _S('divergence.max_distance', 1000.0, 'end the run (exit status 3) when the vehicle '
-           'is farther than this from the origin of map', 'm', True, 1e-3),
+           'is farther than this from the origin of the world frame', 'm', True, 1e-3),
         _S('divergence.max_speed', 100.0, 'end the run (exit status 3) when the vehicle is '
            'faster than this', 'm/s', True, 1e-3),
         _S('divergence.max_rate', 50.0, 'end the run (exit status 3) when the vehicle turns '
