@@ -264,3 +264,24 @@ def test_analyze_a_recorded_flight_equals_the_offline_run(tmp_path, fast_discove
     # (how long the analysis takes is a benchmark figure, not asserted: 10 s quiet, 77 s
     # on a loaded 2-core machine)
     print(f'\nqgc-analyze of a {duration} s flight: {t_analyze:.1f} s')
+
+
+def test_a_bag_is_read_in_the_world_frame_of_its_scenario(tmp_path):
+    """A graph that flew with world_frame: odom records every world-frame message in odom:
+    the analysis reads it with that scenario, and names the frames when the scenario
+    given says map."""
+    sc = _scenario(0.05)
+    odom_sc = replace(sc, flat={**sc.flat, 'shared': {**sc.flat['shared'],
+                                                       'world_frame': 'odom'}})
+    log, msgs = _messages_of_offline_run(sc)
+    for _, m in msgs:
+        if m.header.frame_id == 'map':
+            m.header.frame_id = 'odom'
+    _write_bag(tmp_path / 'b', 'mcap', msgs)
+    contents = read_bag(tmp_path / 'b')
+    got, info = log_from_bag(contents, odom_sc)
+    assert info['rows'] == sc.sim.steps + 1
+    np.testing.assert_allclose(got['b'], log['b'], rtol=0, atol=1e-15)
+    with pytest.raises(AnalysisError, match=r"odom\.header\.frame_id must be 'map', got 'odom'"
+                                            r".*world_frame is 'map'"):
+        log_from_bag(contents, sc)

@@ -266,9 +266,14 @@ def log_from_bag(contents: BagContents, scenario, namespace: str | None = None):
     log = {k: np.zeros((N1,) + s) for k, s in LOG_FIELDS.items()}
     wf = scenario.flat['shared']['world_frame']     # the frame the graph flew in
     for k, t_ns in enumerate(stamps):
-        state = cv.state_from_odom(first['odom'][t_ns][1], wf)
-        ref = cv.flat_from_reference(first['reference'][t_ns][1], wf)
-        target = cv.target_from_attitude_msg(first['attitude_target'][t_ns][1], veh.mass, wf)
+        try:
+            state = cv.state_from_odom(first['odom'][t_ns][1], wf)
+            ref = cv.flat_from_reference(first['reference'][t_ns][1], wf)
+            target = cv.target_from_attitude_msg(first['attitude_target'][t_ns][1],
+                                                 veh.mass, wf)
+        except cv.MessageError as exc:
+            raise AnalysisError(f'{contents.path}: at t = {cv.ns_to_s(t_ns):.3f} s: {exc} '
+                                f"(the scenario's world_frame is {wf!r})") from None
         if mavlink:       # the bridge sends f of eq. (18) on the measured R; no mixer here
             f, tau = thrust_magnitude(target.phi_c, state.R, 0.0, np.inf), np.full(3, np.nan)
             omega = w2 = w2_unsat = speed_k = np.full(4, np.nan)
