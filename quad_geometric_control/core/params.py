@@ -31,13 +31,13 @@ from typing import Any
 
 import numpy as np
 
+from .frames import WORLD_FRAMES
 from .laws.attitude import AttitudeGains
 from .laws.mixer import RotorParams
 from .laws.position import OMEGA_D_METHODS, S_D_METHODS, PositionGains
 from .param_yaml import ParamFileError, read_ros_param_file
 from .planning import Geofence
 from .plant.vehicle import ACTUATORS
-from .frames import WORLD_FRAMES
 from .so3 import unit_quat_wxyz
 
 __all__ = [

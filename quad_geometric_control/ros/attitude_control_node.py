@@ -2,11 +2,11 @@
 
 Subscribes ``odom`` and ``attitude_target`` (both in ``world_frame``); for matching stamps
 publishes ``wrench_cmd`` (geometry_msgs/WrenchStamped in base_link, FLU):
-force.z = f = e3ᵀRᵀφ̄_c (clamped), torque = τ of eq. (32). When the attitude target falls 2 × ``input_timeout_s`` behind
-the odometry (position control gone while the plant's time runs on; twice position
-control's wait, so that a position hold comes first and is flown) it holds level attitude
-at hover thrust (``core/failsafe.level_target``) and the log says so. Its gains apply at
-run time.
+force.z = f = e3ᵀRᵀφ̄_c (clamped), torque = τ of eq. (32). When the attitude target falls
+2 × ``input_timeout_s`` behind the odometry (position control gone while the plant's time
+runs on; twice position control's wait, so that a position hold comes first and is
+flown) it holds level attitude at hover thrust (``core/failsafe.level_target``) and the
+log says so. Its gains apply at run time.
 """
 from __future__ import annotations
 
@@ -32,7 +32,8 @@ class AttitudeControlNode(StampedStage):
         self._make_stage()
         wf = self.world_frame
         self.setup_inputs(T.ATTITUDE_TARGET,
-                          lambda m: cv.target_from_attitude_msg(m, self.scenario.vehicle.mass, wf),
+                          lambda m: cv.target_from_attitude_msg(
+                              m, self.scenario.vehicle.mass, wf),
                           T.WRENCH_CMD, 'holding level attitude at hover thrust')
 
     def _make_stage(self):

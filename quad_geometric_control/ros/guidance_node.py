@@ -4,8 +4,9 @@ Subscribes ``odom`` (nav_msgs/Odometry) and ``waypoints`` (nav_msgs/Path, latche
 Publishes ``reference`` (MultiDOFJointTrajectory; see wire/conversions.py), ``planned_path``
 (nav_msgs/Path, the plan sampled for RViz/Foxglove) and ``waypoint_markers``
 (visualization_msgs/MarkerArray). All of them are in ``world_frame`` (map or odom): a
-Path or odometry in another frame is rejected with the reason. The reference for stamp t_k is published when odom t_k
-arrives, so in lockstep every stage works on the same instant.
+Path or odometry in another frame is rejected with the reason. The reference for stamp
+t_k is published when odom t_k arrives, so in lockstep every stage works on the same
+instant.
 
 Guidance's only time is the odometry stamp (it never reads ``/clock``: one callback per
 step less, docs/performance.md): a Path that arrives before the first odometry is held
