@@ -246,3 +246,8 @@ def test_transform_from_odom_is_the_odometry_pose(world):
             R_tf = Rotation.from_quat([rot.x, rot.y, rot.z, rot.w]).as_matrix()
             np.testing.assert_allclose(R_tf, frames.R_enu_flu_from_R_ned_frd(st.R),
                                        rtol=0, atol=1e-14)
+    # a fleet vehicle's transform: its child frame carries the namespace, the rest is equal
+    fleet = cv.transform_from_odom(odom, '/uav1')
+    assert fleet.child_frame_id == 'uav1/base_link' and fleet.header.frame_id == world
+    fleet.child_frame_id = 'base_link'
+    assert fleet == cv.transform_from_odom(odom)

@@ -38,7 +38,10 @@ class OdomTf:
     def active(self) -> bool:
         return self._pub is not None
 
-    def publish(self, odom) -> None:
-        """``world_frame → base_link`` of this odometry on /tf (nothing when off)."""
+    def publish(self, odom, prefix: str = '') -> None:
+        """``world_frame → base_link`` of this odometry on /tf (nothing when off);
+        ``prefix``: a fleet vehicle's namespace, the child is then ``uav1/base_link``
+        (``conversions.transform_from_odom``)."""
         if self._pub is not None:
-            self._pub.publish(self._msg_type(transforms=[cv.transform_from_odom(odom)]))
+            self._pub.publish(self._msg_type(
+                transforms=[cv.transform_from_odom(odom, prefix)]))

@@ -197,16 +197,19 @@ def state_from_odom(msg: Odometry, frame_id: str = WORLD_FRAME,
         Omega=np.array([ax, -ay, -az]), t=ns_to_s(stamp_ns(msg.header.stamp)))
 
 
-def transform_from_odom(msg) -> TransformStamped:
+def transform_from_odom(msg, prefix: str = '') -> TransformStamped:
     """geometry_msgs/TransformStamped of an odometry (message or ``wire/cdr`` view): the
     transform header.frame_id (the world frame, ENU) → child_frame_id (base_link, FLU),
     stamped like the odometry, translation = pose position, rotation = pose orientation
     (what tf2 needs to show base_link where the odometry puts it). The fields are copied,
-    not converted: the odometry is already ENU/FLU."""
+    not converted: the odometry is already ENU/FLU. ``prefix`` (a fleet vehicle's
+    namespace, e.g. ``/uav1``) names the child ``uav1/base_link``, tf2's convention for
+    several robots in one tree."""
     tf = TransformStamped()
     tf.header.stamp.sec, tf.header.stamp.nanosec = msg.header.stamp.sec, msg.header.stamp.nanosec
     tf.header.frame_id = msg.header.frame_id
-    tf.child_frame_id = msg.child_frame_id
+    prefix = prefix.strip('/')
+    tf.child_frame_id = f'{prefix}/{msg.child_frame_id}' if prefix else msg.child_frame_id
     p, q = msg.pose.pose.position, msg.pose.pose.orientation
     _set_vec(tf.transform.translation, p.x, p.y, p.z)
     r = tf.transform.rotation
