@@ -96,57 +96,128 @@ def test_composed_bringup_records_every_chain_topic(tmp_path):
     assert abs(m['final_position_error_m'] - off['final_position_error_m']) < 1e-6
 
 
-def test_two_vehicles_in_namespaces_do_not_cross_talk(tmp_path):
+FLEET = {'/uav1': [1.0, 0.0, 0.0], '/uav2': [0.0, 1.0, 0.0]}   # namespace: b(0), NED
+
+
+class _FleetProbe:
+    """Odometry of each fleet namespace and of the root, and /clock in arrival order."""
+
+    def __init__(self, domain):
+        from rosgraph_msgs.msg import Clock
+        self.ctx = Context()
+        rclpy.init(context=self.ctx, domain_id=domain)
+        self.node = rclpy.create_node('probe', context=self.ctx)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.odom = {ns: {} for ns in (*FLEET, '/')}
+        self.clock: list[int] = []
+        self.clock_publishers = 0
+        for ns in self.odom:
+            self.node.create_subscription(
+                Odometry, 'odom' if ns == '/' else f'{ns}/odom',
+                lambda m, ns=ns: self.odom[ns].__setitem__(cv.stamp_ns(m.header.stamp),
+                                                          cv.state_from_odom(m).b),
+                qos.OBSERVER)
+        self.node.create_subscription(
+            Clock, '/clock', lambda m: self.clock.append(cv.stamp_ns(m.clock)), qos.OBSERVER)
+
+    def spin_until(self, pred, timeout_s):
+        def check():
+            # the most /clock publishers seen at any time of the run
+            self.clock_publishers = max(self.clock_publishers,
+                                        self.node.count_publishers('/clock'))
+            return pred()
+        return spin_until(self.ex, check, timeout_s)
+
+    def close(self):
+        self.ex.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.ctx)
+
+
+def test_a_fleet_flies_two_vehicles_on_one_clock(tmp_path):
+    """Issue 14: one simulator flies /uav1 and /uav2 (fleet.namespaces, each from its own
+    start) in lockstep and is the one /clock publisher; each vehicle's chain (composed, in
+    its namespace) flies it. One /clock stream — its stamps never go back, as two
+    interleaved clocks would — and each vehicle's odometry equal to its own offline run
+    (a message of the other vehicle would be 1 m off); nothing in the root namespace."""
     domain = fresh_domain_id()
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain)
-    node = rclpy.create_node('probe', context=ctx)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    got = {'/uav1': {}, '/uav2': {}, '/': {}}
-    for ns in got:
-        topic = 'odom' if ns == '/' else f'{ns}/odom'
-        node.create_subscription(Odometry, topic,
-                                 lambda m, ns=ns: got[ns].__setitem__(
-                                     cv.stamp_ns(m.header.stamp), cv.state_from_odom(m).b),
-                                 qos.OBSERVER)
+    scen = CONFIG / 'paper_helix.yaml'
+    probe = _FleetProbe(domain)
     graphs = []
+    N = 100
     try:
-        for ns, start in (('/uav1', '[1.0, 0.0, 0.0]'), ('/uav2', '[0.0, 1.0, 0.0]')):
-            g = Graph(domain, CONFIG / 'paper_helix.yaml', tmp_path, namespace=ns)
-            g.start_controllers()
-            g.start('simulator', 'simulator_node', duration=1.0, start_gate='odom:4',
-                    start_settle_s=1.0,
-                    **{'initial.position_ned': [float(x) for x in start.strip('[]').split(',')]})
+        for ns in FLEET:
+            g = Graph(domain, scen, tmp_path, namespace=ns)
             graphs.append(g)
-        last = 100 * 10_000_000
-        assert spin_until(ex, lambda: last in got['/uav1'] and last in got['/uav2'],
-                          120.0), {k: len(v) for k, v in got.items()}
-        for g in graphs:
-            g.procs['simulator'].wait(timeout=30)
-            assert g.procs['simulator'].returncode == 0
+            g.start_controllers(composed=True)
+        sim = Graph(domain, scen, tmp_path)
+        graphs.append(sim)
+        # in each namespace: the chain's odom reader and the probe's
+        sim.start('simulator', 'simulator_node', duration=N * 0.01, start_gate='odom:2',
+                  start_settle_s=2.0, **{'fleet.namespaces': [ns.strip('/') for ns in FLEET],
+                                         'fleet.initial_positions_ned':
+                                         [x for b0 in FLEET.values() for x in b0]})
+        last = N * 10_000_000
+        assert probe.spin_until(lambda: all(last in probe.odom[ns] for ns in FLEET)
+                                and last in probe.clock, 120.0), \
+            ({k: len(v) for k, v in probe.odom.items()}, sim.log('simulator'))
+        sim.procs['simulator'].wait(timeout=30)
+        assert sim.procs['simulator'].returncode == 0, sim.log('simulator')
+        log_text = sim.log('simulator')
     finally:
         for g in graphs:
             g.close()
-        ex.shutdown()
-        node.destroy_node()
-        rclpy.shutdown(context=ctx)
-    assert got['/'] == {}  # nothing leaked into the root namespace
-    # each vehicle's odometry is exactly its own closed loop (offline run from its own
-    # start) at every stamp the probe saw — a message from the other vehicle would be
-    # 1 m off. The probe may have matched a few steps late, never missed later ones.
+        probe.close()
+    assert 'fleet of 2: /uav1, /uav2' in log_text
+    assert probe.odom['/'] == {}    # nothing in the root namespace
+    # one clock: one publisher, stamps on the step grid that never decrease, up to t_N
+    # (a keep-last-1 writer may overwrite a /clock a lagging reader had not taken yet)
+    assert probe.clock_publishers == 1
+    assert probe.clock and probe.clock[-1] == last
+    assert all(b >= a for a, b in zip(probe.clock, probe.clock[1:])), probe.clock
+    assert all(c % 10_000_000 == 0 for c in probe.clock)
     from dataclasses import replace
 
     from quad_geometric_control.core.closed_loop import run_closed_loop
     from quad_geometric_control.core.params import load_scenario
-    base = load_scenario(CONFIG / 'paper_helix.yaml')
-    for ns, start in (('/uav1', [1.0, 0.0, 0.0]), ('/uav2', [0.0, 1.0, 0.0])):
-        sc = replace(base, sim=replace(base.sim, T=1.0, b0=np.array(start)))
+    base = load_scenario(scen)
+    for ns, start in FLEET.items():
+        sc = replace(base, sim=replace(base.sim, T=N * 0.01, b0=np.array(start)))
         log, _ = run_closed_loop(sc)
-        stamps = sorted(got[ns])
-        idx = seen_tail(stamps, 10_000_000, last_ns=100 * 10_000_000)
-        b = np.array([got[ns][s_] for s_ in stamps])
+        stamps = sorted(probe.odom[ns])
+        idx = seen_tail(stamps, 10_000_000, last_ns=last)
+        b = np.array([probe.odom[ns][s_] for s_ in stamps])
         np.testing.assert_allclose(b, log['b'][idx], atol=1e-6, err_msg=ns)
+
+
+def test_a_second_clock_on_the_domain_is_refused(tmp_path):
+    """Issue 14: a simulator started on a domain whose /clock another simulator already
+    publishes (its run under way) refuses to start: one error naming the publishers, exit
+    status 4; the running flight goes on to its end."""
+    domain = fresh_domain_id()
+    scen = CONFIG / 'waypoint_flight.yaml'   # a hover: free-running rides out a stall
+    probe = _FleetProbe(domain)
+    first, second = (Graph(domain, scen, tmp_path, namespace=ns) for ns in FLEET)
+    try:
+        first.start_controllers(composed=True)
+        first.start('simulator', 'simulator_node', duration=20.0, mode='free_running',
+                    start_gate='odom:1', start_settle_s=0.5)
+        assert probe.spin_until(lambda: len(probe.odom['/uav1']) > 50, 120.0), \
+            first.log('simulator')
+        p = second.start('simulator', 'simulator_node', duration=20.0)
+        rc = p.wait(timeout=120)
+        text = second.log('simulator')
+        assert rc == 4, text
+        assert 'refusing to start a second clock' in text and '/uav1/simulator' in text, text
+        assert probe.odom['/uav2'] == {} or max(probe.odom['/uav2']) == 0   # never stepped
+        assert first.procs['simulator'].poll() is None, 'the running flight stopped'
+        first.procs['simulator'].wait(timeout=60)
+        assert first.procs['simulator'].returncode == 0, first.log('simulator')
+    finally:
+        first.close()
+        second.close()
+        probe.close()
 
 
 def test_respawned_node_resumes_without_a_jump(tmp_path):

@@ -160,7 +160,7 @@ class RawProbe:
 
     def odom_ns(self) -> int:
         """Stamp of the newest odometry received."""
-        return odom_stamp(self.raw['/odom'][-1]) if self.raw['/odom'] else -1
+        return odom_stamp(self.raw['odom'][-1]) if self.raw['odom'] else -1
 
     def sim_ns_at(self, wall: float) -> int:
         """Newest /clock the probe had at wall time ``wall``."""

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import array
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -231,6 +232,13 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
            'faster than this: h |Omega| = 0.5 rad per step at h = 0.01 s, beyond which a step '
            "no longer resolves the rotation (the implicit LGVI's Newton solve fails near "
            '1 rad per step)', 'rad/s', True, 1e-3),
+        _S('fleet.namespaces', [], 'fly several vehicles, one per namespace (e.g. '
+           '["uav1", "uav2"]): odom and the command topic of each in its namespace, one /clock '
+           'for all; empty: one vehicle on the node\'s own topics', read_only=True,
+           kind='strings'),
+        _S('fleet.initial_positions_ned', [], 'b(0) of each fleet vehicle, three numbers per '
+           'vehicle in fleet.namespaces order (empty: each at initial.position_ned)', 'm',
+           read_only=True, kind='floats'),
         _S('start_gate', '', 'do not leave t_0 before these subscriptions exist, e.g. '
            '"odom:4,reference:2" (topic:count, relative names); empty: no gate'),
         _S('start_settle_s', 0.0, 'after the gate opens, wait this long (wall) for the rest '
@@ -522,6 +530,38 @@ class VehicleParams:
             raise ParameterError('vehicle.rotor_speed_max: must exceed vehicle.rotor_speed_min')
 
 
+_NAME_TOKEN = re.compile(r'[A-Za-z_][A-Za-z0-9_]*')
+
+
+def fleet_starts(sm: dict) -> list[tuple[str, np.ndarray]]:
+    """The simulator group's vehicles: [(namespace, b(0))], namespaces absolute
+    (``/uav1``); ``[('', initial.position_ned)]`` for the one vehicle of an empty
+    ``fleet.namespaces``. ParameterError for a bad or repeated name or a position list
+    that is not three numbers per vehicle."""
+    names = list(sm['fleet.namespaces'])
+    b0 = np.asarray(sm['initial.position_ned'], dtype=float)
+    if not names:
+        if len(sm['fleet.initial_positions_ned']):
+            raise ParameterError('fleet.initial_positions_ned: given without fleet.namespaces')
+        return [('', b0)]
+    out = []
+    for name in names:
+        tokens = str(name).strip('/').split('/')
+        if not all(_NAME_TOKEN.fullmatch(t) for t in tokens):
+            raise ParameterError(f'fleet.namespaces: {name!r} is not a ROS namespace '
+                                 '(letters, digits, _ and /, not starting with a digit)')
+        out.append('/' + '/'.join(tokens))
+    if len(set(out)) != len(out):
+        raise ParameterError(f'fleet.namespaces: a namespace appears twice in {names}')
+    pos = np.asarray(sm['fleet.initial_positions_ned'], dtype=float)
+    if pos.size == 0:
+        return [(n, b0.copy()) for n in out]
+    if pos.size != 3 * len(out):
+        raise ParameterError(f'fleet.initial_positions_ned: expected 3 numbers per vehicle '
+                             f'({3 * len(out)} for {len(out)}), got {pos.size}')
+    return [(n, p) for n, p in zip(out, pos.reshape(-1, 3))]
+
+
 @dataclass(frozen=True)
 class SimParams:
     """Step h (s), duration T (s), LGVI method, initial state (core frame)."""
@@ -643,6 +683,7 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
                     v0=np.asarray(sm['initial.velocity_ned']),
                     quat0_wxyz=q0 / np.linalg.norm(q0),
                     Omega0=np.asarray(sm['initial.omega_frd']))
+    fleet_starts(sm)   # validated here, used by the simulator
     if float(gd['planning.max_poses']) != int(gd['planning.max_poses']):
         raise ParameterError(f"planning.max_poses: must be a whole number, got "
                              f"{gd['planning.max_poses']}")

@@ -27,17 +27,33 @@ With ``duration`` > 0 the run ends after the command for t_N (N = duration/h) ar
 at t_N in free-running mode); with ``exit_at_end`` the node then exits, so a bring-up can
 stop the graph. ``stats_file`` receives a JSON summary on exit.
 
+Several vehicles, one clock (``fleet.namespaces``, e.g. ``[uav1, uav2]``): the node flies one
+plant per namespace — odom and the command topic of each in its namespace
+(``/uav1/odom``, ``/uav1/rotor_cmd``), its start ``fleet.initial_positions_ned`` — and
+publishes one ``/clock`` for all, as Gazebo does for a fleet. Lockstep steps every vehicle
+to t_k+1 once each one's command for t_k has come; the start gate holds t_0 until it is
+complete in every namespace; free-running steps them all on one wall-clock tick.
+
+One clock authority per domain: a second ``/clock`` publisher seen while the run is still
+at t_0 is refused — an error naming the publishers, exit status 4 — so a second simulator
+started on a domain whose clock is taken stops instead of interleaving two clocks for
+every node with ``use_sim_time``; one that appears during a run is logged as an error
+once and the run goes on (it keeps flying its vehicles).
+
 A vehicle that leaves the envelope of ``divergence.*`` (distance from the origin, speed,
 body rate: core/failsafe.plant_divergence), or a step the LGVI cannot take (its Newton
 solve fails), ends the run at once: one error line with the time and the reason, no
 further step or odometry (the last odometry is the last good state), ``diverged`` in the
 statistics and, with ``exit_at_end``, exit status 3 — a recorder keeps what it recorded.
+In a fleet the first vehicle to leave it ends the run for all (they share one time).
 """
 from __future__ import annotations
 
 import json
 import sys
 from collections import deque
+from dataclasses import dataclass, replace
+
 import numpy as np
 from rclpy.clock import Clock, ClockType
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -46,6 +62,7 @@ from ..core.closed_loop import initial_state
 from ..core.failsafe import plant_divergence
 from ..core.plant.vehicle import Plant
 from ..core.metrics import latency_stats
+from ..core.params import fleet_starts
 from .params import QgcNode
 from .runtime import run_node, wall_now
 from .stamp_join import InputWatch, start_watchdog, take
@@ -57,6 +74,23 @@ from .wire import topics as T
 LATENCY_WINDOW_STEPS = 200  # odom publish times kept for matching rotor_cmd answers
 LATENCY_SAMPLES = 100_000   # statistics window (newest samples)
 EXIT_DIVERGED = 3           # the vehicle left the divergence envelope, or a step failed
+EXIT_CLOCK_CONFLICT = 4     # another /clock publisher on the domain before the run started
+CLOCK_CHECK_PERIOD_S = 1.0  # wall time between two looks for another /clock publisher
+
+
+@dataclass
+class _Vehicle:
+    """One simulated vehicle of the node: its namespace ('' = the node's own topics), the
+    scenario's plant from its start, its odom publisher, start gate and command watch, and
+    the command to step with (lockstep: the one for t_k; free-running: the newest)."""
+
+    namespace: str
+    plant: Plant
+    pub_odom: object
+    gate: StartGate
+    cmd_name: str
+    cmd: object = None
+    watch: InputWatch | None = None
 
 
 class SimulatorNode(QgcNode):
@@ -67,11 +101,10 @@ class SimulatorNode(QgcNode):
         self.mode = sm['mode']
         self.h_ns = int(round(sc.sim.h * 1e9))
         self.N = sc.sim.steps if sc.sim.T > 0 else None
-        # the scenario's simulated vehicle (core/plant: actuators, disturbances, model
-        # error, odometry model), the same Plant the offline loop steps
-        self.plant = Plant.from_scenario(sc, initial_state(sc))
-        self.ideal = self.plant.rotors is None
-        # ideal actuators take the wrench, rotors the speeds
+        # the scenario's simulated vehicle(s) (core/plant: actuators, disturbances, model
+        # error, odometry model), the same Plant the offline loop steps; ideal actuators
+        # take the wrench, rotors the speeds
+        self.ideal = sc.vehicle.actuators == 'ideal'
         self._cmd, self._convert = ((T.WRENCH_CMD, cv.wrench_from_msg) if self.ideal
                                     else (T.ROTOR_CMD, cv.rotor_speeds_from_msg))
         self.k = 0
@@ -90,29 +123,48 @@ class SimulatorNode(QgcNode):
         self._published_wall = {}   # k -> wall time odom k was first published
         # the newest latency samples only: an endless run must not grow without bound
         self.latencies_s = deque(maxlen=LATENCY_SAMPLES)
-        self._last_cmd = None       # free-running: newest command
         self._late_warned = False
         self._t_start_wall = None
         self._t_end_wall = None
 
+        self._clock_conflict_logged = False
+
         self.pub_clock = T.publisher(self, T.CLOCK)
-        self.pub_odom = T.publisher(self, T.ODOM)
-        self._gate = StartGate(self, self.pub_odom, sm['start_gate'], sm['start_settle_s'])
         self._decode = self._cmd.decode
-        T.subscription(self, self._cmd, self._on_command, raw=True)  # CDR in and out
+        x0 = initial_state(sc)
+        self.vehicles: list[_Vehicle] = []
+        for ns, b0 in fleet_starts(sm):
+            # one vehicle on the node's relative topics, or each fleet vehicle in its own
+            # namespace (absolute names)
+            name = (lambda topic, ns=ns: f'{ns}/{topic}' if ns else None)
+            pub = T.publisher(self, T.ODOM, name=name(T.ODOM.name))
+            v = _Vehicle(ns, Plant.from_scenario(sc, replace(x0, b=b0)), pub,
+                         StartGate(self, pub, sm['start_gate'], sm['start_settle_s'],
+                                   namespace=ns or None),
+                         name(self._cmd.name) or self._cmd.name)
+            T.subscription(self, self._cmd, lambda raw, v=v: self._on_command(raw, v),
+                           name=name(self._cmd.name), raw=True)  # CDR in and out
+            if self.mode != 'lockstep':
+                v.watch = InputWatch(self, v.cmd_name, sc.flat['shared']['input_timeout_s'],
+                                     'holding the last command')
+            self.vehicles.append(v)
+        #: the single vehicle's plant (a fleet: the first vehicle's)
+        self.plant = self.vehicles[0].plant
         if self.mode == 'lockstep':
             self.create_timer(self.retry_s, self._retry, clock=self._steady)
             self._publish_state()
         else:
             self.create_timer(sm['step_period_s'] or sc.sim.h, self._free_tick,
                               clock=self._steady)
-            self._watch = InputWatch(self, self._cmd.name, sc.flat['shared']['input_timeout_s'],
-                                     'holding the last command')
-            start_watchdog(self, (self._watch,))
+            start_watchdog(self, [v.watch for v in self.vehicles])
+        self.create_timer(CLOCK_CHECK_PERIOD_S, self._check_clock, clock=self._steady)
+        fleet = (f', fleet of {len(self.vehicles)}: '
+                 f'{", ".join(v.namespace for v in self.vehicles)}'
+                 if self.vehicles[0].namespace else '')
         self.get_logger().info(
             f'simulator ready: {self.mode}, h = {sc.sim.h} s, '
             f'{"endless" if self.N is None else f"{self.N} steps"}, LGVI {sc.sim.integrator}, '
-            f'{sc.vehicle.actuators} actuators (input {self._cmd.name})')
+            f'{sc.vehicle.actuators} actuators (input {self._cmd.name}){fleet}')
 
     # -- time and publishing ------------------------------------------------------------
     def t_ns(self, k: int) -> int:
@@ -121,26 +173,29 @@ class SimulatorNode(QgcNode):
     def _publish_state(self) -> None:
         t_ns = self.t_ns(self.k)
         self.pub_clock.publish(ClockMsg(clock=cv.time_msg(t_ns)))
-        self.pub_odom.publish(cdr.odom(self.plant.odometry, t_ns))
+        for v in self.vehicles:
+            v.pub_odom.publish(cdr.odom(v.plant.odometry, t_ns))
         now = wall_now()
         self._published_wall.setdefault(self.k, now)
         if self._t_start_wall is None:
             self._t_start_wall = now
 
-    def _step(self, cmd) -> bool:
-        """Integrate to t_k+1 with the command (wrench or rotor speeds); False (the run
-        ended) if the step fails or leaves the divergence envelope."""
-        try:
-            if self.ideal:
-                f, tau = cmd
-                self.plant.step(f, tau)
-            else:
-                self.plant.step(None, None, np.square(cmd))
-        except (RuntimeError, ValueError) as exc:   # Newton's failure, a non-finite input
-            return self._diverge(f'the LGVI step failed: {exc}')
-        why = plant_divergence(self.plant.state, *self._envelope)
-        if why is not None:
-            return self._diverge(why)
+    def _step(self) -> bool:
+        """Integrate every vehicle to t_k+1 with its command (wrench or rotor speeds);
+        False (the run ended) if a step fails or leaves the divergence envelope."""
+        for v in self.vehicles:
+            who = f'{v.namespace}: ' if v.namespace else ''
+            try:
+                if self.ideal:
+                    f, tau = v.cmd
+                    v.plant.step(f, tau)
+                else:
+                    v.plant.step(None, None, np.square(v.cmd))
+            except (RuntimeError, ValueError) as exc:   # Newton's failure, a non-finite input
+                return self._diverge(f'{who}the LGVI step failed: {exc}')
+            why = plant_divergence(v.plant.state, *self._envelope)
+            if why is not None:
+                return self._diverge(who + why)
         self.k += 1
         # Keep a window of publish times: in free-running mode an answer more than two
         # steps late must still count in the latency statistics, not vanish from them.
@@ -157,8 +212,9 @@ class SimulatorNode(QgcNode):
 
     def _finish(self) -> None:
         self.done = True
-        if self.mode != 'lockstep':
-            self._watch.stop()      # no more commands are expected
+        for v in self.vehicles:
+            if v.watch is not None:
+                v.watch.stop()      # no more commands are expected
         self._t_end_wall = wall_now()
         if self.diverged is None:
             self.get_logger().info(f'run complete: {self.k} steps, t = '
@@ -176,11 +232,37 @@ class SimulatorNode(QgcNode):
         # SystemExit from a callback would be logged as a fatal callback exception.
         self.context.try_shutdown()
 
+    def _gates_open(self) -> bool:
+        return all([v.gate.is_open() for v in self.vehicles])   # each logs its opening
+
+    # -- one clock authority ------------------------------------------------------------
+    def _check_clock(self) -> None:
+        if self.done or self.count_publishers(T.CLOCK.name) <= 1:
+            return
+        who = ', '.join(sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}'
+                               for i in self.get_publishers_info_by_topic(T.CLOCK.name)))
+        what = (f'{T.CLOCK.name} has {self.count_publishers(T.CLOCK.name)} publishers on this '
+                f'domain ({who}): one clock authority per domain')
+        if self.k == 0:
+            self.get_logger().error(
+                f'{what}; refusing to start a second clock (every node with use_sim_time would '
+                'follow two interleaved clocks). Fly several vehicles with one simulator '
+                '(fleet.namespaces; qgc-bringup --vehicles N) or give each its own '
+                'ROS_DOMAIN_ID')
+            self.exit_status = EXIT_CLOCK_CONFLICT
+            self.done = True
+            self.write_stats()
+            self.context.try_shutdown()
+        elif not self._clock_conflict_logged:
+            self._clock_conflict_logged = True
+            self.get_logger().error(f'{what}: another clock appeared during the run; this '
+                                    'run goes on with its own')
+
     # -- lockstep -----------------------------------------------------------------------
-    def _on_command(self, raw: bytes) -> None:
+    def _on_command(self, raw: bytes, v: _Vehicle) -> None:
         if self.done:
             return
-        got = take(self, raw, self._decode, self._convert, self._cmd.name)
+        got = take(self, raw, self._decode, self._convert, v.cmd_name)
         if got is None:
             return
         t_ns, cmd = got
@@ -191,13 +273,16 @@ class SimulatorNode(QgcNode):
             if k_msg > 0:  # t_0 waits for discovery and the start gate, not the chain
                 self.latencies_s.append(wall_now() - self._published_wall[k_msg])
         if self.mode != 'lockstep':
-            self._last_cmd = cmd
-            self._watch.seen(wall_now())
+            v.cmd = cmd
+            v.watch.seen(wall_now())
             return
         if k_msg != self.k or rem != 0:
             return
-        if self.k == 0 and not self._gate.is_open():
+        if self.k == 0 and not self._gates_open():
             return  # the retry timer re-publishes t_0 until the graph is complete
+        v.cmd = cmd
+        if any(u.cmd is None for u in self.vehicles):
+            return  # a fleet steps once every vehicle's command for t_k is in
         self._late_warned = False
         if self.k == 0:
             # The run's speed is measured from the graph's first answer: the wait for
@@ -206,7 +291,10 @@ class SimulatorNode(QgcNode):
         if self.N is not None and self.k >= self.N:
             self._finish()
             return
-        if self._step(cmd):
+        stepped = self._step()
+        for u in self.vehicles:
+            u.cmd = None
+        if stepped:
             self._publish_state()
 
     def _retry(self) -> None:
@@ -217,8 +305,9 @@ class SimulatorNode(QgcNode):
             self._publish_state()   # the same stamp again (its first publish time is kept)
         if waited > self.warn_after_s and not self._late_warned:
             self._late_warned = True
+            missing = ', '.join(v.cmd_name for v in self.vehicles if v.cmd is None)
             self.get_logger().warning(
-                f'lockstep: no {self._cmd.name} for t = {cv.ns_to_s(self.t_ns(self.k)):.3f} s after '
+                f'lockstep: no {missing} for t = {cv.ns_to_s(self.t_ns(self.k)):.3f} s after '
                 f'{waited:.1f} s; holding (is the controller chain running?)')
 
     # -- free running -------------------------------------------------------------------
@@ -229,11 +318,11 @@ class SimulatorNode(QgcNode):
             self._finish()
             return
         if self.k == 0:
-            if not self._gate.is_open() or self._last_cmd is None:
+            if not self._gates_open() or any(v.cmd is None for v in self.vehicles):
                 self._publish_state()   # t_0 again: wait for the graph and its first answer
                 return
             self._t_start_wall = wall_now()     # the run's speed from the first step
-        if self._step(self._last_cmd):
+        if self._step():
             self._publish_state()
 
     # -- statistics ---------------------------------------------------------------------
@@ -245,6 +334,10 @@ class SimulatorNode(QgcNode):
                'sim_time_s': sim_t, 'wall_time_s': wall,
                'realtime_factor': sim_t / wall if wall > 0 else None,
                'latency_samples': len(self.latencies_s)}
+        if self.vehicles[0].namespace:
+            out['vehicles'] = [v.namespace for v in self.vehicles]
+        if self.exit_status == EXIT_CLOCK_CONFLICT:
+            out['refused'] = 'another /clock publisher on the domain'
         if self.diverged is not None:
             out['diverged'] = self.diverged
         out.update(latency_stats([x * 1e3 for x in self.latencies_s]))

@@ -26,8 +26,11 @@ class StartGate:
     ``odom`` is the simulator's own: the readers its writer matched are counted (the
     graph's count can come first, and a reader not yet matched misses steps)."""
 
-    def __init__(self, node, odom_publisher, spec: str, settle_s: float):
+    def __init__(self, node, odom_publisher, spec: str, settle_s: float,
+                 namespace: str | None = None):
         self.node, self.odom_publisher = node, odom_publisher
+        #: where the gate's relative names resolve (a fleet vehicle's; default the node's)
+        self.namespace = namespace
         self.gate = parse_gate(spec)
         self.settle_s = settle_s
         self.opened_wall = None if (self.gate or settle_s > 0) else 0.0
@@ -35,7 +38,8 @@ class StartGate:
     def is_open(self) -> bool:
         now = wall_now()
         if self.opened_wall is None:
-            ns = self.node.get_namespace().rstrip('/')
+            ns = (self.namespace if self.namespace is not None
+                  else self.node.get_namespace()).rstrip('/')
             for topic, count in self.gate.items():
                 name = topic if topic.startswith('/') else f'{ns}/{topic}'
                 n = (self.odom_publisher.get_subscription_count() if topic == T.ODOM.name
@@ -43,5 +47,6 @@ class StartGate:
                 if n < count:
                     return False
             self.opened_wall = now
-            self.node.get_logger().info(f'start gate open: {self.gate}')
+            where = f' ({ns})' if self.namespace else ''
+            self.node.get_logger().info(f'start gate open{where}: {self.gate}')
         return now - self.opened_wall >= self.settle_s

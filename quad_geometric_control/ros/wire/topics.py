@@ -69,20 +69,23 @@ GRAPH = CHAIN + (WAYPOINTS, PLANNED_PATH, WAYPOINT_MARKERS, OFFBOARD_STATE, CLOC
 BY_NAME = {t.name: t for t in GRAPH}
 
 
-def publisher(node, topic: Topic):
+def publisher(node, topic: Topic, name: str | None = None):
     """``node.create_publisher`` with the topic's type, name and QoS (through the node's
-    ``bus`` in composed mode: ``ros/local_bus.py``)."""
+    ``bus`` in composed mode: ``ros/local_bus.py``). ``name``: another name for it (a
+    fleet vehicle's ``/uav1/odom``); not through a bus."""
     bus = getattr(node, 'bus', None)
-    if bus is not None:
+    if bus is not None and name is None:
         return bus.publisher(node, topic, topic.qos)
-    return node.create_publisher(topic.msg_type, topic.name, topic.qos)
+    return node.create_publisher(topic.msg_type, name or topic.name, topic.qos)
 
 
-def subscription(node, topic: Topic, callback, qos: QoSProfile | None = None, **kwargs):
+def subscription(node, topic: Topic, callback, qos: QoSProfile | None = None,
+                 name: str | None = None, **kwargs):
     """``node.create_subscription`` with the topic's type, name and QoS (a raw one through
-    the node's ``bus`` in composed mode)."""
+    the node's ``bus`` in composed mode); ``name`` as in :func:`publisher`."""
     qos = qos if qos is not None else (topic.sub_qos or topic.qos)
     bus = getattr(node, 'bus', None)
-    if bus is not None and kwargs.get('raw'):
+    if bus is not None and kwargs.get('raw') and name is None:
         return bus.subscription(node, topic, callback, qos)
-    return node.create_subscription(topic.msg_type, topic.name, callback, qos, **kwargs)
+    return node.create_subscription(topic.msg_type, name or topic.name, callback, qos,
+                                    **kwargs)
