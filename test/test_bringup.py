@@ -191,6 +191,39 @@ def test_a_fleet_flies_two_vehicles_on_one_clock(tmp_path):
         np.testing.assert_allclose(b, log['b'][idx], atol=1e-6, err_msg=ns)
 
 
+def test_bringup_flies_a_fleet_and_records_each_vehicle(tmp_path):
+    """qgc-bringup --vehicles 2: one simulator and /clock, per vehicle a composed chain and
+    a recorder (DIR/uavK/bag, analysed into DIR/uavK/metrics.json). Vehicle 2 starts and
+    flies its plan 2 m east: the same flight moved (the laws and the plant do not depend
+    on where the plan is), so both end with the same tracking error."""
+    domain = fresh_domain_id()
+    out = tmp_path / 'run'
+    cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup',
+           str(CONFIG / 'paper_helix.yaml'), '--out', str(out), '--vehicles', '2',
+           '--spacing', '2.0', '--compose', '--duration', '1.0', '--domain-id', str(domain),
+           '--timeout', '150']
+    r = subprocess.run(cmd, capture_output=True, text=True, env=graph_env(domain), cwd=REPO,
+                       timeout=240)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert sorted(p.name for p in (out / 'logs').iterdir()) == [
+        'simulator.log', 'uav1_control_chain.log', 'uav1_recorder.log',
+        'uav2_control_chain.log', 'uav2_recorder.log']
+    stats = json.loads((out / 'sim_stats.json').read_text())
+    assert stats['vehicles'] == ['/uav1', '/uav2'] and stats['steps'] == 100
+    m1, m2 = (json.loads((out / f'uav{k}' / 'metrics.json').read_text()) for k in (1, 2))
+    assert m1['bag_complete'] and m2['bag_complete']
+    # translation invariance: equal to round-off (the arithmetic differs by the offset)
+    assert abs(m1['final_position_error_m'] - m2['final_position_error_m']) < 1e-9
+    from quad_geometric_control.tools.bag_analysis import read_bag
+    for k, east in ((1, 0.0), (2, 2.0)):
+        bag = read_bag(out / f'uav{k}' / 'bag')
+        odom = [cdr.odometry(m.raw) for m in bag.on(f'/uav{k}/odom')]
+        assert odom and not bag.on(f'/uav{3 - k}/odom')       # its own vehicle only
+        last = max(odom, key=lambda o: cv.stamp_ns(o.header.stamp))
+        # ENU on the wire: east is x; the helix stays within 1 m of its axis
+        assert abs(last.pose.pose.position.x - east) < 1.0, (k, last.pose.pose.position)
+
+
 def test_a_second_clock_on_the_domain_is_refused(tmp_path):
     """Issue 14: a simulator started on a domain whose /clock another simulator already
     publishes (its run under way) refuses to start: one error naming the publishers, exit

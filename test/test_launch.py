@@ -176,3 +176,44 @@ def test_launch_description_where_launch_ros_is_installed():
     assert set(_arguments()) == names
     nodes = [e for e in ld.entities if isinstance(e, Node)]
     assert len(nodes) == len(_node_calls())
+
+
+FLEET_LAUNCH = REPO / 'launch' / 'fleet.launch.py'
+
+
+def test_the_fleet_launch_starts_what_bringup_vehicles_starts():
+    """launch/fleet.launch.py takes its nodes from bringup.fleet_graph (checked from its
+    syntax tree), and fleet_graph is the layout of qgc-bringup --vehicles: a chain and a
+    recorder in each /uavK, the plan and the start moved by the spacing, one simulator
+    with the start gate of every namespace; every parameter passed is one its node
+    declares."""
+    from quad_geometric_control.tools.bringup import fleet_graph
+    src = FLEET_LAUNCH.read_text()
+    tree = ast.parse(src)
+    (args,) = [n for n in ast.walk(tree) if isinstance(n, ast.Assign)
+               and any(getattr(t, 'id', '') == 'ARGUMENTS' for t in n.targets)]
+    assert {k.value for k in args.value.keys} == {
+        'vehicles', 'spacing', 'scenario', 'mode', 'record', 'storage', 'bag_dir', 'compose'}
+    assert 'from quad_geometric_control.tools.bringup import fleet_graph' in src
+    assert 'Shutdown(' in src and 'OnProcessExit(' in src
+    scen = str(REPO / 'config' / 'paper_helix.yaml')
+    for compose in (False, True):
+        nodes = fleet_graph(scen, 3, 2.5, '/tmp/bags', compose=compose)
+        chain = ['control_chain'] if compose else list(CHAIN_NODES)
+        for k in (1, 2, 3):
+            ns = f'/uav{k}'
+            assert [e for e, n, _ in nodes if n == ns] == ['recorder', *chain]
+            rec = next(p for e, n, p in nodes if n == ns and e == 'recorder')
+            assert rec['output_dir'] == f'/tmp/bags/uav{k}'
+            plan = next(p for e, n, p in nodes if n == ns and e == chain[0])
+            assert plan['trajectory.offset_ned'] == [0.0, 2.5 * (k - 1), 0.0]
+        (sim,) = [p for e, n, p in nodes if e == 'simulator']
+        assert sim['fleet.namespaces'] == ['uav1', 'uav2', 'uav3']
+        assert sim['fleet.initial_positions_ned'] == [1.0, 0.0, 0.0, 1.0, 2.5, 0.0,
+                                                      1.0, 5.0, 0.0]
+        gate = start_gate(True, compose=compose, ideal=True)
+        assert sim['start_gate'] == gate['start_gate']
+        for exe, _, params in nodes:
+            assert set(params) <= _declared(exe), exe
+    with pytest.raises(ValueError, match='at least 2 vehicles'):
+        fleet_graph(scen, 1, 2.0, '/tmp/bags')

@@ -273,3 +273,25 @@ def test_non_finite_attitude_target_is_rejected(field):
     bad = _replace(tg, **{field: _with_nan(getattr(tg, field), 0)})
     with pytest.raises(ValueError, match=rf'target\.{field} must be finite'):
         ctl.update(st, bad)
+
+
+def test_fleet_starts_name_each_vehicle_and_reject_what_is_not_a_fleet():
+    from quad_geometric_control.core.params import fleet_starts
+    base = {'initial.position_ned': [1.0, 0.0, 0.0], 'fleet.namespaces': [],
+            'fleet.initial_positions_ned': []}
+    (one,) = fleet_starts(base)
+    assert one[0] == '' and one[1].tolist() == [1.0, 0.0, 0.0]
+    two = fleet_starts(dict(base, **{'fleet.namespaces': ['uav1', '/team/uav2'],
+                                     'fleet.initial_positions_ned': [0, 0, 0, 0, 2, 0]}))
+    assert [n for n, _ in two] == ['/uav1', '/team/uav2']
+    assert two[1][1].tolist() == [0.0, 2.0, 0.0]
+    same = fleet_starts(dict(base, **{'fleet.namespaces': ['a', 'b']}))
+    assert all(b.tolist() == [1.0, 0.0, 0.0] for _, b in same)
+    for bad, match in (({'fleet.namespaces': ['uav1', '/uav1']}, 'appears twice'),
+                       ({'fleet.namespaces': ['1uav']}, 'not a ROS namespace'),
+                       ({'fleet.namespaces': ['uav 1']}, 'not a ROS namespace'),
+                       ({'fleet.namespaces': ['a', 'b'],
+                         'fleet.initial_positions_ned': [0, 0, 0]}, '3 numbers per vehicle'),
+                       ({'fleet.initial_positions_ned': [0, 0, 0]}, 'without fleet.namespaces')):
+        with pytest.raises(ParameterError, match=match):
+            fleet_starts(dict(base, **bad))

@@ -406,3 +406,28 @@ BAD_TIMES[2] = BAD_TIMES[1]
 def test_bad_input_raises_value_error_naming_the_field(make, message):
     with pytest.raises(ValueError, match=message):
         make()
+
+
+@pytest.mark.parametrize('cfg', [{'type': 'helix'},
+                                 {'type': 'waypoints', 'points': [[0, 0, 0], [1, 0, -1]],
+                                  'times': [0.0, 2.0], 'yaws': [0.0, 0.5]}])
+def test_an_offset_moves_the_plan_and_nothing_else(cfg):
+    """trajectory.offset_ned (a fleet vehicle's copy of the plan): b_d + offset at every
+    time, before the start and after the end too; derivatives and heading the same."""
+    from quad_geometric_control.core.trajectory import trajectory_from_config
+    offset = np.array([0.5, 2.0, -1.0])
+    a = trajectory_from_config(cfg)
+    b = trajectory_from_config(dict(cfg, offset=offset.tolist()))
+    for t in (-1.0, 0.0, 0.7, 1.9, 50.0):
+        fa, fb = a.sample(t), b.sample(t)
+        np.testing.assert_array_equal(fb.b, fa.b + offset)
+        for k in ('v', 'a', 'j', 's'):
+            np.testing.assert_array_equal(getattr(fb, k), getattr(fa, k))
+        assert (fa.yaw, fa.yaw_rate) == (fb.yaw, fb.yaw_rate)
+    ts = np.linspace(-1.0, 3.0, 9)
+    np.testing.assert_array_equal(b.sample_many(ts)['b'], a.sample_many(ts)['b'] + offset)
+    assert (b.t_start, b.t_end, b.has_yaw) == (a.t_start, a.t_end, a.has_yaw)
+    with pytest.raises(ValueError, match='must be finite'):
+        trajectory_from_config(dict(cfg, offset=[0.0, float('nan'), 0.0]))
+    with pytest.raises(ValueError, match='3 finite numbers'):
+        trajectory_from_config(dict(cfg, offset=[0.0, 1.0]))

@@ -133,6 +133,9 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('trajectory.center_ned', [0.0, 0.0, 0.0], 'circle/lemniscate/hover centre', 'm',
            length=3),
         _S('trajectory.radius', 1.0, 'circle radius / lemniscate size', 'm', min=0.0),
+        _S('trajectory.offset_ned', [0.0, 0.0, 0.0], "the scenario's plan (any type) moved by "
+           "this: a fleet vehicle's copy (qgc-bringup --vehicles); waypoints received on the "
+           'topic are not moved (they are absolute, in map)', 'm', length=3),
         _S('trajectory.points_ned', [0.0] * 0, 'waypoints flattened [x1,y1,z1,x2,...] NED',
            'm'),
         _S('trajectory.times', [0.0] * 0, 'waypoint times (empty: allocate from limits)', 's'),
@@ -696,7 +699,16 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
 
 
 def trajectory_config(gd: dict[str, Any]) -> dict:
-    """Guidance parameters → the dict that ``trajectory.trajectory_from_config`` takes."""
+    """Guidance parameters → the dict that ``trajectory.trajectory_from_config`` takes
+    (with 'offset' when ``trajectory.offset_ned`` is not zero)."""
+    cfg = _trajectory_config(gd)
+    offset = [float(x) for x in gd.get('trajectory.offset_ned', (0.0, 0.0, 0.0))]
+    if any(offset):
+        cfg['offset'] = offset
+    return cfg
+
+
+def _trajectory_config(gd: dict[str, Any]) -> dict:
     typ = gd['trajectory.type']
     end = {'t_end': gd['trajectory.duration']} if gd.get('trajectory.duration', 0.0) > 0 else {}
     if typ == 'helix':

@@ -1160,6 +1160,38 @@ _FACTORIES = {
 }
 
 
+class ShiftedTrajectory(Trajectory):
+    """Another trajectory moved by a constant ``offset`` (NED, m): b_d(t) + offset, the
+    derivatives and the heading unchanged — a fleet vehicle's copy of the scenario's plan
+    (guidance ``trajectory.offset_ned``). Anything else is the inner trajectory's."""
+
+    def __init__(self, inner: Trajectory, offset):
+        self.inner = inner
+        self.offset = _array('offset', offset, 1).copy()
+        if self.offset.shape != (3,) or not np.all(np.isfinite(self.offset)):
+            raise ValueError(f'offset must be 3 finite numbers, got {offset!r}')
+        self.t_start, self.t_end, self.has_yaw = inner.t_start, inner.t_end, inner.has_yaw
+        self._b_first = np.asarray(inner._b_first, float) + self.offset
+        self._b_last = np.asarray(inner._b_last, float) + self.offset
+        self._yaw_first, self._yaw_last = inner._yaw_first, inner._yaw_last
+
+    def __getattr__(self, name):   # only for what this class does not define
+        return getattr(self.__dict__['inner'], name)
+
+    def _sample_inside(self, t: float) -> FlatOutput:
+        f = self.inner._sample_inside(t)
+        return FlatOutput(t=f.t, b=f.b + self.offset, v=f.v, a=f.a, j=f.j, s=f.s,
+                          yaw=f.yaw, yaw_rate=f.yaw_rate, yaw_acc=f.yaw_acc)
+
+    def _sample_many_inside(self, ts: np.ndarray) -> dict:
+        out = self.inner._sample_many_inside(ts)
+        out['b'] = out['b'] + self.offset
+        return out
+
+    def __repr__(self) -> str:
+        return f'ShiftedTrajectory({self.inner!r}, offset={self.offset.tolist()})'
+
+
 def trajectory_from_config(cfg: dict) -> Trajectory:
     """Build a trajectory from a plain dict (e.g. a YAML block).
 
@@ -1168,12 +1200,18 @@ def trajectory_from_config(cfg: dict) -> Trajectory:
     and either 'times' (n) or both 'v_max' and 'a_max' (then :meth:`from_limits`, optional
     't0'); optional 'yaws', 'order', 'start_derivs', 'start_yaw_derivs'.
 
-    Example: ``{'type': 'helix'}`` is the paper's §6.2 reference.
+    Example: ``{'type': 'helix'}`` is the paper's §6.2 reference. Any type takes an
+    optional 'offset' (3 numbers, NED): the trajectory moved by it
+    (:class:`ShiftedTrajectory`).
 
     Raises ValueError naming an unknown type, unknown or missing keys, or bad values.
     """
     if not isinstance(cfg, dict):
         raise ValueError(f'trajectory config must be a dict, got {type(cfg).__name__}')
+    if 'offset' in cfg:
+        cfg = dict(cfg)
+        offset = cfg.pop('offset')
+        return ShiftedTrajectory(trajectory_from_config(cfg), offset)
     if 'type' not in cfg:
         raise ValueError(f"trajectory config needs a 'type' (one of {sorted(_FACTORIES)})")
     kind = cfg['type']

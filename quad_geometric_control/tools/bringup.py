@@ -213,12 +213,11 @@ class Supervisor:
         return status
 
     def stop_all(self) -> None:
-        # Stop upstream first and the recorder last, so the bag sees the final messages.
-        order = sorted(self.procs, key=lambda p: p.name == 'recorder')
+        # Stop upstream first and the recorders last, so the bags see the final messages.
+        order = sorted(self.procs, key=lambda p: is_recorder(p.name))
         for p in order:
             p.signal(signal.SIGINT)
-            if p.name == 'recorder':
-                self._wait([p])
+        self._wait([p for p in order if is_recorder(p.name)])
         self._wait(order)
 
     def _wait(self, procs) -> None:
@@ -232,6 +231,53 @@ class Supervisor:
                 self.log(f'{p.name} did not stop in {STOP_GRACE_S:.0f} s: killing it')
                 p.popen.kill()
                 p.popen.wait()
+
+
+def is_recorder(proc_name: str) -> bool:
+    """``recorder``, or a fleet vehicle's ``uav1/recorder``."""
+    return proc_name.rsplit('/', 1)[-1] == 'recorder'
+
+
+def fleet_layout(namespace: str, vehicles: int, spacing: float, b0) -> list[tuple]:
+    """[(namespace, b(0), plan offset)] of a bring-up: one vehicle in ``namespace``, or
+    ``vehicles`` of them in ``<namespace>/uav1`` … ``/uavN``, vehicle i (from 0) started
+    and its plan moved ``i * spacing`` east (NED y) of the scenario's."""
+    if vehicles == 1:
+        return [(namespace, None, None)]
+    return [(f'{namespace}/uav{i + 1}', [float(b0[0]), float(b0[1]) + i * spacing, float(b0[2])],
+             [0.0, i * spacing, 0.0]) for i in range(vehicles)]
+
+
+def fleet_graph(scenario: str, vehicles: int, spacing: float, bag_dir: str,
+                record: bool = True, compose: bool = False, storage: str = 'mcap') -> list:
+    """The nodes of a simulated fleet as data, for launch/fleet.launch.py: a list of
+    (executable, namespace, parameter overrides) — in each ``/uavK`` the chain (or
+    ``control_chain`` with ``compose``) with its plan moved (``trajectory.offset_ned``)
+    and, with ``record``, a recorder into ``<bag_dir>/uavK``; then the one simulator
+    (``fleet.namespaces``, ``fleet.initial_positions_ned``, the start gate of
+    :func:`start_gate` in every namespace). The same layout as ``qgc-bringup --vehicles``
+    (:func:`fleet_layout`)."""
+    from ..core.params import load_scenario
+    if vehicles < 2 or spacing <= 0.0:
+        raise ValueError(f'a fleet needs at least 2 vehicles and a positive spacing, got '
+                         f'{vehicles} and {spacing} (one vehicle: helix.launch.py)')
+    sc = load_scenario(scenario)
+    fleet = fleet_layout('', vehicles, spacing, sc.sim.b0)
+    out = []
+    for ns, _, offset in fleet:
+        if record:
+            out.append(('recorder', ns, {'output_dir': str(Path(bag_dir) / ns.strip('/')),
+                                         'storage': storage, 'scenario_file': scenario}))
+        chain = ['control_chain'] if compose else list(CHAIN_NODES)
+        for exe in chain:
+            out.append((exe, ns, {'trajectory.offset_ned': offset}
+                        if exe in ('guidance', 'control_chain') else {}))
+    gate = start_gate(record=record, compose=compose, ideal=sc.vehicle.actuators == 'ideal')
+    gate['start_settle_s'] *= vehicles    # more readers to find each other
+    out.append(('simulator', '', {'fleet.namespaces': [ns.strip('/') for ns, _, _ in fleet],
+                                  'fleet.initial_positions_ned':
+                                  [x for _, b0, _ in fleet for x in b0], **gate}))
+    return out
 
 
 def segment(bag_dir: Path, k: int) -> Path:
@@ -327,6 +373,13 @@ def main(argv=None) -> int:
     ap.add_argument('--out', required=True, help='output directory (bag/, logs/, metrics.json)')
     ap.add_argument('--plant', choices=('sim', 'mavlink'), default='sim')
     ap.add_argument('--namespace', default='', help='e.g. /uav1')
+    ap.add_argument('--vehicles', type=int, default=1,
+                    help='--plant sim: fly this many vehicles on one simulator and one /clock, '
+                         'each with its own chain and recorder in <namespace>/uav1 .. /uavN '
+                         '(DIR/uavK/), started and its plan moved --spacing apart (default 1)')
+    ap.add_argument('--spacing', type=float, default=2.0,
+                    help='--vehicles: distance between neighbouring vehicles, east [m] '
+                         '(default 2)')
     ap.add_argument('--mode', choices=('lockstep', 'free_running'), default=None,
                     help='simulator mode (default: the scenario\'s)')
     ap.add_argument('--duration', type=float, default=None, help='override duration [s]')
@@ -375,13 +428,23 @@ def main(argv=None) -> int:
         print('qgc-bringup: --mode is the simulator\'s; with --plant mavlink the vehicle runs '
               'in real time', file=sys.stderr)
         return 2
+    if args.vehicles < 1 or (args.vehicles > 1 and args.plant != 'sim'):
+        print('qgc-bringup: --vehicles needs a positive count, and more than one vehicle the '
+              'simulator plant (one PX4 per bring-up)', file=sys.stderr)
+        return 2
+    if args.vehicles > 1 and args.spacing <= 0.0:
+        print('qgc-bringup: --spacing must be positive', file=sys.stderr)
+        return 2
     out = Path(args.out)
     (out / 'logs').mkdir(parents=True, exist_ok=True)
-    bag_dir = out / 'bag'
-    if not args.no_record and bag_dir.exists():
-        print(f'qgc-bringup: {bag_dir} exists; choose another --out or remove it',
-              file=sys.stderr)
-        return 2
+    fleet = fleet_layout(args.namespace, args.vehicles, args.spacing, sc.sim.b0)
+    bag_dirs = {ns: (out / ns.rsplit('/', 1)[-1] / 'bag' if args.vehicles > 1 else out / 'bag')
+                for ns, _, _ in fleet}
+    for bag_dir in bag_dirs.values():
+        if not args.no_record and bag_dir.exists():
+            print(f'qgc-bringup: {bag_dir} exists; choose another --out or remove it',
+                  file=sys.stderr)
+            return 2
     env = graph_env(args.domain_id)
     sim_params = {'stats_file': str((out / 'sim_stats.json').resolve())}
     if args.mode:
@@ -392,6 +455,10 @@ def main(argv=None) -> int:
     sim_params.update(start_gate(record=not args.no_record, compose=args.compose,
                                  extra_odom=args.extra_odom_subscribers,
                                  ideal=sc.vehicle.actuators == 'ideal'))
+    if args.vehicles > 1:    # one simulator flies them all and is the one /clock
+        sim_params['start_settle_s'] *= args.vehicles   # more readers to find each other
+        sim_params['fleet.namespaces'] = [ns.strip('/') for ns, _, _ in fleet]
+        sim_params['fleet.initial_positions_ned'] = [x for _, b0, _ in fleet for x in b0]
     if args.plant == 'sim':
         names = ['guidance', 'position_control', 'attitude_control', 'mixer', 'simulator']
         end_node = 'simulator'
@@ -407,38 +474,53 @@ def main(argv=None) -> int:
             print(f'qgc-bringup: {message}', file=sys.stderr)
             return 2
     procs = []
-    by_node = {}
-    for n in names:
-        params = {}
-        if n == 'simulator':
-            params = sim_params
-        elif n == 'recorder':
-            params = {'output_dir': str(bag_dir.resolve()), 'storage': args.storage,
-                      'scenario_file': str(Path(args.scenario).resolve())}  # in the bag
-        if args.plant == 'mavlink':
-            params['use_sim_time'] = False     # no /clock: PX4 runs in real time
-            if n == 'guidance':      # take off from where the vehicle is, join the plan
-                params['trajectory.start'] = 'takeoff'
-        if n == 'mavlink_bridge':
-            params.update(mavlink_bridge_params(args, sc, out))
-        by_node[n] = params
-    chain = [n for n in names if n in CHAIN_NODES] if args.compose else []
-    for n in names:
-        if n in chain:
-            if n != chain[0]:
-                continue
-            n, cmd = 'control_chain', node_command('control_chain', args.scenario,
-                                                   args.namespace, {c: by_node[c] for c in chain},
-                                                   override_dir=out / 'params', composed=chain)
-        else:
-            cmd = node_command(n, args.scenario, args.namespace, by_node[n],
-                               override_dir=out / 'params')
-        procs.append(Proc(n, cmd, out / 'logs' / f'{n}.log', env))
-        if n == 'recorder':      # a respawned recorder records into a new segment
-            procs[-1].restart_cmd = lambda k: node_command(
-                'recorder', args.scenario, args.namespace,
-                dict(by_node['recorder'], output_dir=str(segment(bag_dir, k).resolve())),
-                override_dir=out / 'params')
+    recorders = {}     # namespace -> its recorder's Proc
+    for ns, _, offset in fleet:
+        # a fleet vehicle's processes are uavK/<node>; the simulator is the fleet's one
+        prefix = f'{ns.rsplit("/", 1)[-1]}/' if args.vehicles > 1 else ''
+        bag_dir = bag_dirs[ns]
+        by_node = {}
+        for n in names:
+            params = {}
+            if n == 'simulator':
+                params = sim_params
+            elif n == 'recorder':
+                params = {'output_dir': str(bag_dir.resolve()), 'storage': args.storage,
+                          'scenario_file': str(Path(args.scenario).resolve())}  # in the bag
+            if args.plant == 'mavlink':
+                params['use_sim_time'] = False     # no /clock: PX4 runs in real time
+                if n == 'guidance':      # take off from where the vehicle is, join the plan
+                    params['trajectory.start'] = 'takeoff'
+            if n == 'guidance' and offset is not None:
+                params['trajectory.offset_ned'] = offset
+            if n == 'mavlink_bridge':
+                params.update(mavlink_bridge_params(args, sc, out))
+            by_node[n] = params
+        chain = [n for n in names if n in CHAIN_NODES] if args.compose else []
+        for n in names:
+            if n == 'simulator' and any(p.name == 'simulator' for p in procs):
+                continue    # a fleet's one simulator
+            node_ns = '' if (n == 'simulator' and args.vehicles > 1) else ns
+            if n in chain:
+                if n != chain[0]:
+                    continue
+                n, cmd = 'control_chain', node_command(
+                    'control_chain', args.scenario, node_ns, {c: by_node[c] for c in chain},
+                    override_dir=out / 'params', composed=chain)
+            else:
+                cmd = node_command(n, args.scenario, node_ns, by_node[n],
+                                   override_dir=out / 'params')
+            name = n if n == 'simulator' else prefix + n
+            procs.append(Proc(name, cmd, out / 'logs' / f'{name.replace("/", "_")}.log', env))
+            if n == 'recorder':      # a respawned recorder records into a new segment
+                recorders[ns] = procs[-1]
+                procs[-1].restart_cmd = (
+                    lambda k, ns=ns, bag_dir=bag_dir, rec=by_node['recorder']: node_command(
+                        'recorder', args.scenario, ns,
+                        dict(rec, output_dir=str(segment(bag_dir, k).resolve())),
+                        override_dir=out / 'params'))
+    # the simulator last: it leaves t_0 once the stages are up (its start gate)
+    procs.sort(key=lambda p: p.name == 'simulator')
     if args.plant == 'mavlink' and not args.external_vehicle:
         procs.append(Proc('vehicle', vehicle_command(args.mavlink_port, sc,
                                                      args.vehicle_actuators,
@@ -459,10 +541,11 @@ def main(argv=None) -> int:
                             ('mavlink_bridge', out / 'bridge_stats.json')):
         if stats_path.exists():
             print(f'[qgc-bringup] {who}: {stats_path.read_text().strip()}')
-    incomplete = None if args.no_record else recording_incomplete(
-        bag_dir, next(p for p in procs if p.name == 'recorder'))
-    if incomplete:
-        print(f'[qgc-bringup] recording incomplete: {incomplete}', flush=True)
+    incomplete = [] if args.no_record else [
+        why for ns, rec in recorders.items()
+        if (why := recording_incomplete(bag_dirs[ns], rec)) is not None]
+    for why in incomplete:
+        print(f'[qgc-bringup] recording incomplete: {why}', flush=True)
     if status != 0:
         print(f'[qgc-bringup] run did not complete (status {status}); logs in {out / "logs"}')
         return status
@@ -478,11 +561,13 @@ def main(argv=None) -> int:
             # simulator plant do not apply; the bag holds odom, reference, attitude_target
             print(f'[qgc-bringup] bag: {bag_dir}')
             return done
-        metrics = analyze_bag(bag_dir, out, scenario=args.scenario, namespace=args.namespace)
-        print(json.dumps({k: metrics.get(k) for k in ('final_position_error_m', 'max_thrust_N',
-                                                      'max_torque_Nm')}))
-        print(f'[qgc-bringup] bag: {bag_dir}\n[qgc-bringup] metrics: {out / "metrics.json"}\n'
-              f'[qgc-bringup] figures: {out}/*.png')
+        for ns, bag_dir in bag_dirs.items():
+            where = bag_dir.parent
+            metrics = analyze_bag(bag_dir, where, scenario=args.scenario, namespace=ns)
+            print(json.dumps({k: metrics.get(k) for k in (
+                'final_position_error_m', 'max_thrust_N', 'max_torque_Nm')}))
+            print(f'[qgc-bringup] bag: {bag_dir}\n[qgc-bringup] metrics: '
+                  f'{where / "metrics.json"}\n[qgc-bringup] figures: {where}/*.png')
         if incomplete:
             print(f'[qgc-bringup] the metrics cover only what the first segment holds; '
                   f'exiting with status {done}')
