@@ -29,7 +29,14 @@ mixer, so attitude_control and mixer are not started), every node on the wall cl
 ``--duration``) is the end of the run; its setpoint-rate and latency figures go to
 ``DIR/bridge_stats.json``.
 
-Logs go to ``DIR/logs/<node>.log``. This is what ``ros2 launch`` does on a machine with a
+With ``--vehicles N`` (simulator plant) the graph is a fleet on one clock: in each
+``<namespace>/uav1`` … ``/uavN`` the chain and a recorder (``DIR/uavK/bag``, analysed into
+``DIR/uavK/``), vehicle k started and its plan moved (k − 1)·``--spacing`` east
+(``trajectory.offset_ned``), and one simulator for all (``fleet.namespaces``) publishing
+the domain's one ``/clock`` (``fleet_graph`` gives the same layout to
+launch/fleet.launch.py). Fleet processes are named ``uavK/<node>``.
+
+Logs go to ``DIR/logs/<node>.log`` (a fleet's: ``DIR/logs/uavK_<node>.log``). This is what ``ros2 launch`` does on a machine with a
 full ROS 2 install (``launch/helix.launch.py``).
 """
 from __future__ import annotations
