@@ -45,7 +45,7 @@ for d in "${distros[@]}"; do
   echo "== ROS 2 $d: pytest ($py)"
   t0=$SECONDS
   rc=0
-  "$py" -m pytest -q -p no:cacheprovider --junitxml="$logs/junit-$d.xml" "$@" test || rc=$?
+  "$py" -m pytest -q -p no:cacheprovider --durations=15 --junitxml="$logs/junit-$d.xml" "$@" test || rc=$?
   # pytest exit 5 = no test collected (a -k that matches nothing): not a pass
   [ "$rc" = 0 ] || status=1
   summary+=("$("$py" - "$logs/junit-$d.xml" "$d" "$((SECONDS - t0))" "$rc" <<'EOF'
