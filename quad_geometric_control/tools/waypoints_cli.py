@@ -54,7 +54,7 @@ def parse_plan(args):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='qgc-waypoints', description=__doc__.splitlines()[0])
     ap.add_argument('--point', nargs=3, action='append', metavar=('X', 'Y', 'Z'),
-                    help='a waypoint in map (ENU), m; repeat')
+                    help='a waypoint in the world frame (ENU), m; repeat')
     ap.add_argument('--file', help='YAML file with points_enu (and yaws_deg, times_from_now_s)')
     ap.add_argument('--yaw-deg', nargs='+', type=float, help='heading per point, ENU, deg')
     ap.add_argument('--times', nargs='+', type=float, help='arrival times from now, s')
