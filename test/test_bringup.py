@@ -1,6 +1,7 @@
 """Bring-up supervises separate node processes; namespaces isolate vehicles."""
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import signal
@@ -171,6 +172,9 @@ def test_a_fleet_flies_two_vehicles_on_one_clock(tmp_path):
         probe.close()
     assert 'fleet of 2: /uav1, /uav2' in log_text
     assert probe.odom['/'] == {}    # nothing in the root namespace
+    # TF (uav1/base_link, uav2/base_link) where tf2_msgs exists; else one line for the fleet
+    tf_off = [ln for ln in log_text.splitlines() if 'TF off' in ln]
+    assert len(tf_off) == (importlib.util.find_spec('tf2_msgs') is None), tf_off
     # one clock: one publisher, stamps on the step grid that never decrease, up to t_N
     # (a keep-last-1 writer may overwrite a /clock a lagging reader had not taken yet)
     assert probe.clock_publishers == 1
