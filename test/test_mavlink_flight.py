@@ -42,12 +42,15 @@ FLIGHT_S = 30.0                                     # bridge duration, ACTIVE ti
 # attitude mode (the test vehicle's attitude loop, like PX4's, lags R_d) and 0.5 cm in
 # body_rates mode; final error at the last waypoint 0.3 / 0.05 mm. A wrong frame, sign or
 # thrust map (the vehicle would not follow the square, or not hold altitude) fails by
-# metres. The flight is real time on a shared 2-core machine: a stall of the chain
-# (the vehicle holds its last setpoint meanwhile) shows in the maximum, by v·Δt
-# (CI once: one 0.16 m spike in a flight whose error otherwise stayed under 3 mm), so
-# the maximum is printed, and asserted are the RMS over the ~750 samples of the square,
-# which one stall of 0.3 s moves by < 3 cm, and every corner reached within 0.15 m.
-TRACK_RMS_TOL_M = 0.05
+# metres. The flight is real time on a shared 2-core machine, and what the machine's
+# load does to it is of the order v·Δt for a delay Δt between telemetry and setpoint:
+# a stall of the chain (the vehicle holds its last setpoint meanwhile) shows in the
+# maximum (CI once: one 0.16 m spike in a flight whose error otherwise stayed under
+# 3 mm), a median latency of 27 ms at a load of 8 in the RMS (5–6 cm, the square flown
+# at up to ~1.5 m/s). So the maximum is printed, and asserted are the RMS over the ~750
+# samples of the square below 0.15 m (a 100 ms delay throughout) and every corner
+# reached within 0.15 m: both far inside the metres a wrong frame costs.
+TRACK_RMS_TOL_M = 0.15
 CORNER_TOL_M = 0.15
 FINAL_TOL_M = 0.05
 
