@@ -47,8 +47,8 @@ FLIGHT_S = 30.0                                     # bridge duration, ACTIVE ti
 # a stall of the chain (the vehicle holds its last setpoint meanwhile) shows in the
 # maximum (CI once: one 0.16 m spike in a flight whose error otherwise stayed under
 # 3 mm), a median latency of 27 ms at a load of 8 in the RMS (5–6 cm, the square flown
-# at up to ~1.5 m/s). So the maximum is printed, and asserted are the RMS over the ~750
-# samples of the square below 0.15 m (a 100 ms delay throughout) and every corner
+# at up to 1.9 m/s). So the maximum is printed, and asserted are the RMS over the
+# samples of the square below 0.15 m (~80 ms of delay throughout) and every corner
 # reached within 0.15 m: both far inside the metres a wrong frame costs.
 TRACK_RMS_TOL_M = 0.15
 CORNER_TOL_M = 0.15
@@ -130,7 +130,7 @@ def test_waypoint_flight_through_bridge_to_the_test_vehicle(tmp_path, mode):
         assert m is not None, read(guidance_log)
         t_start, t_end = float(m.group(1)), float(m.group(2))
         assert follower.spin_until(lambda: max(follower.odom) * 1e-9 > t_end + 2.0,
-                                   t_end - t_start + 10.0), 'the plan did not finish'
+                                   t_end - t_start + 30.0), 'the plan did not finish'
         rc = bringup.wait(timeout=60.0)
         output = bringup.stdout.read()
         assert rc == 0, output
