@@ -387,3 +387,35 @@ def test_stages_accept_their_world_frame_and_reject_the_other(ctx, capfd):
         cv.target_from_attitude_msg(out, sc.vehicle.mass, 'odom')
     finally:
         h.close()
+
+
+def test_a_signal_while_the_node_is_being_made_is_a_clean_stop(tmp_path):
+    """SIGINT after the node is in the graph but before its publishers exist (CI once hit
+    it: rclpy's handler shut the context down, the next create_publisher raised "context
+    is invalid" and the node died with a traceback, status 1): status 0, no traceback.
+    An error while the context is still up is still raised."""
+    import subprocess
+    import sys
+    script = '''
+import sys
+import rclpy
+from rclpy.node import Node
+from quad_geometric_control.ros.runtime import run_nodes
+from quad_geometric_control.ros.wire import topics as T
+def make(stop):
+    node = Node('half_made')
+    if stop:
+        # what rclpy's signal handler does on SIGINT (from its own thread, so it can land
+        # between two calls of a constructor): the context shut down
+        rclpy.try_shutdown()
+        return T.publisher(node, T.ROTOR_CMD) and node
+    raise RuntimeError('a real error')
+sys.exit(run_nodes([lambda: make(sys.argv[1] == 'stop')]))
+'''
+    env = dict(__import__('os').environ, ROS_DOMAIN_ID=str(fresh_domain_id()))
+    stop = subprocess.run([sys.executable, '-c', script, 'stop'], capture_output=True,
+                          text=True, env=env, timeout=120)
+    assert stop.returncode == 0 and 'Traceback' not in stop.stderr, stop.stderr
+    real = subprocess.run([sys.executable, '-c', script, 'error'], capture_output=True,
+                          text=True, env=env, timeout=120)
+    assert real.returncode == 1 and 'RuntimeError: a real error' in real.stderr, real.stderr

@@ -135,6 +135,12 @@ def run_nodes(factories: Sequence[Callable], args=None, executor_kind: str | Non
               file=sys.stderr)
         exit_watchdog(EXIT_PARAMETER_ERROR)
         status = EXIT_PARAMETER_ERROR
+    except Exception:
+        if rclpy.ok():
+            raise
+        # SIGINT or SIGTERM while the nodes were being made: rclpy shut the context down
+        # and the next call on it failed ("rcl node's context is invalid"). A stop, as one
+        # during spin(), not a crash.
     finally:
         status = max([status] + [getattr(n, 'exit_status', 0) for n in nodes])
         for node in nodes:
