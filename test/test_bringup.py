@@ -388,6 +388,9 @@ def test_a_killed_recorder_continues_in_a_new_segment_and_the_run_says_so(tmp_pa
                         1.5, 'recorder_node', 150.0)
     assert p.returncode == 5, out
     assert 'node recorder died with status -9' in out and 'respawned recorder' in out, out
+    # over UDP: Fast DDS's shared memory does not recover the killed process's port (CI: a
+    # respawned recorder on it matched every publisher and received nothing)
+    assert 'DDS transport UDPv4' in out, out
     assert 'simulator finished the run' in out
     assert '[qgc-bringup] recording incomplete: the recorder was restarted 1 time(s)' in out
     # the first segment holds what was flushed before the kill, the second the rest of the

@@ -11,7 +11,8 @@ mixer and the simulator, each its own process over DDS with the scenario as its
   stops (or, with ``--respawn``, the node is started again after a backoff that doubles
   from 0.5 s to at most 8 s, at most ``--max-restarts`` times per node; then the run
   stops). A respawned recorder records into a new bag segment (``DIR/bag.1``,
-  ``DIR/bag.2``...: a bag directory is never reused), the first segment is analysed;
+  ``DIR/bag.2``...: a bag directory is never reused), the first segment is analysed; a
+  respawned node uses Fast DDS's UDP transport only (:func:`respawn_env`);
 * Ctrl-C / SIGTERM stops everything.
 
 Exit status: 0 a complete run; the end node's status when it fails (the simulator's 3: the
@@ -189,9 +190,11 @@ class Supervisor:
                     p.restarts += 1
                     if p.restart_cmd is not None:
                         p.cmd = p.restart_cmd(p.restarts)
+                    p.env = respawn_env(p.env)
                     p.start()
                     self.log(f'respawned {p.name} (pid {p.popen.pid}, restart {p.restarts} '
-                             f'of at most {self.max_restarts})')
+                             f'of at most {self.max_restarts}; DDS transport '
+                             f'{p.env["FASTDDS_BUILTIN_TRANSPORTS"]})')
             dead = [(p, p.poll()) for p in self.procs
                     if p.poll() is not None and p.respawn_at is None]
             done = False
@@ -238,6 +241,19 @@ class Supervisor:
                 self.log(f'{p.name} did not stop in {STOP_GRACE_S:.0f} s: killing it')
                 p.popen.kill()
                 p.popen.wait()
+
+
+def respawn_env(env: dict) -> dict:
+    """The environment of a respawned node: Fast DDS's UDP transport only, unless the user
+    chose the transports (``FASTDDS_BUILTIN_TRANSPORTS``). Fast DDS's shared-memory
+    transport does not recover a port whose process was killed: the node started again
+    matches its publishers and receives nothing (eProsima/Fast-DDS#5053, #5469; CI saw a
+    respawned recorder match all ten topics and record nothing for 25 s). Over UDP on
+    the loopback it receives as before; the other nodes keep shared memory among
+    themselves. (Other RMWs ignore the variable.)"""
+    env = dict(env)
+    env.setdefault('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')
+    return env
 
 
 def is_recorder(proc_name: str) -> bool:
