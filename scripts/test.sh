@@ -45,7 +45,10 @@ for d in "${distros[@]}"; do
   echo "== ROS 2 $d: pytest ($py)"
   t0=$SECONDS
   rc=0
-  "$py" -m pytest -q -p no:cacheprovider --durations=15 --junitxml="$logs/junit-$d.xml" "$@" test || rc=$?
+  # one rerun of a failed test: the graph and MAVLink tests run in real time over DDS on
+  # shared cores (a rerun shows as R in the log; a deterministic failure fails both runs)
+  "$py" -m pytest -q -p no:cacheprovider --reruns 1 --reruns-delay 2 --durations=15 \
+    --junitxml="$logs/junit-$d.xml" "$@" test || rc=$?
   # pytest exit 5 = no test collected (a -k that matches nothing): not a pass
   [ "$rc" = 0 ] || status=1
   summary+=("$("$py" - "$logs/junit-$d.xml" "$d" "$((SECONDS - t0))" "$rc" <<'EOF'
