@@ -19,7 +19,8 @@ Exit status: 0 a complete run; the end node's status when it fails (the simulato
 vehicle diverged; the bridge's 2/3/4, ros/mavlink_bridge_node.py); 1 another node died (and
 was not or no longer respawned); 2 a bad start (arguments, scenario, missing dependency);
 3 timeout; 5 the run completed but its recording did not (a recorder that died, a bag
-without its metadata, or more than one segment: the summary line says which); 130 Ctrl-C.
+without its metadata, more than one segment, or a bag the analysis cannot use: the summary
+line says which); 130 Ctrl-C.
 
 With ``--plant mavlink`` the plant is a PX4 vehicle over MAVLink instead: guidance and
 position_control feed the ``mavlink_bridge`` (PX4 runs the attitude and rate loops and the
@@ -575,7 +576,7 @@ def main(argv=None) -> int:
     done = EXIT_RECORDING_INCOMPLETE if incomplete else 0
     if not args.no_record:
         try:
-            from .bag_analysis import analyze_bag
+            from .bag_analysis import AnalysisError, analyze_bag
         except ImportError as exc:  # analysis not available
             print(f'[qgc-bringup] bag written to {bag_dir}; analysis unavailable: {exc}')
             return done
@@ -586,7 +587,12 @@ def main(argv=None) -> int:
             return done
         for ns, bag_dir in bag_dirs.items():
             where = bag_dir.parent
-            metrics = analyze_bag(bag_dir, where, scenario=args.scenario, namespace=ns)
+            try:
+                metrics = analyze_bag(bag_dir, where, scenario=args.scenario, namespace=ns)
+            except AnalysisError as exc:   # e.g. a topic the recorder never received
+                print(f'[qgc-bringup] bag: {bag_dir}; not analysed: {exc}', flush=True)
+                done = EXIT_RECORDING_INCOMPLETE
+                continue
             print(json.dumps({k: metrics.get(k) for k in (
                 'final_position_error_m', 'max_thrust_N', 'max_torque_Nm')}))
             print(f'[qgc-bringup] bag: {bag_dir}\n[qgc-bringup] metrics: '
