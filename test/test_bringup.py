@@ -382,10 +382,11 @@ def test_a_killed_recorder_continues_in_a_new_segment_and_the_run_says_so(tmp_pa
            'free_running', '--duration', '30.0', '--domain-id', str(domain), '--timeout', '150']
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          env=graph_env(domain), cwd=REPO)
-    # once the graph is complete (the run starts) and recorded for a while (flushed every
-    # 0.2 s)
-    out = _kill_mid_run(p, run / 'logs' / 'recorder.log', '/rotor_cmd: 1 publisher(s) matched',
-                        1.5, 'recorder_node', 150.0)
+    # once the run is under way and recorded for a while: the simulator's start gate opens,
+    # 1 s of settle, then the steps (the bag is flushed every 0.2 s). (Counted from the
+    # recorder's last match, a kill on a loaded machine once came before the first flush.)
+    out = _kill_mid_run(p, run / 'logs' / 'simulator.log', 'start gate open', 2.5,
+                        'recorder_node', 150.0)
     assert p.returncode == 5, out
     assert 'node recorder died with status -9' in out and 'respawned recorder' in out, out
     # over UDP: Fast DDS's shared memory does not recover the killed process's port (CI: a
