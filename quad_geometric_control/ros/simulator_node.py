@@ -183,8 +183,9 @@ class SimulatorNode(QgcNode):
         for v in self.vehicles:
             odom = cdr.odom(v.plant.odometry, t_ns, self._world_frame)
             v.pub_odom.publish(odom)
-            # the view odom was packed from; a fleet vehicle's child frame is uav1/base_link
-            self._tf.publish(cdr.odometry(odom), v.namespace)
+            if self._tf.active:
+                # the view odom was packed from; a fleet vehicle's child is uav1/base_link
+                self._tf.publish(cdr.odometry(odom), v.namespace)
         now = wall_now()
         self._published_wall.setdefault(self.k, now)
         if self._t_start_wall is None:
@@ -249,10 +250,10 @@ class SimulatorNode(QgcNode):
     def _check_clock(self) -> None:
         if self.done or self.count_publishers(T.CLOCK.name) <= 1:
             return
-        who = ', '.join(sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}'
-                               for i in self.get_publishers_info_by_topic(T.CLOCK.name)))
-        what = (f'{T.CLOCK.name} has {self.count_publishers(T.CLOCK.name)} publishers on this '
-                f'domain ({who}): one clock authority per domain')
+        infos = self.get_publishers_info_by_topic(T.CLOCK.name)
+        who = ', '.join(sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos))
+        what = (f'{T.CLOCK.name} has {len(infos)} publishers on this domain ({who}): one clock '
+                'authority per domain')
         if self.k == 0:
             self.get_logger().error(
                 f'{what}; refusing to start a second clock (every node with use_sim_time would '
