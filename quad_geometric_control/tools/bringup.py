@@ -272,6 +272,15 @@ def fleet_layout(namespace: str, vehicles: int, spacing: float, b0) -> list[tupl
              [0.0, i * spacing, 0.0]) for i in range(vehicles)]
 
 
+def fleet_simulator_params(fleet: list[tuple], gate: dict) -> dict:
+    """The one simulator's parameters for the vehicles of ``fleet`` (:func:`fleet_layout`):
+    its ``fleet.*`` and the start gate ``gate`` (:func:`start_gate`), whose settle time grows
+    with the vehicle count (more readers to find each other)."""
+    return {**gate, 'start_settle_s': gate['start_settle_s'] * len(fleet),
+            'fleet.namespaces': [ns.strip('/') for ns, _, _ in fleet],
+            'fleet.initial_positions_ned': [x for _, b0, _ in fleet for x in b0]}
+
+
 def fleet_graph(scenario: str, vehicles: int, spacing: float, bag_dir: str,
                 record: bool = True, compose: bool = False, storage: str = 'mcap') -> list:
     """The nodes of a simulated fleet as data, for launch/fleet.launch.py: a list of
@@ -297,10 +306,7 @@ def fleet_graph(scenario: str, vehicles: int, spacing: float, bag_dir: str,
             out.append((exe, ns, {'trajectory.offset_ned': offset}
                         if exe in ('guidance', 'control_chain') else {}))
     gate = start_gate(record=record, compose=compose, ideal=sc.vehicle.actuators == 'ideal')
-    gate['start_settle_s'] *= vehicles    # more readers to find each other
-    out.append(('simulator', '', {'fleet.namespaces': [ns.strip('/') for ns, _, _ in fleet],
-                                  'fleet.initial_positions_ned':
-                                  [x for _, b0, _ in fleet for x in b0], **gate}))
+    out.append(('simulator', '', fleet_simulator_params(fleet, gate)))
     return out
 
 
@@ -480,9 +486,7 @@ def main(argv=None) -> int:
                                  extra_odom=args.extra_odom_subscribers,
                                  ideal=sc.vehicle.actuators == 'ideal'))
     if args.vehicles > 1:    # one simulator flies them all and is the one /clock
-        sim_params['start_settle_s'] *= args.vehicles   # more readers to find each other
-        sim_params['fleet.namespaces'] = [ns.strip('/') for ns, _, _ in fleet]
-        sim_params['fleet.initial_positions_ned'] = [x for _, b0, _ in fleet for x in b0]
+        sim_params.update(fleet_simulator_params(fleet, sim_params))
     if args.plant == 'sim':
         names = ['guidance', 'position_control', 'attitude_control', 'mixer', 'simulator']
         end_node = 'simulator'
