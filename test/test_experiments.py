@@ -15,7 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from quad_geometric_control.core.laws.lee import LEE_NOMINAL
-from quad_geometric_control.tools.experiments import doa_study, matched_gains, motor_lag
+from quad_geometric_control.tools.experiments import doa_study, flip_reach, matched_gains, motor_lag
 
 
 
@@ -113,3 +113,23 @@ def test_motor_lag_sweep_row_and_table():
     assert good['pass'] and not bad['pass']
     table = motor_lag.markdown_table([good, bad])
     assert '| a | tilted 30° | 1.10×, 0.5°, 0.0001 m | **fail** 1.10×, 3°, 0.0001 m |' in table
+
+
+# ------------------------------------------------------------------ flip reach (120° starts)
+@pytest.mark.slow
+def test_a_flip_from_120_deg_within_the_bound_exists():
+    """The worst 120° start of the motor-lag sweep is not beyond the vehicle: a roll-plane
+    manoeuvre within the rotor band (instantaneous rotors) ends at rest and level with a
+    peak error under the 1.5 m bound; re-simulated here from its thrusts. The peak cannot be
+    below the initial 1 m (the vehicle starts at rest)."""
+    veh = flip_reach.vehicle()
+    r = flip_reach.best_flip(120.0, 1.6, intervals=12, trials=4, maxiter=300)
+    assert r['success']
+    u = r['u']
+    assert np.all(u[:, :2] >= veh['f_min'] - 1e-9) and np.all(u[:, :2] <= veh['f_max'] + 1e-9)
+    s = flip_reach.simulate(u, veh, math.radians(120.0), 1.6)
+    e = np.hypot(s[:, 0], s[:, 1])
+    assert e.max() == pytest.approx(r['peak_m'], abs=1e-12)
+    assert 1.0 <= e.max() < motor_lag.PEAK_RATIO_MAX * motor_lag.OFFSET_M
+    assert np.abs(s[-1, 2:4]).max() < 1e-4 and abs(s[-1, 5]) < 1e-4      # at rest
+    assert abs(math.remainder(s[-1, 4], 2 * math.pi)) < 1e-4              # level
