@@ -322,3 +322,23 @@ def test_cli_help():
     out = subprocess.run([sys.executable, '-m', 'quad_geometric_control.sim.vehicle_endpoint',
                           '--help'], capture_output=True, text=True, timeout=30)
     assert out.returncode == 0 and '--offboard-loss-action' in out.stdout and 'Not PX4' in out.stdout
+
+
+def test_telemetry_carries_the_estimate_error_and_the_truth_by_default():
+    """estimate_error biases what LOCAL_POSITION_NED and ODOMETRY report (the estimate of
+    PX4's EKF2); the plant, and the vehicle's own state, stay the truth."""
+    from quad_geometric_control.core.plant.disturbances import DisturbanceConfig
+    db, dv = (0.1, -0.2, 0.05), (0.15, 0.0, -0.07)
+    for err, off_b, off_v in ((DisturbanceConfig(), (0.0,) * 3, (0.0,) * 3),
+                              (DisturbanceConfig(position_bias_ned=db, velocity_bias_ned=dv),
+                               db, dv)):
+        veh, comp = make(estimate_error=err)
+        veh.run_for(1.0)                                   # disarmed, on the ground
+        assert np.all(veh.state.b == 0.0) and np.all(veh.state.v == 0.0)
+        msgs = comp.received()
+        lp = [m for m in msgs if m.get_type() == 'LOCAL_POSITION_NED'][-1]
+        np.testing.assert_allclose([lp.x, lp.y, lp.z], off_b, atol=1e-6)   # float32 fields
+        np.testing.assert_allclose([lp.vx, lp.vy, lp.vz], off_v, atol=1e-6)
+        od = [m for m in msgs if m.get_type() == 'ODOMETRY'][-1]
+        np.testing.assert_allclose([od.x, od.y, od.z], off_b, atol=1e-6)
+        np.testing.assert_allclose([od.vx, od.vy, od.vz], off_v, atol=1e-6)

@@ -198,11 +198,12 @@ def test_plant_rejects_bad_commands_by_name():
 
 
 # ----------------------------------------------------------------- the batched twin
-def _scenario(**sim):
+def _scenario(**params):
+    """waypoint_flight.yaml with ``params`` (dotted names) set in their groups."""
+    from quad_geometric_control.core.params import _INDEX
     raw = read_param_file(CONFIG / 'waypoint_flight.yaml')
-    shared = {k: sim.pop(k) for k in list(sim) if k.startswith('vehicle.')}
-    raw.setdefault('shared', {}).update(shared)
-    raw.setdefault('simulator', {}).update(sim)
+    for key, value in params.items():
+        raw.setdefault(_INDEX[key][0], {})[key] = value
     return scenario_from_flat(validated_groups(raw))
 
 
@@ -260,3 +261,52 @@ def test_batch_plant_refuses_odometry_noise():
     with pytest.raises(ValueError, match='odom_noise'):
         BatchPlant.from_scenario(sc, 4)
     assert dist.config_from_flat(sc.flat['simulator']).has_odometry_error
+
+
+def test_a_velocity_bias_in_the_odometry_moves_the_hover_by_the_eq17_offset():
+    """An estimator whose velocity is δv off (PX4's EKF2 on SIH: 0.07–0.16 m/s) and whose
+    position is right. With the paper's Ω_d (finite differences of R_d, eq. 45) a steady R_d
+    gives Ω_d = 0, and at rest eq. (17) balances P b̃ + L_v δv = 0: the vehicle hovers
+    b̃ = −P⁻¹ L_v δv off its reference (waypoint_flight: P = 38, L_v = 25 per axis, so
+    −0.658 δv). The position loop's slowest pole is at −L_v/(2m) ≈ −2.9 1/s: after 20 s the
+    transient is e⁻⁵⁷ of the initial one, and the offset must hold to round-off.
+
+    The analytic Ω_d differentiates φ̄_c along the measured velocity, φ̄̇_c = P ṽ + …, so
+    the biased velocity makes it feed forward a rotation of R_d that does not happen
+    (|P δv|/(m g) ≈ 0.13 rad/s here): the attitude law holds a small tilt against it and the
+    horizontal offset grows. The vertical one is unchanged (no rotation is involved)."""
+    from quad_geometric_control.core.closed_loop import run_closed_loop
+    dv = np.array([0.15, -0.1, 0.05])
+    expected = -(25.0 / 38.0) * dv
+    paper = _scenario(**{'odom_noise.velocity_bias_ned': list(dv), 'duration': 20.0,
+                         'omega_d.method': 'finite_difference'})
+    log, _ = run_closed_loop(paper)
+    np.testing.assert_allclose(log['pos_err'][-1], expected, atol=1e-9)
+    analytic = _scenario(**{'odom_noise.velocity_bias_ned': list(dv), 'duration': 20.0})
+    assert dist.config_from_flat(analytic.flat['simulator']).has_odometry_error
+    log_a, _ = run_closed_loop(analytic)
+    e = log_a['pos_err'][-1]
+    assert e[2] == pytest.approx(expected[2], abs=1e-9)
+    ratio = np.linalg.norm(e[:2]) / np.linalg.norm(expected[:2])
+    assert 1.0 < ratio < 1.5
+    assert np.dot(e[:2], expected[:2]) / (np.linalg.norm(e[:2]) * np.linalg.norm(expected[:2])) \
+        > math.cos(math.radians(10.0))
+    log0, _ = run_closed_loop(_scenario(duration=20.0))
+    assert np.abs(log0['pos_err'][-1]).max() < 1e-9              # no bias: on the point
+
+
+def test_a_position_bias_in_the_odometry_moves_the_hover_by_minus_the_bias():
+    """A position estimate δb off: the law brings the *estimate* to the reference, so the
+    vehicle sits −δb off (after 20 s, to round-off as above)."""
+    from quad_geometric_control.core.closed_loop import run_closed_loop
+    db = np.array([-0.2, 0.1, 0.3])
+    sc = _scenario(**{'odom_noise.position_bias_ned': list(db), 'duration': 20.0})
+    log, _ = run_closed_loop(sc)
+    np.testing.assert_allclose(log['pos_err'][-1], -db, atol=1e-9)
+
+
+def test_odometry_bias_is_validated():
+    with pytest.raises(ValueError, match='velocity_bias_ned'):
+        dist.DisturbanceConfig(velocity_bias_ned=(0.0, float('nan'), 0.0))
+    with pytest.raises(ValueError, match='position_bias_ned'):
+        dist.DisturbanceConfig(position_bias_ned=(0.0, 0.0))

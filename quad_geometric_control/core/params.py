@@ -284,6 +284,10 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
            min=0.0),
         _S('odom_noise.delay_steps', 0.0, 'odometry delay in whole control steps (odom at '
            't_k carries the state of t_(k-d))', 'steps', min=0.0, max=1000.0),
+        _S('odom_noise.position_bias_ned', [0.0, 0.0, 0.0], 'constant odometry position '
+           'error (an estimator offset)', 'm', length=3),
+        _S('odom_noise.velocity_bias_ned', [0.0, 0.0, 0.0], 'constant odometry velocity '
+           'error (an estimator whose velocity disagrees with its position)', 'm/s', length=3),
     ),
     # ROS-side nodes, not part of a closed-loop scenario (read once at start).
     'mavlink_bridge': (

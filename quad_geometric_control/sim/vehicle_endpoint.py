@@ -48,6 +48,12 @@ be exercised end to end without a PX4 build:
   (PX4 SIH models the same, ``SIH_T_TAU``), optional rate limit. Simple ground contact:
   NED z ≤ 0 is above ground; the vehicle rests at z = 0 (no velocity, no rotation) until
   the upward component of the thrust the actuators produce exceeds its weight.
+* Estimate: the telemetry carries the true state unless ``estimate_error`` (a
+  ``core.plant.disturbances.DisturbanceConfig``; its odometry fields only) makes it an
+  estimate: constant position and velocity biases (PX4's EKF2 on SIH: its velocity and the
+  derivative of its position disagree by 0.07–0.16 m/s), white noise and a delay, drawn
+  once per 250 Hz step from ``estimate_error.seed``. The vehicle's own HOLD and LAND
+  control flies on the truth.
 
 Time is simulated: :meth:`VehicleEndpoint.step` advances it by ``1/rate_hz``;
 :meth:`run_for` steps without sleeping (deterministic tests); :meth:`start` runs a
@@ -67,6 +73,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core.laws.mixer import Mixer, RotorParams
+from ..core.plant.disturbances import DisturbanceConfig, OdometryModel, make_generators
 from ..core.plant.vehicle import ACTUATORS, Plant
 from ..core.so3 import matrix_from_quat_wxyz, quat_wxyz_from_matrix
 from ..core.types import RigidBodyState
@@ -213,6 +220,9 @@ class VehicleConfig:
     motor_time_constant : τ_m, s (0 = instantaneous); rotor_accel_max : rad/s² (0 = none).
     estimator_ready_s : simulation time after which SYS_STATUS reports the pre-arm checks
         passed and ESTIMATOR_STATUS a full position solution (before: PX4's early flags), s.
+    estimate_error : what the telemetry's estimate gets wrong (module docstring): the
+        odometry fields of a DisturbanceConfig (``position_bias_ned``, ``velocity_bias_ned``
+        m, m/s; ``*_std``; ``delay_steps`` in 250 Hz steps; ``seed``). Default: the truth.
     """
 
     url: str = DEFAULT_VEHICLE_URL
@@ -243,6 +253,7 @@ class VehicleConfig:
     motor_time_constant: float = 0.0
     rotor_accel_max: float = 0.0
     estimator_ready_s: float = 0.0
+    estimate_error: DisturbanceConfig = field(default_factory=DisturbanceConfig)
 
     def __post_init__(self):
         for name in ('rate_hz', 'mass', 'g', 'of_loss_timeout_s', 'land_speed'):
@@ -334,6 +345,11 @@ class VehicleEndpoint(TransportOwner):
             rotor_accel_max=cfg.rotor_accel_max,
             state=RigidBodyState(R=R0, b=np.zeros(3), v=np.zeros(3), Omega=np.zeros(3)),
             rotor_speed=cfg.rotor.omega_min)
+        #: the telemetry's estimate of the state (None: the truth)
+        self._estimator = (OdometryModel(cfg.estimate_error,
+                                         make_generators(cfg.estimate_error.seed)['odom'])
+                           if cfg.estimate_error.has_odometry_error else None)
+        self.estimate = self._estimator.measure(self.state) if self._estimator else None
         #: the allocator of the inner loop's wrench to the rotors (rotors only)
         self._mixer = Mixer(cfg.rotor) if self.plant.rotors is not None else None
         self.landed = True
@@ -424,6 +440,8 @@ class VehicleEndpoint(TransportOwner):
             self._supervise()
             self._control()
             self._integrate()
+            if self._estimator is not None:
+                self.estimate = self._estimator.measure(self.state)
             self._send_streams()
 
     def run_for(self, seconds: float) -> None:
@@ -833,6 +851,7 @@ class VehicleEndpoint(TransportOwner):
                       else mavlink2.MAV_LANDED_STATE_IN_AIR)
             return mavlink2.MAVLink_extended_sys_state_message(
                 mavlink2.MAV_VTOL_STATE_UNDEFINED, landed)
+        s = self.estimate or s        # what PX4's estimator would report
         q = quat_wxyz_from_matrix(s.R)
         w = s.Omega
         if name == 'ATTITUDE_QUATERNION':
@@ -969,6 +988,12 @@ def main(argv=None) -> int:
                    help='rotors: idle speed, rad/s (default %(default)s)')
     p.add_argument('--rotor-speed-max', type=float, default=rp.omega_max,
                    help='rotors: top speed, rad/s (default %(default)s)')
+    p.add_argument('--velocity-bias-ned', type=float, nargs=3, default=(0.0, 0.0, 0.0),
+                   metavar=('N', 'E', 'D'), help="estimate: constant velocity error of the "
+                   "telemetry, m/s (PX4's EKF2 on SIH: 0.07-0.16 m/s; default 0)")
+    p.add_argument('--position-bias-ned', type=float, nargs=3, default=(0.0, 0.0, 0.0),
+                   metavar=('N', 'E', 'D'), help='estimate: constant position error of the '
+                   'telemetry, m (default 0)')
     p.add_argument('--duration', type=float, default=None, help='stop after this many seconds')
     p.add_argument('--log-level', default='INFO')
     args = p.parse_args(argv)
@@ -984,7 +1009,10 @@ def main(argv=None) -> int:
                                           omega_min=args.rotor_speed_min,
                                           omega_max=args.rotor_speed_max),
                         motor_time_constant=args.motor_time_constant,
-                        rotor_accel_max=args.rotor_accel_max)
+                        rotor_accel_max=args.rotor_accel_max,
+                        estimate_error=DisturbanceConfig(
+                            position_bias_ned=tuple(args.position_bias_ned),
+                            velocity_bias_ned=tuple(args.velocity_bias_ned)))
     vehicle = VehicleEndpoint(cfg)
     vehicle.start()
     t_end = None if args.duration is None else time.monotonic() + args.duration

@@ -32,7 +32,11 @@ Pieces (all OFF by default; parameters in ``core/params.py`` SCHEMA, group ``sim
   rad/s; white, Gaussian, per axis): b + n_b, v + n_v, R exp(n_θ^) (body-frame rotation
   noise — stays on SO(3)), Ω + n_Ω. ``odom_noise.delay_steps`` (whole steps d): the
   controllers at t_k see the (noisy) state of t_{k−d} stamped t_k, as a late sensor gives;
-  before k = d they see the initial state.
+  before k = d they see the initial state. ``odom_noise.position_bias_ned``,
+  ``velocity_bias_ned`` (m, m/s, NED): constant errors added to every measurement, as an
+  estimator gives whose velocity disagrees with the derivative of its position (PX4 EKF2 on
+  SIH: 0.07–0.16 m/s, docs/mavlink.md). At a hover, eq. (17) then settles where
+  P b̃ + L_v δv = 0: the vehicle sits −P⁻¹ L_v δv off its reference.
 
 Randomness comes from one seed ``disturbance.seed`` through :func:`make_generators`, which
 splits it into independent ``numpy.random.Generator`` streams (gusts, odometry noise), so
@@ -83,6 +87,8 @@ class DisturbanceConfig:
     attitude_std: float = 0.0
     rate_std: float = 0.0
     delay_steps: int = 0
+    position_bias_ned: tuple = _ZERO3
+    velocity_bias_ned: tuple = _ZERO3
 
     def __post_init__(self):
         for name in ('mass_scale', 'gust_corner_hz'):
@@ -98,6 +104,14 @@ class DisturbanceConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f'{name}: must be >= 0 and finite, got {v}')
+        for name in ('position_bias_ned', 'velocity_bias_ned'):
+            v = getattr(self, name)
+            if len(v) != 3 or not all(math.isfinite(x) for x in v):
+                raise ValueError(f'{name}: must be 3 finite numbers, got {list(v)}')
+
+    @property
+    def has_bias(self) -> bool:
+        return any(x != 0.0 for x in (*self.position_bias_ned, *self.velocity_bias_ned))
 
     @property
     def has_wrench(self) -> bool:
@@ -110,7 +124,7 @@ class DisturbanceConfig:
 
     @property
     def has_odometry_error(self) -> bool:
-        return self.delay_steps > 0 or any(
+        return self.delay_steps > 0 or self.has_bias or any(
             s > 0.0 for s in (self.position_std, self.velocity_std, self.attitude_std,
                               self.rate_std))
 
@@ -137,7 +151,9 @@ def config_from_flat(sm: dict) -> DisturbanceConfig:
         velocity_std=float(g('odom_noise.velocity_std', 0.0)),
         attitude_std=float(g('odom_noise.attitude_std', 0.0)),
         rate_std=float(g('odom_noise.rate_std', 0.0)),
-        delay_steps=int(g('odom_noise.delay_steps', 0)))
+        delay_steps=int(g('odom_noise.delay_steps', 0)),
+        position_bias_ned=tuple(g('odom_noise.position_bias_ned', _ZERO3)),
+        velocity_bias_ned=tuple(g('odom_noise.velocity_bias_ned', _ZERO3)))
 
 
 def make_generators(seed: int) -> dict[str, np.random.Generator]:
@@ -215,7 +231,7 @@ def add_odometry_noise(state: RigidBodyState, rng: np.random.Generator, position
 
 
 class OdometryModel:
-    """What the controllers see: noisy and ``delay_steps`` late, stamped now.
+    """What the controllers see: biased, noisy and ``delay_steps`` late, stamped now.
 
     ``measure(state)`` is called once per control step k with the true state at t_k and
     returns the measurement for t_k (time field t_k): noise is drawn for the true state
@@ -230,11 +246,15 @@ class OdometryModel:
         self._queue: deque[RigidBodyState] = deque(maxlen=self.delay + 1)
         self._noisy = any(s > 0.0 for s in (cfg.position_std, cfg.velocity_std,
                                             cfg.attitude_std, cfg.rate_std))
+        self._bias = ((np.asarray(cfg.position_bias_ned, float),
+                       np.asarray(cfg.velocity_bias_ned, float)) if cfg.has_bias else None)
 
     def measure(self, state: RigidBodyState) -> RigidBodyState:
         c = self.cfg
         sample = (add_odometry_noise(state, self.rng, c.position_std, c.velocity_std,
                                      c.attitude_std, c.rate_std) if self._noisy else state)
+        if self._bias is not None:
+            sample = replace(sample, b=sample.b + self._bias[0], v=sample.v + self._bias[1])
         if not self._queue:  # before any history: the first sample stands in for k < 0
             for _ in range(self.delay):
                 self._queue.append(sample)
