@@ -81,6 +81,12 @@ LATENCY_SAMPLES = 100_000   # statistics window (newest samples)
 EXIT_DIVERGED = 3           # the vehicle left the divergence envelope, or a step failed
 EXIT_CLOCK_CONFLICT = 4     # another /clock publisher on the domain before the run started
 CLOCK_CHECK_PERIOD_S = 1.0  # wall time between two looks for another /clock publisher
+#: looks (one per CLOCK_CHECK_PERIOD_S) that a refusal at t_0 waits for discovery to name
+#: every /clock publisher: a writer is discovered before its node's name (rmw's
+#: placeholder until then, seen on Jazzy), and the error should say whose clock it is
+CLOCK_NAME_WAIT_CHECKS = 5
+#: the node name rmw reports for a writer whose participant's node info has not arrived
+_UNKNOWN_NODE = '_NODE_NAME_UNKNOWN_'
 
 
 @dataclass
@@ -133,6 +139,7 @@ class SimulatorNode(QgcNode):
         self._t_end_wall = None
 
         self._clock_conflict_logged = False
+        self._clock_unnamed_looks = 0       # looks at a t_0 conflict with an unnamed writer
 
         self.pub_clock = T.publisher(self, T.CLOCK)
         self._world_frame = sc.flat['shared']['world_frame']
@@ -244,14 +251,23 @@ class SimulatorNode(QgcNode):
         self.context.try_shutdown()
 
     def _gates_open(self) -> bool:
+        if self._clock_unnamed_looks:       # a second clock at t_0, its name not known yet
+            return False
         return all([v.gate.is_open() for v in self.vehicles])   # each logs its opening
 
     # -- one clock authority ------------------------------------------------------------
     def _check_clock(self) -> None:
         if self.done or self.count_publishers(T.CLOCK.name) <= 1:
+            self._clock_unnamed_looks = 0   # a writer that went away holds nothing back
             return
         infos = self.get_publishers_info_by_topic(T.CLOCK.name)
-        who = ', '.join(sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos))
+        unnamed = sum(i.node_name == _UNKNOWN_NODE for i in infos)
+        if self.k == 0 and unnamed and self._clock_unnamed_looks < CLOCK_NAME_WAIT_CHECKS:
+            self._clock_unnamed_looks += 1  # do not step meanwhile (_gates_open)
+            return
+        who = ', '.join(sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos
+                               if i.node_name != _UNKNOWN_NODE)
+                        + ['a node discovery has not named'] * unnamed)
         what = (f'{T.CLOCK.name} has {len(infos)} publishers on this domain ({who}): one clock '
                 'authority per domain')
         if self.k == 0:
