@@ -17,6 +17,7 @@ possible peak (re-simulated by :func:`simulate`); it is not a proof that nothing
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 
 import numpy as np
@@ -70,12 +71,18 @@ def best_flip(tilt_deg: float = 120.0, horizon_s: float = 1.6, intervals: int = 
     lo = np.tile([veh['f_min'], veh['f_min'], 2 * veh['f_min']], intervals)
     hi = np.tile([veh['f_max'], veh['f_max'], 2 * veh['f_max']], intervals)
 
+    # SLSQP asks both constraints (and their finite-difference Jacobians) at the same
+    # points: simulate each point once
+    @functools.lru_cache(maxsize=8 * (3 * intervals + 2))
+    def states(key: bytes):
+        return simulate(np.frombuffer(key)[:-1], veh, th0, horizon_s)
+
     def errors(x):
-        s = simulate(x[:-1], veh, th0, horizon_s)
+        s = states(np.asarray(x, float).tobytes())
         return np.hypot(s[:, 0], s[:, 1])
 
     cons = [{'type': 'ineq', 'fun': lambda x: x[-1] - errors(x)},            # peak ≥ every error
-            {'type': 'eq', 'fun': lambda x: simulate(x[:-1], veh, th0, horizon_s)[-1, 2:]}]
+            {'type': 'eq', 'fun': lambda x: states(np.asarray(x, float).tobytes())[-1, 2:]}]
     rng = np.random.default_rng(seed)
     best = None
     for _ in range(trials):
