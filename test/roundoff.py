@@ -142,20 +142,21 @@ def position_law_bounds(m: float, g: float, gains, state, ref, branch: int) -> d
     P, L = float(np.max(np.abs(Pm))), float(np.max(np.abs(Lm)))
     yaw, yr, ya = resolve_heading(ref.yaw, ref.yaw_rate, ref.yaw_acc, gains.default_yaw)
     # -- exact values (reference functions)
+    D = float(gains.drag)        # the drag feed-forward (0: eq. 17 as printed)
     bt_v, vt_v = state.b - ref.b, state.v - ref.v
-    phi_v = control_force(m, g, Pm, Lm, bt_v, vt_v, ref.a)
+    phi_v = control_force(m, g, Pm, Lm, bt_v, vt_v, ref.a, D, ref.v)
     n_raw = nrm(phi_v)
     n_phi = min(n_raw, gains.f_max)
     phi_v = phi_v * (n_phi / n_raw)
     r3b = state.R[:, 2]
     f_v = thrust_magnitude(phi_v, state.R, gains.f_min, gains.f_max)
     ROxe3_v = state.R @ cross(state.Omega, np.array([0.0, 0.0, 1.0]))
-    a_v = g * np.array([0.0, 0.0, 1.0]) - (f_v / m) * r3b
-    dphi_v = control_force(m, 0.0, Pm, Lm, vt_v, a_v - ref.a, ref.j)
+    a_v = g * np.array([0.0, 0.0, 1.0]) - (f_v / m) * r3b - (D / m) * state.v
+    dphi_v = control_force(m, 0.0, Pm, Lm, vt_v, a_v - ref.a, ref.j, D, ref.a)
     inside = gains.f_min < f_v < gains.f_max
     df_v = float(r3b @ dphi_v + phi_v @ ROxe3_v) if inside else 0.0
-    da_v = -(df_v * r3b + f_v * ROxe3_v) / m
-    ddphi_v = control_force(m, 0.0, Pm, Lm, a_v - ref.a, da_v - ref.j, ref.s)
+    da_v = -(df_v * r3b + f_v * ROxe3_v) / m - (D / m) * a_v
+    ddphi_v = control_force(m, 0.0, Pm, Lm, a_v - ref.a, da_v - ref.j, ref.s, D, ref.j)
     r3d = unit_vector_derivs(phi_v, dphi_v, ddphi_v)
     if gains.s_d_method == 'body':
         s_v = body_transverse_vector(branch, state.R, state.Omega)
@@ -169,9 +170,10 @@ def position_law_bounds(m: float, g: float, gains, state, ref, branch: int) -> d
     W = nrm(state.Omega)
     bt = B(nrm(bt_v), U * (nrm(state.b) + nrm(ref.b)))
     vt = B(nrm(vt_v), U * (nrm(state.v) + nrm(ref.v)))
-    # φ̄_c = m g e3 + P b̃ + L_v ṽ − m a_d (the reference's full products: 5 terms a row)
+    # φ̄_c = m g e3 + P b̃ + L_v ṽ − m a_d − D v_d (the reference's full products: 5 terms
+    # a row, one more with drag; each product D x rounds once: scale)
     phi = add(exact(m * g), mul(exact(P), bt), mul(exact(L), vt), exact(m * nrm(ref.a)),
-              m=n_raw, n=8)
+              scale(D, exact(nrm(ref.v))), m=n_raw, n=9)
     if n_raw > gains.f_max:  # scaled back to f_max along itself
         k = gains.f_max / n_raw
         phi = B(n_phi, k * phi.e + n_phi * (norm_of(phi, n_raw).e / n_raw + 2.0 * U))
@@ -180,15 +182,19 @@ def position_law_bounds(m: float, g: float, gains, state, ref, branch: int) -> d
     trig = ULP_FN * U * (1.0 + abs(yaw) + math.pi)   # cos, sin of ψ (+ π/2, rounded)
     analytic = gains.omega_d_method == 'analytic'
     if analytic:
-        a = B(nrm(a_v), f.e / m + 3.0 * U * (g + f_v / m))   # g e3 − (f/m) R e3
+        # g e3 − (f/m) R e3 − (D/m) v
+        a = B(nrm(a_v), f.e / m + 3.0 * U * (g + f_v / m + 2.0 * D / m * nrm(state.v)))
         am = add(a, exact(nrm(ref.a)), m=nrm(a_v - ref.a))
         dphi = add(mul(exact(P), vt), mul(exact(L), am), exact(m * nrm(ref.j)),
-                   m=nrm(dphi_v), n=8)
+                   scale(D, exact(nrm(ref.a))), m=nrm(dphi_v), n=9)
         ROxe3 = B(nrm(ROxe3_v), 3.0 * U * W)
         df = add(mul(exact(1.0), dphi, 3), mul(phi, ROxe3, 3), m=abs(df_v))
-        da = scale(1.0 / m, add(mul(df, exact(1.0)), mul(f, ROxe3), m=m * nrm(da_v)))
+        da = scale(1.0 / m, add(mul(df, exact(1.0)), mul(f, ROxe3),
+                                m=m * nrm(da_v) + D * a.m))
+        if D:                                          # − (D/m) a
+            da = add(da, scale(D / m, a), m=nrm(da_v))
         ddphi = add(mul(exact(P), am), mul(exact(L), add(da, exact(nrm(ref.j)))),
-                    exact(m * nrm(ref.s)), m=nrm(ddphi_v), n=8)
+                    exact(m * nrm(ref.s)), scale(D, exact(nrm(ref.j))), m=nrm(ddphi_v), n=9)
         r3, dr3, ddr3 = unit_derivs(n_phi, phi, dphi, ddphi, r3d)
     else:
         r3 = B(1.0, div(phi, n_phi, norm_of(phi, n_phi).e).e)

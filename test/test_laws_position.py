@@ -44,6 +44,9 @@ from quad_geometric_control.core.types import AttitudeTarget, FlatOutput, RigidB
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
 M, G = 4.34, 9.81
+# D = 0: eq. (17) as printed; D = M s⁻¹: PX4 SIH's drag on our model mass (the drag
+# feed-forward, core/laws/position.py step 1)
+DRAGS = (0.0, M)
 E1, E2, E3 = np.eye(3)
 ONES = np.ones(3)
 
@@ -294,9 +297,10 @@ def _scenario(**groups):
     return scenario_from_flat(validated_groups(raw), name='test')
 
 
-def _helix_run(h, T=1.0):
-    """The paper's helix with a heading s_d (smooth yaw demand), analytic Ω_d."""
-    sc = _scenario(shared={'h': h},
+def _helix_run(h, T=1.0, drag=0.0):
+    """The paper's helix with a heading s_d (smooth yaw demand), analytic Ω_d; ``drag``
+    the vehicle's linear drag (plant and feed-forward), N·s/m."""
+    sc = _scenario(shared={'h': h, 'vehicle.linear_drag': drag},
                    position_control={'s_d.method': 'heading', 'omega_d.method': 'analytic'},
                    simulator={'integrator': 'implicit', 'duration': T})
     log, _ = run_closed_loop(sc)
@@ -308,13 +312,18 @@ def smooth_run():
     return _helix_run(1e-3)
 
 
-def test_analytic_Omega_d_is_the_limit_of_finite_differences_of_R_d(smooth_run):
+@pytest.mark.parametrize('drag', DRAGS)
+def test_analytic_Omega_d_is_the_limit_of_finite_differences_of_R_d(smooth_run, drag):
     """Central differences of the sampled R_d(t_k) (and of Ω_d) differ from the analytic
     Ω_d (Ω̇_d) by 0.3 % of their size at h = 1 ms and by half that at 0.5 ms: first order
     in h, the one-step mismatch of the sampled plant (b_{k+1} = b_k + h v_k) against the
-    continuous model the analytic derivatives differentiate. The limit is the analytic."""
+    continuous model the analytic derivatives differentiate. The limit is the analytic.
+    With drag on (plant −D v, law −D v_d and the model's −(D/m) v) the same: a wrong drag
+    term in φ̄̇_c or ȧ would leave an O(D/m) error that does not halve with h."""
     errs = []
-    for sc, log in (smooth_run, _helix_run(5e-4)):
+    runs = ((smooth_run, _helix_run(5e-4)) if drag == 0.0
+            else (_helix_run(1e-3, drag=drag), _helix_run(5e-4, drag=drag)))
+    for sc, log in runs:
         h = sc.sim.h
         Rd, Wd, dWd, t = log['R_d'], log['Omega_d'], log['dOmega_d'], log['t']
         k = np.arange(int(0.2 / h), len(t) - 1)          # after the first transient
@@ -478,16 +487,17 @@ def _cases(rng, s_d, every=True):
         yield (f_min, f_max, sw, ret), seq
 
 
+@pytest.mark.parametrize('drag', DRAGS)
 @pytest.mark.parametrize('s_d', S_D_METHODS)
 @pytest.mark.parametrize('omega_d', OMEGA_D_METHODS)
-def test_fast_form_equals_reference(s_d, omega_d):
+def test_fast_form_equals_reference(s_d, omega_d, drag):
     rng = np.random.default_rng(S_D_METHODS.index(s_d) * 10 + OMEGA_D_METHODS.index(omega_d))
     h = 0.01
     branches, flips, ratios = set(), 0, []
     for (f_min, f_max, sw, ret), seq in _cases(rng, s_d):
         gains = PositionGains(P=DIAG_P, L_v=DIAG_L, f_min=f_min, f_max=f_max, s_d_method=s_d,
                               mu=4.0, s_d_switch=sw, s_d_return=ret, omega_d_method=omega_d,
-                              default_yaw=0.3)
+                              default_yaw=0.3, drag=drag)
         fast, ref_ctl = FastPositionController(M, G, gains, h), PositionController(M, G, gains, h)
         bounds, last = roundoff.PositionBounds(M, G, gains, h), 0
         for k, (st, rf) in enumerate(seq):
@@ -508,9 +518,10 @@ def test_fast_form_equals_reference(s_d, omega_d):
     assert 0.0 < max(ratios) <= 1.0
 
 
+@pytest.mark.parametrize('drag', DRAGS)
 @pytest.mark.parametrize('s_d', S_D_METHODS)
 @pytest.mark.parametrize('omega_d', OMEGA_D_METHODS)
-def test_batch_kernel_equals_reference(s_d, omega_d):
+def test_batch_kernel_equals_reference(s_d, omega_d, drag):
     """N = 8 vehicles, one shared reference per step, random states: every vehicle equals
     its own reference controller (branch, switches, outputs within their bounds)."""
     rng = np.random.default_rng(100 + S_D_METHODS.index(s_d) * 10
@@ -520,7 +531,7 @@ def test_batch_kernel_equals_reference(s_d, omega_d):
     for (f_min, f_max, sw, ret), seq in _cases(rng, s_d, every=False):
         gains = PositionGains(P=DIAG_P, L_v=DIAG_L, f_min=f_min, f_max=f_max, s_d_method=s_d,
                               mu=4.0, s_d_switch=sw, s_d_return=ret, omega_d_method=omega_d,
-                              default_yaw=0.3)
+                              default_yaw=0.3, drag=drag)
         law = BatchPositionLaw(M, G, gains, h, n)
         refs = [PositionController(M, G, gains, h) for _ in range(n)]
         bounds = [roundoff.PositionBounds(M, G, gains, h) for _ in range(n)]

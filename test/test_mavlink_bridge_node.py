@@ -94,9 +94,10 @@ def tear_down(ex, veh, bridge, probe) -> None:
     ex.shutdown()
 
 
-def _bridge_and_vehicle(ctx, **params):
+def _bridge_and_vehicle(ctx, vehicle=None, **params):
     port = free_udp_port()
-    veh = VehicleEndpoint(VehicleConfig(url=f'udpout:127.0.0.1:{port}', hover_thrust=0.5))
+    veh = VehicleEndpoint(VehicleConfig(url=f'udpout:127.0.0.1:{port}', hover_thrust=0.5,
+                                        **(vehicle or {})))
     bridge = MavlinkBridgeNode(context=ctx, parameter_overrides=[
         Parameter('url', value=f'udpin:127.0.0.1:{port}'), Parameter('hover_thrust', value=0.5)]
         + [Parameter(k, value=v) for k, v in params.items()])
@@ -153,6 +154,37 @@ def test_bridge_arms_offboard_publishes_enu_odom_and_holds_altitude(ctx, mode):
     finally:
         tear_down(ex, veh, bridge, probe)
     assert not bridge.run.link.is_open
+
+
+def test_velocity_filter_removes_an_estimators_velocity_bias_from_odom(ctx):
+    """The test vehicle's estimate has a constant velocity error δv (PX4's EKF2 on SIH:
+    0.07–0.16 m/s against its own position derivative). With ``velocity_filter_hz`` 1 Hz
+    the bridge learns δv from the position (core/velocity_filter.py: the error decays as
+    (1 + ω t) e^(−ω t), ω = 2π s⁻¹: ~1e-7 of δv 3 s after the flight starts) and ``odom``'s
+    velocity is the vehicle's true one; the stats report the correction."""
+    from quad_geometric_control.core.plant.disturbances import DisturbanceConfig
+    dv = np.array([0.15, -0.1, 0.05])                              # NED
+    ex, veh, bridge, probe = _bridge_and_vehicle(
+        ctx, vehicle={'estimate_error': DisturbanceConfig(velocity_bias_ned=tuple(dv))},
+        thrust_model='hover', velocity_filter_hz=1.0)
+    veh.start()
+    try:
+        assert spin_for(ex, lambda: bridge.run.ctl.state == OffboardState.ACTIVE,
+                        ACTIVE_WAIT_S), (bridge.run.ctl.state, bridge.run.ctl.reason)
+        spin_for(ex, lambda: False, 4.0)
+        n0 = len(probe.odom)
+        v_true = []
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end or len(probe.odom) - n0 < 30:
+            ex.spin_once(timeout_sec=0.005)
+            v_true.append(veh.state.v.copy())
+        v_odom = np.mean([cv.state_from_odom(m).v for m in probe.odom[n0:]], axis=0)
+        # a hover: the true velocity is ~0; the unfiltered odom would carry δv (0.19 m/s)
+        assert np.linalg.norm(v_odom - np.mean(v_true, axis=0)) < 0.02
+        corr = bridge.run.stats()['velocity_filter']['correction_ned_m_s']
+        np.testing.assert_allclose(corr, dv, atol=0.01)
+    finally:
+        tear_down(ex, veh, bridge, probe)
 
 
 def test_operator_services_start_resume_stop(ctx):

@@ -18,7 +18,7 @@ from scipy.integrate import solve_ivp
 from quad_geometric_control.core.soa import Scratch
 from quad_geometric_control.core.laws.mixer import Mixer, RotorParams, mixer_matrix
 from quad_geometric_control.core.params import (
-    read_param_file, scenario_from_flat, validated_groups)
+    ParameterError, read_param_file, scenario_from_flat, validated_groups)
 from quad_geometric_control.core.plant import disturbances as dist
 from quad_geometric_control.core.plant.lgvi import LGVI
 from quad_geometric_control.core.plant.rotors import RotorModel, lag_step
@@ -221,7 +221,9 @@ DISTURBED = {'disturbance.wind_force_ned': [2.0, -1.0, 0.5],
     {'vehicle.motor_time_constant': 0.03},
     {'vehicle.motor_time_constant': 0.03, 'vehicle.rotor_accel_max': 5000.0},
     {'vehicle.motor_time_constant': 0.02, **DISTURBED},
-], ids=['ideal', 'instant', 'lag', 'lag+rate', 'lag+disturbed'])
+    {'vehicle.linear_drag': 4.34},
+    {'vehicle.linear_drag': 4.34, 'vehicle.motor_time_constant': 0.02, **DISTURBED},
+], ids=['ideal', 'instant', 'lag', 'lag+rate', 'lag+disturbed', 'drag', 'drag+disturbed'])
 def test_batch_plant_equals_plant_vehicle_by_vehicle(params):
     """40 steps of random commands on 16 vehicles: each equals a scalar Plant fed the same
     commands, to round-off (1e-12: the kernels' summation orders differ, ~1e-15 per step on
@@ -254,6 +256,53 @@ def test_batch_plant_equals_plant_vehicle_by_vehicle(params):
         assert np.max(np.abs(W[:, i] - p.state.Omega)) < 1e-12
         if p.rotor_speed is not None:
             assert np.max(np.abs(bp.rotor_speed[:, i] - p.rotor_speed)) < 1e-9
+
+
+CIRCLE = {'vehicle.actuators': 'ideal', 'trajectory.type': 'circle', 'trajectory.radius': 1.0,
+          'trajectory.omega': 1.5, 'trajectory.center_ned': [0.0, 0.0, -1.0],
+          'initial.position_ned': [1.0, 0.0, -1.0], 'initial.velocity_ned': [0.0, 1.5, 0.0],
+          'duration': 10.0}
+
+
+def _circle_error(**params):
+    """max and min ‖b − b_d‖ over the last 2 s of 10 s on a 1 m circle at 1.5 rad/s."""
+    from quad_geometric_control.core.closed_loop import run_closed_loop
+    log, _ = run_closed_loop(_scenario(**CIRCLE, **params))
+    e = np.linalg.norm(log['pos_err'][log['t'] > 8.0], axis=1)
+    return float(e.max()), float(e.min())
+
+
+def test_linear_drag_lags_a_path_as_eq17_predicts_and_the_feedforward_removes_it():
+    """A drag −D v on the vehicle (D = 4.34 N·s/m: PX4 SIH's 1 s⁻¹ on the paper's mass),
+    a 1 m circle flown at ω = 1.5 rad/s (1.5 m/s), waypoint_flight's P = 38, L_v = 25.
+
+    Without the feed-forward, eq. (17) leaves m b̃̈ + (L_v + D) b̃̇ + P b̃ = −D v_d: on the
+    circle a steady error of size D ω r / |P − m ω² + i ω (L_v + D)| = 0.1245 m. With
+    −D v_d in eq. (17) the forcing is gone. The attitude loop's own tracking error (the
+    drag-free run's, ≈ 6 mm) bounds what else moves b̃; the transient has decayed by
+    e^(−(L_v + D)/(2m)·8 s) ≈ e⁻²⁷. The paper's Ω_d (finite differences) keeps the
+    unmodelled case linear: the analytic Ω_d differentiates the model's acceleration,
+    and a drag the model lacks feeds a wrong rotation forward (0.20 m, Φ to 6°)."""
+    m, P, L, D, w, r = 4.34, 38.0, 25.0, 4.34, 1.5, 1.0
+    predicted = D * w * r / abs(P - m * w * w + 1j * w * (L + D))
+    assert predicted == pytest.approx(0.1245, abs=1e-4)
+    fd = {'omega_d.method': 'finite_difference'}
+    floor_fd, _ = _circle_error(**fd)
+    hi, lo = _circle_error(**fd, **{'vehicle.linear_drag': D, 'drag_feedforward': False})
+    assert predicted - floor_fd <= lo <= hi <= predicted + floor_fd
+    floor, _ = _circle_error()                                   # analytic Ω_d, no drag
+    assert floor < 0.01
+    with_ff, _ = _circle_error(**{'vehicle.linear_drag': D})    # drag_feedforward: true
+    assert with_ff <= floor
+    with_ff_fd, _ = _circle_error(**fd, **{'vehicle.linear_drag': D})
+    assert with_ff_fd <= floor_fd
+
+
+def test_linear_drag_is_validated():
+    with pytest.raises(ValueError, match='vehicle.linear_drag'):
+        Plant(MASS, J, H, linear_drag=-1.0)
+    with pytest.raises(ParameterError, match='vehicle.linear_drag'):
+        _scenario(**{'vehicle.linear_drag': -0.5})
 
 
 def test_batch_plant_refuses_odometry_noise():

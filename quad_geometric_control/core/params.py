@@ -119,6 +119,10 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
            'and grow with rotor size', 's', True, 0.0, 1.0),
         _S('vehicle.rotor_accel_max', 0.0, 'rotor-speed rate limit |dw/dt| of the simulated '
            'rotors (0 = none)', 'rad/s^2', True, 0.0),
+        _S('vehicle.linear_drag', 0.0, 'linear aerodynamic drag D: the air exerts -D v on the '
+           'vehicle (not in the paper, eqs. 41-43 have none; PX4 SIH: SIH_KDV = 1 N s/m on '
+           '1 kg). The simulated plants apply it and position_control feeds it forward '
+           '(drag_feedforward)', 'N s/m', True, 0.0),
         _S('h', 0.01, 'control and integration step h', 's', True, 1e-6, 1.0),
         _S('input_timeout_s', 0.25, 'a stage whose second input (reference, attitude_target) '
            'is this much older than the odometry (plant time), or missing this long (wall), '
@@ -199,6 +203,9 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
            '(eq. 45)', choices=OMEGA_D_METHODS),
         _S('thrust_margin', 1.0, 'fraction of the rotors\' collective thrust range used', '',
            min=0.0, max=1.0),
+        _S('drag_feedforward', True, 'add -D v_d to eq. (17) and the drag -D v/m to the model '
+           'acceleration of the analytic Omega_d (D = vehicle.linear_drag; our addition, '
+           'core/laws/position.py)'),
     ),
     'attitude_control': (
         _S('K', [1.2, 1.1, 1.0], 'diagonal of K, k1 > k2 > k3 >= 1 (Lemma 2; NOTES 8)', '',
@@ -340,6 +347,10 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('odom_clock', 'wall', "odom stamps: vehicle (the vehicle's telemetry time placed "
            "at the local epoch: plans run on the vehicle's clock) or wall (receipt time)",
            read_only=True, choices=('vehicle', 'wall')),
+        _S('velocity_filter_hz', 0.0, "odom's velocity made consistent with the estimator's "
+           'position below this corner (core/velocity_filter.py: removes the slow disagreement '
+           'of an EKF velocity with its position derivative, which eq. (17) turns into an '
+           'offset -P^-1 L_v dv); 0 = the estimator\'s velocity as is', 'Hz', True, 0.0, 1.5),
     ),
     'recorder': (
         _S('topics', [], 'topics to record; relative names resolve in the node namespace '
@@ -521,8 +532,8 @@ def _check_number(name: str, x: float, spec: ParamSpec) -> float:
 @dataclass(frozen=True)
 class VehicleParams:
     """Mass m (kg), inertia J (3,3) kg·m² FRD, gravity g (m/s²), rotors; the plant's
-    actuators ('ideal' | 'rotors'), motor time constant τ_m (s) and rotor-speed rate limit
-    (rad/s², 0 = none) — core/plant/vehicle.py."""
+    actuators ('ideal' | 'rotors'), motor time constant τ_m (s), rotor-speed rate limit
+    (rad/s², 0 = none) and linear drag D (N·s/m, force −D v) — core/plant/vehicle.py."""
 
     mass: float = 4.34
     J: np.ndarray = field(default_factory=lambda: np.diag([0.0820, 0.0845, 0.1377]))
@@ -531,6 +542,7 @@ class VehicleParams:
     actuators: str = 'rotors'
     motor_time_constant: float = MOTOR_TIME_CONSTANT_S
     rotor_accel_max: float = 0.0
+    linear_drag: float = 0.0
 
     def __post_init__(self):
         if not (math.isfinite(self.mass) and self.mass > 0.0):
@@ -658,7 +670,8 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
     vehicle = VehicleParams(mass=sh['vehicle.mass'], J=J, g=sh['vehicle.gravity'], rotor=rotor,
                             actuators=sh['vehicle.actuators'],
                             motor_time_constant=sh['vehicle.motor_time_constant'],
-                            rotor_accel_max=sh['vehicle.rotor_accel_max'])
+                            rotor_accel_max=sh['vehicle.rotor_accel_max'],
+                            linear_drag=sh['vehicle.linear_drag'])
     rsm = sm['model_error.rotor_speed_max']
     if rsm > 0.0 and vehicle.actuators == 'ideal':
         raise ParameterError('model_error.rotor_speed_max: limits the simulated rotors, which '
@@ -676,7 +689,8 @@ def scenario_from_flat(groups: dict[str, dict[str, Any]], name: str = 'scenario'
         f_min=f_lo, f_max=f_lo + margin * (f_hi - f_lo),
         s_d_method=pc['s_d.method'], mu=pc['s_d.mu'], s_d_switch=pc['s_d.switch'],
         s_d_return=pc['s_d.return'], omega_d_method=pc['omega_d.method'],
-        default_yaw=gd['default_yaw'])
+        default_yaw=gd['default_yaw'],
+        drag=vehicle.linear_drag if pc['drag_feedforward'] else 0.0)
     if position.s_d_return <= position.s_d_switch:
         raise ParameterError('s_d.return: must exceed s_d.switch (hysteresis)')
     K = tuple(ac['K'])

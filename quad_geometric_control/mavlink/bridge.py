@@ -31,6 +31,7 @@ from ..core.laws.position import thrust_magnitude
 from ..core.metrics import latency_stats
 from ..core.params import ParameterError
 from ..core.thrust import ThrustCurve
+from ..core.velocity_filter import ConsistentVelocity
 from . import px4
 from .connection import MavlinkLink
 from .health import HealthConfig, VehicleHealth
@@ -74,6 +75,7 @@ class BridgeConfig:
     wait_for_health: bool
     settle_s: float
     odom_clock: str
+    velocity_filter_hz: float = 0.0
 
     @classmethod
     def from_values(cls, v: dict) -> 'BridgeConfig':
@@ -103,7 +105,7 @@ class BridgeConfig:
                    hover_thrust_from_vehicle=v['hover_thrust_from_vehicle'],
                    hover_thrust_estimate=v['hover_thrust_estimate'],
                    wait_for_health=v['wait_for_health'], settle_s=v['settle_s'],
-                   odom_clock=v['odom_clock'])
+                   odom_clock=v['odom_clock'], velocity_filter_hz=v['velocity_filter_hz'])
 
 
 def setpoint_of_target(target, R, mode: str, gains: AttitudeGains):
@@ -213,6 +215,9 @@ class BridgeRun:
                 self.ctl, self.link, config.mass, config.g, config.hover_thrust, config.curve,
                 read_vehicle_param=config.hover_thrust_from_vehicle,
                 estimate=config.hover_thrust_estimate, logger=self.log)
+        #: the odometry's velocity made consistent with its position (None: as received)
+        self.velocity_filter = (ConsistentVelocity(config.velocity_filter_hz)
+                                if config.velocity_filter_hz > 0.0 else None)
         #: odom stamps on the vehicle's clock (odom_clock vehicle), else receipt time
         self.vclock = VehicleClock() if config.odom_clock == 'vehicle' else None
         self._latest_odom: tuple | None = None     # (stamp ns, monotonic when published)
@@ -342,6 +347,13 @@ class BridgeRun:
         return True, f'{what}: now {self.ctl.state.value}'
 
     # ------------------------------------------------------------------ data
+    def odom_state(self, sample):
+        """The state published as ``odom`` for a telemetry sample: the estimator's, with
+        the velocity through :attr:`velocity_filter` when one is configured."""
+        if self.velocity_filter is None:
+            return sample.state
+        return self.velocity_filter.filter(sample.state)
+
     def odom_stamp(self, sample, now_ns: int) -> int:
         """The odom stamp of a telemetry sample received at ``now_ns`` (wall clock): that,
         or with ``odom_clock`` vehicle the sample's vehicle time placed at the local epoch."""
@@ -465,6 +477,11 @@ class BridgeRun:
             out['thrust'] = self.thrust_cal.summary()
         if self.vclock is not None:
             out['odom_clock_anchors'] = self.vclock.anchors
+        if self.velocity_filter is not None:
+            out['velocity_filter'] = {
+                'corner_hz': self.config.velocity_filter_hz,
+                'correction_ned_m_s': [round(float(x), 4) for x in self.velocity_filter.delta],
+                'resets': self.velocity_filter.resets}
         out.update({k: round(v, 3) for k, v in latency_stats(lat).items()})
         if lat.size:
             # where it goes (medians): the bridge's receive path, the ROS chain out and

@@ -124,7 +124,7 @@ class MavlinkBridgeNode(SchemaNode):
 
     def _on_telemetry(self, sample: TelemetrySample) -> None:
         stamp = self.run.odom_stamp(sample, self.get_clock().now().nanoseconds)
-        odom = cv.odom_from_state(sample.state, stamp, self.world_frame)
+        odom = cv.odom_from_state(self.run.odom_state(sample), stamp, self.world_frame)
         self.pub_odom.publish(odom)
         self._tf.publish(odom)
         self.run.note_odom(stamp, sample.t_received)

@@ -218,6 +218,8 @@ class VehicleConfig:
         rotor speeds, through the rotor model; core/plant/vehicle.py).
     rotor : RotorParams of the rotors (k_f, c_τf, arm, speed band); rotors only.
     motor_time_constant : τ_m, s (0 = instantaneous); rotor_accel_max : rad/s² (0 = none).
+    linear_drag : air drag D, N·s/m: the force −D v on the body (PX4 SIH: SIH_KDV, 1 N·s/m
+        on its 1 kg); 0 = none.
     estimator_ready_s : simulation time after which SYS_STATUS reports the pre-arm checks
         passed and ESTIMATOR_STATUS a full position solution (before: PX4's early flags), s.
     estimate_error : what the telemetry's estimate gets wrong (module docstring): the
@@ -252,6 +254,7 @@ class VehicleConfig:
     rotor: RotorParams = field(default_factory=RotorParams)
     motor_time_constant: float = 0.0
     rotor_accel_max: float = 0.0
+    linear_drag: float = 0.0
     estimator_ready_s: float = 0.0
     estimate_error: DisturbanceConfig = field(default_factory=DisturbanceConfig)
 
@@ -265,7 +268,7 @@ class VehicleConfig:
         if self.actuators not in ACTUATORS:
             raise ValueError(f'VehicleConfig.actuators must be one of {list(ACTUATORS)}, '
                              f'got {self.actuators!r}')
-        for name in ('motor_time_constant', 'rotor_accel_max'):
+        for name in ('motor_time_constant', 'rotor_accel_max', 'linear_drag'):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f'VehicleConfig.{name} must be finite and >= 0, got {v!r}')
@@ -342,7 +345,7 @@ class VehicleEndpoint(TransportOwner):
         self.plant = plant if plant is not None else Plant(
             cfg.mass, self.J, self.h, g=cfg.g, integrator='implicit', actuators=cfg.actuators,
             rotor=cfg.rotor, motor_time_constant=cfg.motor_time_constant,
-            rotor_accel_max=cfg.rotor_accel_max,
+            rotor_accel_max=cfg.rotor_accel_max, linear_drag=cfg.linear_drag,
             state=RigidBodyState(R=R0, b=np.zeros(3), v=np.zeros(3), Omega=np.zeros(3)),
             rotor_speed=cfg.rotor.omega_min)
         #: the telemetry's estimate of the state (None: the truth)
@@ -978,6 +981,9 @@ def main(argv=None) -> int:
                    help='rotors: first-order rotor-speed lag, s (default 0: instantaneous)')
     p.add_argument('--rotor-accel-max', type=float, default=0.0,
                    help='rotors: rotor-speed rate limit, rad/s^2 (default 0: none)')
+    p.add_argument('--linear-drag', type=float, default=0.0,
+                   help='air drag D, N s/m: the force -D v on the body (PX4 SIH: 1 N s/m on '
+                        '1 kg; default 0: none)')
     p.add_argument('--k-f', type=float, default=rp.k_f,
                    help='rotors: thrust coefficient, N s^2/rad^2 (default %(default)s)')
     p.add_argument('--c-tauf', type=float, default=rp.c_tauf,
@@ -1009,7 +1015,7 @@ def main(argv=None) -> int:
                                           omega_min=args.rotor_speed_min,
                                           omega_max=args.rotor_speed_max),
                         motor_time_constant=args.motor_time_constant,
-                        rotor_accel_max=args.rotor_accel_max,
+                        rotor_accel_max=args.rotor_accel_max, linear_drag=args.linear_drag,
                         estimate_error=DisturbanceConfig(
                             position_bias_ned=tuple(args.position_bias_ned),
                             velocity_bias_ned=tuple(args.velocity_bias_ned)))

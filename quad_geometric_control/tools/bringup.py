@@ -372,7 +372,7 @@ def mavlink_bridge_params(args, sc, out: Path) -> dict:
 def vehicle_command(port: int, sc, actuators: str = 'ideal',
                     signing_key_file: str | None = None) -> list:
     """The PX4-like test vehicle (sim/vehicle_endpoint.py) sending to our port, with
-    the mass and the thrust model the scenario gives the bridge (so that the bridge's
+    the mass, air drag and thrust model the scenario gives the bridge (so that the bridge's
     normalised thrust means the same force to the vehicle). ``actuators``: ``'ideal'``
     (the vehicle's default: its PX4-like inner loop's wrench is applied exactly) or
     ``'scenario'`` (the scenario's ``vehicle.actuators``, rotor constants and limits, motor
@@ -386,6 +386,8 @@ def vehicle_command(port: int, sc, actuators: str = 'ideal',
            '--mass', repr(m), '--hover-thrust', repr(hover)]
     if signing_key_file:
         cmd += ['--signing-key-file', str(Path(signing_key_file).resolve())]
+    if sc.vehicle.linear_drag:   # the airframe's, whichever actuators fly it
+        cmd += ['--linear-drag', repr(float(sc.vehicle.linear_drag))]
     if actuators == 'ideal':
         return cmd
     v, r = sc.vehicle, sc.vehicle.rotor

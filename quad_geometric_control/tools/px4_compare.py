@@ -49,9 +49,12 @@ def _read(path: Path) -> str:
         return ''
 
 
-def _publish_waypoints(domain: int, namespace: str, points_ned, wait_s: float = 10.0) -> None:
+def _publish_waypoints(domain: int, namespace: str, points_ned, planned, wait_s: float = 10.0
+                       ) -> None:
     """Publish a latched Path on ``waypoints`` (as qgc-waypoints does) and keep it up
-    until guidance has matched it."""
+    until ``planned()`` says guidance has it (up to ``wait_s`` more). A writer that has
+    matched the reader may still be unknown to the reader (discovery is two-sided): the
+    latched sample reaches it only while the writer lives."""
     import rclpy
     from rclpy.context import Context
 
@@ -69,7 +72,9 @@ def _publish_waypoints(domain: int, namespace: str, points_ned, wait_s: float = 
         if pub.get_subscription_count() == 0:
             raise CompareError(f'no guidance subscribed to waypoints within {wait_s:g} s')
         pub.publish(cv.path_msg(np.asarray(points_ned, dtype=float)))
-        time.sleep(1.0)        # latched: guidance has it; give DDS time to deliver it
+        end = time.monotonic() + wait_s
+        while not planned() and time.monotonic() < end:
+            time.sleep(0.1)
         node.destroy_node()
     finally:
         rclpy.shutdown(context=ctx)
@@ -132,7 +137,8 @@ def fly(mode: str, out: Path, args, domain: int, log=print) -> dict:
                 time.sleep(0.2)
             log(f'[{mode}] hovering; waypoints in {args.hover_s:g} s')
             time.sleep(args.hover_s)
-            _publish_waypoints(domain, '', args.points)
+            _publish_waypoints(domain, '', args.points, lambda: any(
+                int(m.group(1)) == len(args.points) for m in _PLAN_RE.finditer(_read(glog))))
             rc = proc.wait(timeout=args.duration + 120.0)
         finally:
             if proc.poll() is None:

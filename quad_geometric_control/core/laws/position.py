@@ -5,9 +5,15 @@ rotors apply is −f R e3 and, at hover, φ̄_c = m g e3 points down, r3d = e3.
 
 One step of the law (:meth:`PositionController.update`):
 
-1. φ̄_c = m g e3 + P b̃ + L_v ṽ − m a_d                                   eq. (17)
+1. φ̄_c = m g e3 + P b̃ + L_v ṽ − m a_d − D v_d                            eq. (17)
    (b̃ = b − b_d, ṽ = v − v_d; eq. 14 has a sign typo on v̇_d, NOTES item 2 — eq. 17 is
    right.) If ‖φ̄_c‖ > f_max it is scaled back to f_max along its own direction.
+   −D v_d is our addition (``PositionGains.drag``, 0 = the paper's eq. 17): the feed-forward
+   of a linear air drag −D v on the vehicle (``vehicle.linear_drag``; PX4's SIH has one).
+   With m v̇ = m g e3 − f R e3 − D v the error dynamics become m b̃̈ = −P b̃ − (L_v + D) ṽ:
+   eq. (17)'s with a larger damping, and no steady lag b̃ = −P⁻¹ D v_d along a path
+   (0.17 m at 1.5 m/s with D = 4.34 N·s/m, P = 38 N/m). v_d rather than v: the
+   estimate's noise and bias do not enter through D.
 2. f = e3ᵀ Rᵀ φ̄_c, clamped to [f_min, f_max]                              eq. (18)
 3. r3d = φ̄_c/‖φ̄_c‖                                                       eq. (19)
 4. r2d = r3d × s_d/‖r3d × s_d‖, r1d = r2d × r3d, R_d = [r1d r2d r3d]       eq. (20)–(21)
@@ -20,8 +26,8 @@ One step of the law (:meth:`PositionController.update`):
      Ω_d = Ω̇_d = 0 until two (resp. three) samples exist, which removes the Ω_d/h spike a
      cold start gives; or
    * ``'analytic'`` (default) — exact time derivatives of R_d(t) through φ̄̇_c, φ̄̈_c, which
-     use the reference jerk and snap and the model acceleration a = g e3 − (f/m) R e3 and
-     its derivative (Lee–Leok–McClamroch's construction). No lag, no spike.
+     use the reference jerk and snap and the model acceleration a = g e3 − (f/m) R e3
+     − (D/m) v and its derivative (Lee–Leok–McClamroch's construction). No lag, no spike.
 
 The three forms, side by side, each tested equal to the reference
 (test/test_laws_position.py):
@@ -79,6 +85,8 @@ class PositionGains:
     s_d_return : return to the primary s_d when its ‖r3d × s_d‖ exceeds this (> switch).
     omega_d_method : 'analytic' or 'finite_difference' (module docstring, step 5).
     default_yaw : heading (NED, rad) used by 'heading' when the reference has none.
+    drag : D, N·s/m, the linear drag fed forward (−D v_d in eq. 17, −(D/m) v in the model
+        acceleration); 0 = the paper's law (module docstring, step 1).
     """
 
     P: tuple = ((38.0, 0.0, 0.0), (0.0, 38.0, 0.0), (0.0, 0.0, 38.0))
@@ -91,11 +99,15 @@ class PositionGains:
     s_d_return: float = 0.4
     omega_d_method: str = 'analytic'
     default_yaw: float = 0.0
+    drag: float = 0.0
 
 
-def control_force(m: float, g: float, P, L_v, b_tilde, v_tilde, a_d) -> np.ndarray:
-    """φ̄_c = m g e3 + P b̃ + L_v ṽ − m a_d, eq. (17). (3,), N, NED."""
-    return m * g * E3 + P @ b_tilde + L_v @ v_tilde - m * a_d
+def control_force(m: float, g: float, P, L_v, b_tilde, v_tilde, a_d, drag: float = 0.0,
+                  v_d=None) -> np.ndarray:
+    """φ̄_c = m g e3 + P b̃ + L_v ṽ − m a_d − D v_d, eq. (17) (−D v_d our addition, module
+    docstring). (3,), N, NED."""
+    phi = m * g * E3 + P @ b_tilde + L_v @ v_tilde - m * a_d
+    return phi if drag == 0.0 else phi - drag * v_d
 
 
 def thrust_magnitude(phi_c, R, f_min: float, f_max: float) -> float:
@@ -181,6 +193,8 @@ def _check_methods(gains: PositionGains) -> None:
     if gains.omega_d_method not in OMEGA_D_METHODS:
         raise ValueError(
             f'omega_d_method must be one of {OMEGA_D_METHODS}, got {gains.omega_d_method!r}')
+    if not (math.isfinite(gains.drag) and gains.drag >= 0.0):
+        raise ValueError(f'drag must be >= 0 and finite (N s/m), got {gains.drag!r}')
 
 
 def _raise_non_finite(state: RigidBodyState, ref: FlatOutput):
@@ -252,7 +266,8 @@ class PositionController:
         R, m, g = state.R, self.m, self.g
         b_t = state.b - ref.b
         v_t = state.v - ref.v
-        phi = control_force(m, g, self.P, self.L_v, b_t, v_t, ref.a)
+        D = gm.drag
+        phi = control_force(m, g, self.P, self.L_v, b_t, v_t, ref.a, D, ref.v)
         n_phi = math.sqrt(float(phi @ phi))
         if not math.isfinite(n_phi):  # else NaN would fall through to the φ̄_c = 0 branch
             _raise_non_finite(state, ref)
@@ -268,16 +283,25 @@ class PositionController:
                                                  gm.default_yaw)
 
         if gm.omega_d_method == 'analytic':
-            # φ̄̇_c and φ̄̈_c along the model a = g e3 − (f/m) R e3 (our derivation).
+            # φ̄̇_c and φ̄̈_c along the model a = g e3 − (f/m) R e3 − (D/m) v (our
+            # derivation; the drag terms vanish with D = 0)
             r3b = R[:, 2]
             a = g * E3 - (f / m) * r3b
+            if D:
+                a = a - (D / m) * state.v
             dphi = self.P @ v_t + self.L_v @ (a - ref.a) - m * ref.j
+            if D:
+                dphi = dphi - D * ref.a
             if gm.f_min < f < gm.f_max:
                 df = float(r3b @ dphi) + float(phi @ (R @ cross(state.Omega, E3)))
             else:
                 df = 0.0
             da = -(df * r3b + f * (R @ cross(state.Omega, E3))) / m
+            if D:
+                da = da - (D / m) * a
             ddphi = self.P @ (a - ref.a) + self.L_v @ (da - ref.j) - m * ref.s
+            if D:
+                ddphi = ddphi - D * ref.j
             r3, dr3, ddr3 = unit_vector_derivs(phi, dphi, ddphi)
         else:
             r3 = phi / math.sqrt(float(phi @ phi))
@@ -385,7 +409,8 @@ class FastPositionController(PositionController):
                         float(gains.s_d_return), _METHOD_CODE[gains.s_d_method],
                         gains.omega_d_method == 'analytic',
                         _gain_sum(diagonal_of(self.P, 'P', 'FastPositionController'),
-                                  diagonal_of(self.L_v, 'L_v', 'FastPositionController')))
+                                  diagonal_of(self.L_v, 'L_v', 'FastPositionController')),
+                        float(gains.drag))
 
     def reset(self) -> None:
         super().reset()
@@ -407,7 +432,7 @@ class FastPositionController(PositionController):
         floats (29). ``rf``: the reference as floats, (b, v, a, j, s, yaw, yaw rate, yaw
         acceleration), 18 of them, or None to read them from ``ref``."""
         (m, g, f_min, f_max, default_yaw, mu, s_d_switch, s_d_return, code, analytic,
-         pxly) = self._consts
+         pxly, D) = self._consts
         t = float(state.t)
         if t < self._prev_t:  # simulation reset: finite differences would spike
             self.reset()
@@ -418,8 +443,8 @@ class FastPositionController(PositionController):
         if rf is None:
             d0, d1, d2 = ref.b.tolist()
             bt0, bt1, bt2 = x0 - d0, x1 - d1, x2 - d2
-            d0, d1, d2 = ref.v.tolist()
-            vt0, vt1, vt2 = v0 - d0, v1 - d1, v2 - d2
+            vd0, vd1, vd2 = ref.v.tolist()
+            vt0, vt1, vt2 = v0 - vd0, v1 - vd1, v2 - vd2
             ad0, ad1, ad2 = ref.a.tolist()
             if analytic:
                 j0, j1, j2 = ref.j.tolist()
@@ -427,16 +452,18 @@ class FastPositionController(PositionController):
             yaw, yaw_rate, yaw_acc = resolve_heading(ref.yaw, ref.yaw_rate, ref.yaw_acc,
                                                      default_yaw)
         else:
-            (d0, d1, d2, e0, e1, e2, ad0, ad1, ad2, j0, j1, j2, s0, s1, s2,
+            (d0, d1, d2, vd0, vd1, vd2, ad0, ad1, ad2, j0, j1, j2, s0, s1, s2,
              yaw, yaw_rate, yaw_acc) = rf
             bt0, bt1, bt2 = x0 - d0, x1 - d1, x2 - d2
-            vt0, vt1, vt2 = v0 - e0, v1 - e1, v2 - e2
+            vt0, vt1, vt2 = v0 - vd0, v1 - vd1, v2 - vd2
 
-        # eq. (17): φ̄_c = m g e3 + P b̃ + L_v ṽ − m a_d
+        # eq. (17): φ̄_c = m g e3 + P b̃ + L_v ṽ − m a_d (− D v_d, our addition)
         pl0, pl1, pl2 = pxly(bt0, bt1, bt2, vt0, vt1, vt2, m * g)
         p0 = pl0 - m * ad0
         p1 = pl1 - m * ad1
         p2 = pl2 - m * ad2
+        if D:
+            p0, p1, p2 = p0 - D * vd0, p1 - D * vd1, p2 - D * vd2
         n_phi = _sqrt(p0 * p0 + p1 * p1 + p2 * p2)
         n_u = n_phi  # ‖φ̄_c‖ of the φ̄_c that r3d normalises (eq. 19)
         if not math.isfinite(n_phi):  # else NaN would fall through to the φ̄_c = 0 branch
@@ -454,14 +481,19 @@ class FastPositionController(PositionController):
         f = min(max(r02 * p0 + r12 * p1 + r22 * p2, f_min), f_max)
 
         if analytic:
-            # φ̄̇_c and φ̄̈_c along the model a = g e3 − (f/m) R e3 (our derivation).
+            # φ̄̇_c and φ̄̈_c along the model a = g e3 − (f/m) R e3 − (D/m) v (our derivation).
             fm = f / m
             a0, a1, a2 = -fm * r02, -fm * r12, g - fm * r22
+            if D:
+                dm = D / m
+                a0, a1, a2 = a0 - dm * v0, a1 - dm * v1, a2 - dm * v2
             e0, e1, e2 = a0 - ad0, a1 - ad1, a2 - ad2   # a − a_d
             pl0, pl1, pl2 = pxly(vt0, vt1, vt2, e0, e1, e2)
             dp0 = pl0 - m * j0
             dp1 = pl1 - m * j1
             dp2 = pl2 - m * j2
+            if D:
+                dp0, dp1, dp2 = dp0 - D * ad0, dp1 - D * ad1, dp2 - D * ad2
             # R (Ω × e3) = R (Ω1, −Ω0, 0)
             c0 = r00 * w1 - r01 * w0
             c1 = r10 * w1 - r11 * w0
@@ -473,9 +505,14 @@ class FastPositionController(PositionController):
             da0 = -(df * r02 + f * c0) / m
             da1 = -(df * r12 + f * c1) / m
             da2 = -(df * r22 + f * c2) / m
+            if D:
+                da0, da1, da2 = da0 - dm * a0, da1 - dm * a1, da2 - dm * a2
             pl0, pl1, pl2 = pxly(e0, e1, e2, da0 - j0, da1 - j1, da2 - j2)
+            pl0, pl1, pl2 = pl0 - m * s0, pl1 - m * s1, pl2 - m * s2
+            if D:
+                pl0, pl1, pl2 = pl0 - D * j0, pl1 - D * j1, pl2 - D * j2
             (u0, u1, u2, du0, du1, du2, dd0, dd1, dd2) = _unit_derivs(
-                n_u, p0, p1, p2, dp0, dp1, dp2, pl0 - m * s0, pl1 - m * s1, pl2 - m * s2)
+                n_u, p0, p1, p2, dp0, dp1, dp2, pl0, pl1, pl2)
         else:
             u0, u1, u2 = p0 / n_u, p1 / n_u, p2 / n_u
             du0 = du1 = du2 = dd0 = dd1 = dd2 = 0.0
@@ -697,6 +734,9 @@ class BatchPositionLaw:
         phi += mul(Lvd, vt, out=T3)
         phi[2] += m * g
         phi -= (m * ref.a)[:, None]
+        D = pg.drag
+        if D:
+            phi -= (D * ref.v)[:, None]                  # − D v_d (our addition)
         n_phi = np.einsum('in,in->n', phi, phi, out=ws.s('n_phi'))
         np.sqrt(n_phi, out=n_phi)
         over = n_phi > pg.f_max
@@ -723,10 +763,15 @@ class BatchPositionLaw:
         np.negative(a, out=a)
         a = mul(a, r3b, out=ws.v('a3'))
         a[2] += g
+        if D:                                            # − (D/m) v
+            a -= mul(D / m, v, out=T3)
+            a_model = a.copy()
         am = sub(a, ref.a[:, None], out=a)               # a − a_d
         dphi = mul(Pd, vt, out=ws.v('dphi'))             # φ̇ = P ṽ + L_v (a − a_d) − m j_d
         dphi += mul(Lvd, am, out=T3)
         dphi -= (m * ref.j)[:, None]
+        if D:
+            dphi -= (D * ref.a)[:, None]                 #     − D a_d
         ROxe3 = mul(R[:, 0], W[1], out=ws.v('ROxe3'))    # R (Ω × e3)
         ROxe3 -= mul(R[:, 1], W[0], out=T3)
         inside = (pg.f_min < f) & (f < pg.f_max)
@@ -737,10 +782,14 @@ class BatchPositionLaw:
         da += mul(f, ROxe3, out=T3)
         np.negative(da, out=da)
         da /= m
+        if D:                                            #     − (D/m) a
+            da -= mul(D / m, a_model, out=T3)
         ddphi = sub(da, ref.j[:, None], out=da)          # φ̈ = P (a − a_d) + L_v (ȧ − j_d) − m s_d
         ddphi *= Lvd
         ddphi += mul(Pd, am, out=T3)
         ddphi -= (m * ref.s)[:, None]
+        if D:
+            ddphi -= (D * ref.j)[:, None]                #     − D j_d
         R_d = ws.m('R_d')
         r3, dr3, ddr3 = unit_vector_derivs_into(phi, dphi, ddphi, ws, 'u3', R_d[:, 2])
 

@@ -18,9 +18,11 @@ One step, from t_k = k h to t_{k+1}:
      exact over the step), optional rate limit (``vehicle.rotor_accel_max``); the wrench is
      K⟨ω̄²⟩, the step average. The rotor speeds are plant state.
 
-2. **disturbances** (``disturbances.py``, the ``simulator`` group): wind, gusts and
-   disturbance torque (plus a caller's own wrench), the simulated vehicle's mass and inertia
-   (model error) and its rotors' top speed (``model_error.rotor_speed_max``);
+2. **drag and disturbances**: the linear air drag −D v_k (``vehicle.linear_drag``, not in
+   the paper's plant; 0 by default), held over the step like the thrust; from
+   ``disturbances.py`` (the ``simulator`` group) wind, gusts and disturbance torque (plus a
+   caller's own wrench), the simulated vehicle's mass and inertia (model error) and its
+   rotors' top speed (``model_error.rotor_speed_max``);
 3. **LGVI** (``lgvi.py``, eq. 45) with that wrench held over the step;
 4. **measurement**: the odometry of the new state (noise and delay, ``disturbances.py``).
 
@@ -72,7 +74,14 @@ def _scenario_plant_args(sc, world_cfg: dist.DisturbanceConfig) -> dict:
     return dict(mass=mass, J=J, h=sc.sim.h, g=veh.g, integrator=sc.sim.integrator,
                 actuators=veh.actuators, rotor=plant_rotor_params(veh.rotor, world_cfg),
                 motor_time_constant=veh.motor_time_constant,
-                rotor_accel_max=veh.rotor_accel_max)
+                rotor_accel_max=veh.rotor_accel_max, linear_drag=veh.linear_drag)
+
+
+def _check_drag(linear_drag) -> float:
+    D = float(linear_drag)
+    if not (math.isfinite(D) and D >= 0.0):
+        raise ValueError(f'vehicle.linear_drag must be >= 0 and finite (N s/m), got {D}')
+    return D
 
 
 def _check_actuators(actuators: str) -> str:
@@ -92,6 +101,7 @@ class Plant:
     actuators : ``'ideal'`` | ``'rotors'``.
     rotor : RotorParams of the simulated rotors (k_f, c_τf, D, speed band); rotors only.
     motor_time_constant : τ_m, s (0 = instantaneous); rotor_accel_max : rad/s² (0 = none).
+    linear_drag : D, N·s/m: the force −D v on the body (0 = none, the paper's plant).
     world : dist.SimulatedWorld (disturbances and odometry model); default: none.
     state : RigidBodyState at t = 0 (its t is replaced by 0); default hover at the origin.
     rotor_speed : (4,) rad/s at t = 0; default the hover speed of this mass, in the band.
@@ -104,13 +114,14 @@ class Plant:
     def __init__(self, mass, J, h, *, g: float = 9.81, integrator: str = 'implicit',
                  actuators: str = 'rotors', rotor: RotorParams = RotorParams(),
                  motor_time_constant: float = 0.0, rotor_accel_max: float = 0.0,
-                 world: dist.SimulatedWorld | None = None,
+                 linear_drag: float = 0.0, world: dist.SimulatedWorld | None = None,
                  state: RigidBodyState | None = None, rotor_speed=None):
         self.lgvi = LGVI(mass, J, h, g=g, method=integrator)
         self.h = self.lgvi.h
         self.actuators = _check_actuators(actuators)
         self.rotors = (RotorModel(rotor, self.h, motor_time_constant, rotor_accel_max)
                        if actuators == 'rotors' else None)
+        self.linear_drag = _check_drag(linear_drag)
         self.world = world if world is not None else dist.SimulatedWorld.from_config(
             dist.DisturbanceConfig())
         self.k = 0
@@ -193,6 +204,9 @@ class Plant:
         _, f, tau, nxt = pend
         s = self.state
         fe, te = self.world.external_wrench(s.t, s)
+        if self.linear_drag:
+            drag = -self.linear_drag * s.v
+            fe = drag if fe is None else fe + drag
         if force_ext_ned is not None:
             fe = force_ext_ned if fe is None else fe + np.asarray(force_ext_ned, float)
         if torque_ext_frd is not None:
@@ -236,13 +250,15 @@ class BatchPlant:
     def __init__(self, n: int, mass, J, h, *, g: float = 9.81, integrator: str = 'implicit',
                  actuators: str = 'rotors', rotor: RotorParams = RotorParams(),
                  motor_time_constant: float = 0.0, rotor_accel_max: float = 0.0,
-                 world_cfg: dist.DisturbanceConfig | None = None, ws=None, rotor_speed=None):
+                 linear_drag: float = 0.0, world_cfg: dist.DisturbanceConfig | None = None,
+                 ws=None, rotor_speed=None):
         self.n = int(n)
         self.lgvi = LGVI(mass, J, h, g=g, method=integrator)
         self.h = self.lgvi.h
         self.actuators = _check_actuators(actuators)
         self.rotors = (RotorModel(rotor, self.h, motor_time_constant, rotor_accel_max)
                        if actuators == 'rotors' else None)
+        self.linear_drag = _check_drag(linear_drag)
         cfg = world_cfg if world_cfg is not None else dist.DisturbanceConfig()
         if cfg.has_odometry_error:
             raise ValueError('odom_noise.*: the batch fleet has no odometry model (noise and '
@@ -307,6 +323,9 @@ class BatchPlant:
         fe = te = None
         if self.wrench_disturbance is not None:
             fe, te = self.wrench_disturbance(self.k * self.h)
+        if self.linear_drag:
+            drag = np.multiply(-self.linear_drag, v, out=ws.v('pl_drag'))
+            fe = drag if fe is None else drag + np.reshape(fe, (3, -1))
         failed = self.lgvi.step_batch(R, b, v, W, f, tau, ws, out, force_ext_ned=fe,
                                       torque_ext_frd=te)
         if nxt is not None:
