@@ -14,6 +14,7 @@
       k_f: 2.5e-5
       rotor_speed_min: 100.0
       rotor_speed_max: 1000.0
+      linear_drag: 4.34      # PX4 SIH: SIH_KDV 1 N s/m on 1 kg = 1/s on the model mass (px4_waypoints.yaml)
 
 /**/guidance:
   ros__parameters:
@@ -28,6 +29,8 @@
     takeoff:
       min_height: 1.0
       join_s: 3.0
+      climb_speed: 1.0     # the climb within 1 m/s, 2 m/s^2 (the helix itself needs a_max 7: a
+      climb_accel: 2.0     # 1 m climb at those flipped SIH in body-rates mode, Phi > 80 deg)
     v_max: 3.0
     a_max: 7.0
     default_yaw: 0.0
@@ -59,6 +62,8 @@
     thrust_model: hover
     hover_thrust: 0.5
     setpoint_rate_hz: 50.0
+    velocity_filter_hz: 1.0  # odom velocity consistent with EKF2's position below 1 Hz (px4_waypoints.yaml)
+    attitude_lead_s: 0.15    # attitude mode: R_d sent 0.15 s ahead (PX4's attitude-loop lag on SIH)
     K: [1.2, 1.1, 1.0]
     kappa: 2.0
     p: 1.1

@@ -214,3 +214,34 @@ def test_position_target_rejects_bad_input(kw, match):
     with pytest.raises(ValueError, match=match):
         position_target_setpoint(args['b'], args['v'], args['a'], args['yaw'],
                                  target_system=1, target_component=1, time_boot_ms=0)
+
+
+def test_attitude_lead_carries_the_target_ahead_along_its_own_rotation():
+    """``attitude_lead_s`` τ: for a target turning at a constant Ω_d (Ω̇_d = 0) the led
+    R_d is exactly R_d(t + τ) = R_d exp(τ Ω_d^); with Ω̇_d ≠ 0 the second-order term is
+    ½ τ² Ω̇_d (for Ω_d ∥ Ω̇_d exact too: one axis). τ = 0 sends the target as computed; the
+    thrust f = e3ᵀRᵀφ̄_c (eq. 18) does not change; body rates are not led."""
+    from quad_geometric_control.core.laws.attitude import AttitudeGains
+    from quad_geometric_control.core.so3 import exp_so3
+    from quad_geometric_control.core.types import AttitudeTarget
+    from quad_geometric_control.mavlink.bridge import setpoint_of_target
+    R_d0 = exp_so3(np.array([0.3, -0.2, 0.5]))
+    axis = np.array([0.2, 0.5, -0.4]) / np.linalg.norm([0.2, 0.5, -0.4])
+    W, dW = 1.7 * axis, 0.9 * axis
+    tgt = AttitudeTarget(R_d=R_d0, Omega_d=W, dOmega_d=dW, phi_c=np.array([1.0, -2.0, 40.0]),
+                         f=0.0, t=0.0)
+    R = exp_so3(np.array([0.1, 0.0, 0.2]))
+    gains = AttitudeGains(K=(1.2, 1.1, 1.0), kappa=2.0, p=1.1)
+    kind, R0, f0 = setpoint_of_target(tgt, R, 'attitude', gains)
+    assert kind == 'attitude' and np.array_equal(R0, R_d0)
+    tau = 0.15
+    _, Rl, fl = setpoint_of_target(tgt, R, 'attitude', gains, tau)
+    angle = 1.7 * tau + 0.5 * 0.9 * tau * tau            # θ(τ) = |Ω| τ + ½ |Ω̇| τ²
+    np.testing.assert_allclose(Rl, R_d0 @ exp_so3(angle * axis), atol=1e-14)
+    assert fl == f0
+    const = AttitudeTarget(R_d=R_d0, Omega_d=W, dOmega_d=np.zeros(3), phi_c=tgt.phi_c, f=0.0,
+                           t=0.0)
+    _, Rc, _ = setpoint_of_target(const, R, 'attitude', gains, tau)
+    np.testing.assert_allclose(Rc, R_d0 @ exp_so3(tau * W), atol=1e-14)
+    _, rates, _ = setpoint_of_target(tgt, R, 'body_rates', gains, tau)
+    np.testing.assert_array_equal(rates, setpoint_of_target(tgt, R, 'body_rates', gains)[1])

@@ -95,7 +95,7 @@ def bringup(out: Path, scenario: str, mode: str, duration: float, domain: int):
 def test_px4_waits_for_health_takes_off_hovers_and_holds(px4, tmp_path, mode):
     from graph_util import fresh_domain_id
     out = tmp_path / 'run'
-    res = bringup(out, 'waypoint_flight.yaml', mode, 25.0, fresh_domain_id())
+    res = bringup(out, 'px4_waypoints.yaml', mode, 25.0, fresh_domain_id())
     bridge = (out / 'logs' / 'mavlink_bridge.log').read_text(errors='replace')
     guidance = (out / 'logs' / 'guidance.log').read_text(errors='replace')
     assert res.returncode == 0, res.stdout[-3000:] + bridge[-3000:]
@@ -124,15 +124,29 @@ def test_px4_flies_the_paper_helix_from_the_ground(px4, tmp_path):
     shift = re.search(r'shifted up by ([0-9.]+) m', guidance)
     assert shift is not None and abs(float(shift.group(1)) - 1.0) < 0.15, guidance
     assert 'plan clock started' in guidance and 'on the plan' in guidance
+    # tracking over the helix (issue 12: RMS <= 0.15 m): from the end of the join segment
+    # to the helix's end, 20 s after the plan clock started
+    from quad_geometric_control.tools.bag_analysis import analyze_bag
+    start = re.search(r'plan clock started at t = ([0-9.]+) s; joining it in ([0-9.]+) s',
+                      guidance)
+    t_plan, join = float(start.group(1)), float(start.group(2))
+    m = analyze_bag(out / 'bag', out / 'analysis', scenario=str(REPO / 'config' /
+                                                                'px4_helix.yaml'),
+                    window=(t_plan + join, t_plan + 20.0), plots=False)
+    print(f"\nhelix on PX4: RMS {m['rms_position_error_m']:.3f} m, max "
+          f"{m['max_position_error_m']:.3f} m, lag {m['tracking_lag_s']:.3f} s")
+    assert m['rms_position_error_m'] < 0.15, m
 
 
 def test_px4_square_through_our_bridge_and_through_px4s_own_controller(px4, tmp_path):
     """qgc-px4-compare on a fresh PX4: the README's square in attitude, body_rates and
     PX4's own position controller (pos/vel/acc feed-forward of the same reference), each
     from the ground, each landing before the next. Ours (eq. 17–25 with PX4's attitude
-    or rate loop) tracks the estimate closer than PX4's own controller. Measured here:
-    attitude 0.105–0.145 m RMS, body rates 0.18 m, PX4's own 0.40 m (issue 12: 0.41 m);
-    the bound 0.75× leaves room for the run-to-run spread of SIH's GPS noise."""
+    or rate loop, px4_waypoints.yaml: SIH's drag fed forward, odom velocity consistent with
+    EKF2's position) tracks the estimate at under half PX4's own controller's error. Measured
+    here: attitude 0.074 m RMS (max 0.12 m), body rates 0.081 m (0.15 m), PX4's own ~0.40 m
+    (issue 12: 0.41 m); the bound 0.5× is the issue's target, ~2.5× ours: SIH's GPS noise
+    moves a run by ~0.02 m RMS. Ours has no lag to speak of (drag fed forward)."""
     from graph_util import fresh_domain_id
     from quad_geometric_control.tools.px4_compare import main
     out = tmp_path / 'compare'
@@ -145,6 +159,6 @@ def test_px4_square_through_our_bridge_and_through_px4s_own_controller(px4, tmp_
                              for m in res}))
     own = res['position']['rms_position_error_m']
     for mode in ('attitude', 'body_rates'):
-        assert res[mode]['rms_position_error_m'] < 0.75 * own, res
+        assert res[mode]['rms_position_error_m'] < 0.5 * own, res
         assert res[mode]['tracking_lag_s'] < res['position']['tracking_lag_s']
     assert (out / 'compare.png').exists()

@@ -51,10 +51,11 @@ def test_a_constant_bias_is_learnt_and_removed():
 
 
 def test_a_consistent_estimate_passes_through():
-    """No bias and a fast motion (0.5 m at 1 Hz: 3.1 m/s, jerk 124 m/s³): the correction
-    stays at the integration residual, 124 × 0.033³/12 ≈ 4e-4 m a step → below 0.02 m/s."""
+    """No bias and a fast motion (0.5 m at 1 Hz: 3.1 m/s, jerk 124 m/s³), learning on
+    throughout (no acceleration gate): the correction stays at the integration residual,
+    124 × 0.033³/12 ≈ 4e-4 m a step → below 0.02 m/s."""
     rng = np.random.default_rng(2)
-    out = _run(ConsistentVelocity(0.5), _jittered_times(rng, 6.0),
+    out = _run(ConsistentVelocity(0.5, max_accel=math.inf), _jittered_times(rng, 6.0),
                lambda t: _circle(t, r=0.5, w=2.0 * math.pi), lambda t: np.zeros(3))
     assert max(np.abs(o[3]).max() for o in out) < 0.02
 
@@ -77,6 +78,38 @@ def test_what_is_left_of_a_varying_bias_is_the_high_pass(f_ratio):
                lambda t: np.array([A * math.sin(w * t), 0.0, 0.0]))
     resid = np.array([o[2][0] - o[1][0] for o in out if o[0] > T - 2.0 / f])
     assert np.max(np.abs(resid)) == pytest.approx(A * gain, rel=0.03)
+
+
+def _climb(t, T=1.1, H=1.0):
+    """A 1 m takeoff in 1.1 s (quintic, from t = 0.5 s), NED: position and velocity."""
+    x = min(max(t - 0.5, 0.0) / T, 1.0)
+    p = H * (10 * x ** 3 - 15 * x ** 4 + 6 * x ** 5)
+    v = H * (30 * x ** 2 - 60 * x ** 3 + 30 * x ** 4) / T
+    return np.array([0.0, 0.0, -p]), np.array([0.0, 0.0, -v])
+
+
+def test_an_estimate_lagging_in_a_hard_climb_is_not_learnt_as_a_bias():
+    """An EKF whose position lags the truth (first order, 0.15 s) while its velocity does
+    not, in a 0.5 g takeoff: v_e − ḃ_e reaches ~0.15 s × 4.8 m/s² ≈ 0.7 m/s, a dynamic lag,
+    not a bias. Learnt (no gate) δ̂ reaches 0.38 m/s in the climb — it would take that much
+    of the velocity's damping out of eq. (17) as the vehicle decelerates. With a gate at
+    2.5 m/s² (the default, 8, lets the helix's 5–6 m/s² learn) the innovation is not used while the vehicle accelerates hard: δ̂
+    stays at a third of that and returns to 0 once the estimate has caught up."""
+    out = {}
+    for max_accel in (2.5, math.inf):
+        f = ConsistentVelocity(1.0, max_accel=max_accel)
+        lagged, peak = 0.0, 0.0
+        for k in range(1, 200):
+            t = 0.02 * k
+            b, v = _climb(t)
+            lagged += 0.02 / (0.15 + 0.02) * (b[2] - lagged)
+            f.filter(RigidBodyState(R=I3, b=np.array([0.0, 0.0, lagged]), v=v,
+                                    Omega=np.zeros(3), t=t))
+            peak = max(peak, abs(f.delta[2]))
+        out[max_accel] = (peak, f.held, abs(f.delta[2]))
+    assert out[math.inf][0] > 0.3 and out[math.inf][1] == 0
+    assert out[2.5][0] < 0.15 and out[2.5][1] > 10
+    assert out[2.5][2] < 1e-3                                # back to 0 once consistent
 
 
 def test_clamp_gap_and_validation():

@@ -168,6 +168,10 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
            'is checked for ground clearance', 's', min=1e-3),
         _S('takeoff.join_s', 3.0, 'trajectory.start takeoff: duration of the segment that '
            'joins the plan from rest at its start', 's', min=1e-3),
+        _S('takeoff.climb_speed', 0.0, 'trajectory.start takeoff: speed limit of the climb '
+           'to the plan start (0: v_max)', 'm/s', min=0.0),
+        _S('takeoff.climb_accel', 0.0, 'trajectory.start takeoff: acceleration limit of the '
+           'climb (0: a_max; the join to the plan keeps a_max)', 'm/s^2', min=0.0),
         _S('v_max', 2.0, 'speed limit for time allocation and Path validation', 'm/s', min=1e-6),
         _S('a_max', 3.0, 'acceleration limit for time allocation and validation', 'm/s^2',
            min=1e-6),
@@ -351,6 +355,11 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
            'position below this corner (core/velocity_filter.py: removes the slow disagreement '
            'of an EKF velocity with its position derivative, which eq. (17) turns into an '
            'offset -P^-1 L_v dv); 0 = the estimator\'s velocity as is', 'Hz', True, 0.0, 1.5),
+        _S('attitude_lead_s', 0.0, 'attitude mode: send R_d carried this far ahead along the '
+           "target's Omega_d, dOmega_d: compensates the autopilot's attitude-loop lag (PX4 "
+           'SIH: ~0.15 s); 0 = the target as computed', 's', True, 0.0, 0.5),
+        _S('velocity_filter_max_accel', 8.0, 'velocity_filter_hz: learn only while the '
+           "estimate's acceleration (low-passed 0.2 s) is below this", 'm/s^2', True, 1e-3),
     ),
     'recorder': (
         _S('topics', [], 'topics to record; relative names resolve in the node namespace '

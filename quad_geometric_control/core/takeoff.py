@@ -7,7 +7,8 @@ reference that jumps there. :class:`TakeoffJoin` is the plan guidance flies inst
 1. ``ground`` — hold the position of the vehicle's first odometry (the ground point G)
    until the vehicle is ours (``active``: armed in OFFBOARD);
 2. ``climb`` — a rest-to-rest septic (C³) segment from G to the plan's start point H,
-   timed from ``v_max`` / ``a_max``;
+   timed from ``climb_v_max`` / ``climb_a_max`` (default ``v_max`` / ``a_max``: a
+   plan as hard as the helix needs limits a takeoff should not use);
 3. ``settle`` — hold H until the vehicle is within ``join_position`` of it and slower
    than ``join_speed`` for ``settle_s`` (the estimate and the thrust calibration settle);
 4. ``join`` — the plan's clock starts (τ = 0 now); a septic segment from rest at H to the
@@ -86,6 +87,7 @@ class TakeoffJoin:
     plan : a core trajectory written from τ = 0 at its start (``sample(τ)`` → FlatOutput,
         ``t_end`` may be inf).
     v_max, a_max : limits for the climb and the join, m/s, m/s².
+    climb_v_max, climb_a_max : the climb's own limits, m/s, m/s² (None: v_max, a_max).
     min_height : the plan's lowest point over ``horizon_s`` stays this far above the
         ground point, m.
     horizon_s : how much of an endless plan is checked for ground clearance, s.
@@ -96,9 +98,13 @@ class TakeoffJoin:
 
     def __init__(self, plan, v_max: float, a_max: float, min_height: float = 1.0,
                  horizon_s: float = 30.0, join_s: float = 3.0, join_position: float = 0.15,
-                 join_speed: float = 0.2, settle_s: float = 1.0):
+                 join_speed: float = 0.2, settle_s: float = 1.0,
+                 climb_v_max: float | None = None, climb_a_max: float | None = None):
+        climb_v_max = v_max if climb_v_max is None else climb_v_max
+        climb_a_max = a_max if climb_a_max is None else climb_a_max
         for name, val in (('v_max', v_max), ('a_max', a_max), ('horizon_s', horizon_s),
-                          ('join_s', join_s)):
+                          ('join_s', join_s), ('climb_v_max', climb_v_max),
+                          ('climb_a_max', climb_a_max)):
             if not (math.isfinite(val) and val > 0.0):
                 raise ValueError(f'takeoff: {name} must be finite and > 0, got {val!r}')
         for name, val in (('min_height', min_height), ('join_position', join_position),
@@ -107,6 +113,7 @@ class TakeoffJoin:
                 raise ValueError(f'takeoff: {name} must be finite and >= 0, got {val!r}')
         self.plan = plan
         self.v_max, self.a_max = float(v_max), float(a_max)
+        self.climb_v_max, self.climb_a_max = float(climb_v_max), float(climb_a_max)
         self.min_height = float(min_height)
         self.horizon_s = float(horizon_s)
         self.join_s = float(join_s)
@@ -157,8 +164,8 @@ class TakeoffJoin:
             self._place(b)
         if self.phase == 'ground' and active:
             H = self.start_point
-            T = _rest_to_rest_time(float(np.linalg.norm(H - self.ground)), self.v_max,
-                                   self.a_max)
+            T = _rest_to_rest_time(float(np.linalg.norm(H - self.ground)), self.climb_v_max,
+                                   self.climb_a_max)
             z3 = np.zeros(3)
             self._climb = Septic(T, (self.ground, z3, z3, z3), (H, z3, z3, z3))
             self._t_climb = t

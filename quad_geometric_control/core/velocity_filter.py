@@ -22,6 +22,13 @@ the last corrected velocity and this sample's v_e − δ̂ (so a consistent esti
 smooth motion leaves an innovation of O(jerk Δt³/12) only), then correct with the
 innovation; stable for ω Δt < 1 (checked: ``corner_hz`` < 1/(2π Δt_max)).
 
+Learning only in quasi-steady flight: while the estimated acceleration (the velocity's
+derivative, low-passed over ``accel_tau_s``) exceeds ``max_accel`` the innovation is not
+used — δ̂ is held and b̂ follows b_e. A position estimate that lags in a hard manoeuvre
+(τ a for a lag τ) would otherwise be learnt as a "bias" and take damping out of eq. (17)
+when it is needed. The default 8 m/s² leaves the paper's helix (5–6 m/s²) learning and
+holds through harder manoeuvres.
+
 Safety: |δ̂| is clamped to ``max_correction`` (m/s per axis); a gap over ``reset_gap_s`` or
 time going backwards restarts from b̂ = b_e keeping δ̂ (the estimator's error persists).
 """
@@ -42,11 +49,13 @@ class ConsistentVelocity:
 
     corner_hz : ω/2π, Hz (> 0); max_dt_s : the longest sample interval integrated
     (Δt beyond is a gap); max_correction : |δ̂_i| bound, m/s; reset_gap_s : a gap this long
-    restarts b̂. Units SI, any frame (the core's NED here). State: b̂, δ̂, the last t, v.
+    restarts b̂; max_accel : learn only below this estimated acceleration, m/s² (inf:
+    always); accel_tau_s : its low-pass time constant, s. Units SI, any frame (the core's
+    NED here). State: b̂, δ̂, the last t, v_e and v, the filtered acceleration.
     """
 
     def __init__(self, corner_hz: float, max_dt_s: float = 0.1, max_correction: float = 0.5,
-                 reset_gap_s: float = 0.5):
+                 reset_gap_s: float = 0.5, max_accel: float = 8.0, accel_tau_s: float = 0.2):
         if not (math.isfinite(corner_hz) and corner_hz > 0.0):
             raise ValueError(f'corner_hz must be > 0 and finite, got {corner_hz!r}')
         w = 2.0 * math.pi * float(corner_hz)
@@ -56,6 +65,13 @@ class ConsistentVelocity:
                              f'{1.0 / (2.0 * math.pi * max_dt_s):.2f} Hz)')
         if not max_correction > 0.0:
             raise ValueError(f'max_correction must be > 0 (m/s), got {max_correction!r}')
+        if not (max_accel > 0.0 and accel_tau_s > 0.0):
+            raise ValueError(f'max_accel, accel_tau_s must be > 0, got {max_accel!r}, '
+                             f'{accel_tau_s!r}')
+        self.max_accel, self.accel_tau = float(max_accel), float(accel_tau_s)
+        self.accel = np.zeros(3)       # the estimate's acceleration, low-passed
+        self.held = 0                  # samples not learnt from (manoeuvring)
+        self._ve = None
         self.k1, self.k2 = 2.0 * w, w * w
         self.max_dt, self.max_corr, self.gap = float(max_dt_s), float(max_correction), \
             float(reset_gap_s)
@@ -76,14 +92,21 @@ class ConsistentVelocity:
             if self._b is not None:
                 self.resets += 1
             self._b = b.copy()
+            self.accel = np.zeros(3)
         else:
             dt = min(t - self._t, self.max_dt)
-            bh = self._b + (0.5 * dt) * (self._v + (v - self.delta))   # trapezoid
-            e = b - bh                                      # innovation
-            self._b = bh + (self.k1 * dt) * e
-            self.delta = np.clip(self.delta - (self.k2 * dt) * e, -self.max_corr,
-                                 self.max_corr)
+            self.accel += (dt / (self.accel_tau + dt)) * ((v - self._ve) / dt - self.accel)
+            if float(np.linalg.norm(self.accel)) > self.max_accel:   # manoeuvring: hold
+                self.held += 1
+                self._b = b.copy()
+            else:
+                bh = self._b + (0.5 * dt) * (self._v + (v - self.delta))   # trapezoid
+                e = b - bh                                  # innovation
+                self._b = bh + (self.k1 * dt) * e
+                self.delta = np.clip(self.delta - (self.k2 * dt) * e, -self.max_corr,
+                                     self.max_corr)
         self._t = t
+        self._ve = v.copy()
         out = v - self.delta
         self._v = out
         return replace(state, v=out)

@@ -29,6 +29,7 @@ import numpy as np
 from ..core.laws.attitude import AttitudeGains, kinematic_rate_command
 from ..core.laws.position import thrust_magnitude
 from ..core.metrics import latency_stats
+from ..core.so3 import exp_so3
 from ..core.params import ParameterError
 from ..core.thrust import ThrustCurve
 from ..core.velocity_filter import ConsistentVelocity
@@ -76,6 +77,8 @@ class BridgeConfig:
     settle_s: float
     odom_clock: str
     velocity_filter_hz: float = 0.0
+    attitude_lead_s: float = 0.0
+    velocity_filter_max_accel: float = 8.0
 
     @classmethod
     def from_values(cls, v: dict) -> 'BridgeConfig':
@@ -105,16 +108,29 @@ class BridgeConfig:
                    hover_thrust_from_vehicle=v['hover_thrust_from_vehicle'],
                    hover_thrust_estimate=v['hover_thrust_estimate'],
                    wait_for_health=v['wait_for_health'], settle_s=v['settle_s'],
-                   odom_clock=v['odom_clock'], velocity_filter_hz=v['velocity_filter_hz'])
+                   odom_clock=v['odom_clock'], velocity_filter_hz=v['velocity_filter_hz'],
+                   attitude_lead_s=v['attitude_lead_s'],
+                   velocity_filter_max_accel=v['velocity_filter_max_accel'])
 
 
-def setpoint_of_target(target, R, mode: str, gains: AttitudeGains):
+def setpoint_of_target(target, R, mode: str, gains: AttitudeGains, lead_s: float = 0.0):
     """What PX4 gets for an attitude target and the latest attitude R (NED/FRD):
     ('attitude', R_d, f) or ('body_rates', Ω, f), f = e3ᵀRᵀφ̄_c (eq. 18, unclamped) and
-    Ω = QᵀΩ_d − κ z_K(Q), Q = R_dᵀR (the kinematic stage of eq. 32)."""
+    Ω = QᵀΩ_d − κ z_K(Q), Q = R_dᵀR (the kinematic stage of eq. 32).
+
+    ``lead_s`` τ > 0 (``attitude_lead_s``, our addition; attitude mode only): R_d is sent
+    carried τ ahead along the target's own derivatives, R_d exp((τ Ω_d + ½ τ² Ω̇_d)^), the
+    attitude it asks for τ from now. PX4's attitude and rate loops (with SIH's 50 ms
+    motors) follow a thrust axis ~0.15 s late; leading by that lag puts the thrust where
+    eq. (17) wants it now. Body rates are computed from the attitude measured now and
+    carry Ω_d themselves: no lead there."""
     f = thrust_magnitude(target.phi_c, R, 0.0, math.inf)
     if mode == 'attitude':
-        return 'attitude', target.R_d, f
+        R_d = target.R_d
+        if lead_s > 0.0:
+            R_d = R_d @ exp_so3(lead_s * np.asarray(target.Omega_d, float)
+                                + (0.5 * lead_s * lead_s) * np.asarray(target.dOmega_d, float))
+        return 'attitude', R_d, f
     Q = target.R_d.T @ R
     return 'body_rates', kinematic_rate_command(Q, np.asarray(target.Omega_d, float), gains), f
 
@@ -216,7 +232,8 @@ class BridgeRun:
                 read_vehicle_param=config.hover_thrust_from_vehicle,
                 estimate=config.hover_thrust_estimate, logger=self.log)
         #: the odometry's velocity made consistent with its position (None: as received)
-        self.velocity_filter = (ConsistentVelocity(config.velocity_filter_hz)
+        self.velocity_filter = (ConsistentVelocity(config.velocity_filter_hz,
+                                                   max_accel=config.velocity_filter_max_accel)
                                 if config.velocity_filter_hz > 0.0 else None)
         #: odom stamps on the vehicle's clock (odom_clock vehicle), else receipt time
         self.vclock = VehicleClock() if config.odom_clock == 'vehicle' else None
@@ -431,7 +448,7 @@ class BridgeRun:
         if age is None:
             return why
         kind, value, f = setpoint_of_target(target, self.link.latest.state.R, self.config.mode,
-                                            self.config.gains)
+                                            self.config.gains, self.config.attitude_lead_s)
         now = time.monotonic()
         born = now - max(age, 0.0)      # the setpoint's age counts from its stamp
         (self.ctl.set_attitude if kind == 'attitude' else self.ctl.set_body_rates)(value, f, born)
@@ -481,7 +498,7 @@ class BridgeRun:
             out['velocity_filter'] = {
                 'corner_hz': self.config.velocity_filter_hz,
                 'correction_ned_m_s': [round(float(x), 4) for x in self.velocity_filter.delta],
-                'resets': self.velocity_filter.resets}
+                'resets': self.velocity_filter.resets, 'held': self.velocity_filter.held}
         out.update({k: round(v, 3) for k, v in latency_stats(lat).items()})
         if lat.size:
             # where it goes (medians): the bridge's receive path, the ROS chain out and

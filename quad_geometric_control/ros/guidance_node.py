@@ -167,7 +167,9 @@ class GuidanceNode(QgcNode):
             self.takeoff = TakeoffJoin(trajectory_from_config(dict(sc.trajectory)), gd['v_max'],
                                        self.guidance.a_limit, min_height=gd['takeoff.min_height'],
                                        horizon_s=gd['takeoff.horizon_s'],
-                                       join_s=gd['takeoff.join_s'])
+                                       join_s=gd['takeoff.join_s'],
+                                       climb_v_max=gd['takeoff.climb_speed'] or None,
+                                       climb_a_max=gd['takeoff.climb_accel'] or None)
             self.guidance.trajectory = self.takeoff
             self.takeoff.update(t, state.b, state.v, self._vehicle_active)   # places it
             if self.takeoff.shift_reason:

@@ -208,7 +208,7 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(prog='qgc-px4-compare', description=__doc__.splitlines()[0])
     ap.add_argument('--out', required=True, help='output directory')
-    ap.add_argument('--scenario', default='waypoint_flight.yaml',
+    ap.add_argument('--scenario', default='px4_waypoints.yaml',
                     help="scenario (a path or a name in the package's config/)")
     ap.add_argument('--mavlink-port', type=int, default=14540,
                     help="the port PX4 sends offboard telemetry to (14540 + instance)")
