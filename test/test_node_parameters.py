@@ -107,6 +107,9 @@ LIVE = {
                            lambda n: n.scenario.position.omega_d_method == 'analytic'),
         'thrust_margin': (0.5, lambda n: n.scenario.position.f_max
                           < n.scenario.vehicle.rotor.thrust_max),
+        # vehicle.linear_drag is 0 here, so the law's drag is 0 either way: the flag itself
+        'drag_feedforward': (False, lambda n: n.scenario.flat['position_control'][
+            'drag_feedforward'] is False and n.scenario.position.drag == 0.0),
     },
     'attitude_control': {
         'K': ([1.5, 1.2, 1.0], lambda n: tuple(n.scenario.attitude.K) == (1.5, 1.2, 1.0)),
