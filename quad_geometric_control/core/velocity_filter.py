@@ -29,8 +29,9 @@ used — δ̂ is held and b̂ follows b_e. A position estimate that lags in a ha
 when it is needed. The default 8 m/s² leaves the paper's helix (5–6 m/s²) learning and
 holds through harder manoeuvres.
 
-Safety: |δ̂| is clamped to ``max_correction`` (m/s per axis); a gap over ``reset_gap_s`` or
-time going backwards restarts from b̂ = b_e keeping δ̂ (the estimator's error persists).
+Safety: |δ̂| is clamped to ``max_correction`` (m/s per axis); samples more than
+``max_dt_s`` apart (a gap) or time going backwards restart from b̂ = b_e keeping δ̂ (the
+estimator's error persists).
 """
 from __future__ import annotations
 
@@ -48,14 +49,14 @@ class ConsistentVelocity:
     """``filter(state) -> state`` with v replaced by v_e − δ̂ (module docstring).
 
     corner_hz : ω/2π, Hz (> 0); max_dt_s : the longest sample interval integrated
-    (Δt beyond is a gap); max_correction : |δ̂_i| bound, m/s; reset_gap_s : a gap this long
-    restarts b̂; max_accel : learn only below this estimated acceleration, m/s² (inf:
-    always); accel_tau_s : its low-pass time constant, s. Units SI, any frame (the core's
-    NED here). State: b̂, δ̂, the last t, v_e and v, the filtered acceleration.
+    (longer is a gap: b̂ restarts); max_correction : |δ̂_i| bound, m/s; max_accel : learn
+    only below this estimated acceleration, m/s² (inf: always); accel_tau_s : its
+    low-pass time constant, s. Units SI, any frame (the core's NED here). State: b̂, δ̂,
+    the last t, v_e and v, the filtered acceleration.
     """
 
     def __init__(self, corner_hz: float, max_dt_s: float = 0.1, max_correction: float = 0.5,
-                 reset_gap_s: float = 0.5, max_accel: float = 8.0, accel_tau_s: float = 0.2):
+                 max_accel: float = 8.0, accel_tau_s: float = 0.2):
         if not (math.isfinite(corner_hz) and corner_hz > 0.0):
             raise ValueError(f'corner_hz must be > 0 and finite, got {corner_hz!r}')
         w = 2.0 * math.pi * float(corner_hz)
@@ -73,8 +74,7 @@ class ConsistentVelocity:
         self.held = 0                  # samples not learnt from (manoeuvring)
         self._ve = None
         self.k1, self.k2 = 2.0 * w, w * w
-        self.max_dt, self.max_corr, self.gap = float(max_dt_s), float(max_correction), \
-            float(reset_gap_s)
+        self.max_dt, self.max_corr = float(max_dt_s), float(max_correction)
         self.delta = np.zeros(3)
         self._b = None
         self._v = None
@@ -88,13 +88,13 @@ class ConsistentVelocity:
 
     def filter(self, state: RigidBodyState) -> RigidBodyState:
         b, v, t = state.b, state.v, float(state.t)
-        if self._b is None or self._t is None or not (0.0 < t - self._t <= self.gap):
+        if self._b is None or not (0.0 < t - self._t <= self.max_dt):
             if self._b is not None:
                 self.resets += 1
             self._b = b.copy()
             self.accel = np.zeros(3)
         else:
-            dt = min(t - self._t, self.max_dt)
+            dt = t - self._t
             self.accel += (dt / (self.accel_tau + dt)) * ((v - self._ve) / dt - self.accel)
             if float(np.linalg.norm(self.accel)) > self.max_accel:   # manoeuvring: hold
                 self.held += 1
