@@ -245,3 +245,56 @@ def test_attitude_lead_carries_the_target_ahead_along_its_own_rotation():
     np.testing.assert_allclose(Rc, R_d0 @ exp_so3(tau * W), atol=1e-14)
     _, rates, _ = setpoint_of_target(tgt, R, 'body_rates', gains, tau)
     np.testing.assert_array_equal(rates, setpoint_of_target(tgt, R, 'body_rates', gains)[1])
+
+
+def _fly_circle_through_the_inner_loop(lead_s: float, T: float = 12.0):
+    """RMS and max ‖b − b_d‖ over the last 4 s of a 1 m circle at 1.5 rad/s: eq. (17)–(21)
+    at 50 Hz (the bridge's setpoint rate) → ``setpoint_of_target`` (attitude mode, lead
+    ``lead_s``) → the test vehicle's PX4-like attitude/rate cascade at 250 Hz → the core
+    plant (ideal actuators). No network: the loop the MAVLink flight closes, stepped."""
+    from quad_geometric_control.core.laws.attitude import AttitudeGains
+    from quad_geometric_control.core.laws.position import FastPositionController, PositionGains
+    from quad_geometric_control.core.plant.vehicle import Plant
+    from quad_geometric_control.core.trajectory import CircleTrajectory
+    from quad_geometric_control.core.types import RigidBodyState
+    from quad_geometric_control.mavlink.bridge import setpoint_of_target
+    from quad_geometric_control.sim.vehicle_endpoint import AttitudeRateController
+    m, g, J, h = 4.34, 9.81, np.diag([0.0820, 0.0845, 0.1377]), 1.0 / 250.0
+    plan = CircleTrajectory(center=np.array([0.0, 0.0, -1.0]), radius=1.0, omega=1.5,
+                            yaw_mode='constant', yaw=0.0)
+    s0 = plan.sample(0.0)
+    plant = Plant(m, J, h, actuators='ideal', state=RigidBodyState(
+        R=np.eye(3), b=s0.b.copy(), v=s0.v.copy(), Omega=np.zeros(3)))
+    law = FastPositionController(m, g, PositionGains(P=np.diag([38.0] * 3),
+                                                     L_v=np.diag([25.0] * 3),
+                                                     s_d_method='heading'), 5 * h)
+    inner = AttitudeRateController(J, h)
+    gains = AttitudeGains(K=(1.2, 1.1, 1.0), kappa=2.0, p=1.1)
+    err = []
+    for k in range(int(round(T / h))):
+        s = plant.state
+        if k % 5 == 0:
+            ref = plan.sample(s.t)
+            _, R_sp, f = setpoint_of_target(law.update(s, ref), s.R, 'attitude', gains,
+                                            lead_s)
+            if s.t > T - 4.0:
+                err.append(float(np.linalg.norm(s.b - ref.b)))
+        plant.step(f, inner.torque(s.Omega, inner.rate_setpoint(s.R, R_sp)))
+    return math.sqrt(float(np.mean(np.square(err)))), max(err)
+
+
+def test_attitude_lead_compensates_a_px4_like_attitude_loop():
+    """The test vehicle's attitude loop (PX4's MC_ROLL_P = 6.5 rad/s per rad) is first
+    order with τ = 1/6.5 = 0.154 s: it flies R_d late by ~τ, and on a circle at 1.5 m/s
+    that lag alone costs 5 cm (eq. 17's feedback sees a tilt that comes late). Sending R_d
+    τ ahead (``attitude_lead_s``) removes most of it: 0.5 cm here, and the error is
+    smallest near τ (0.1 s and 0.2 s leave 1.9 and 1.5 cm). The same lag measured on
+    PX4 SIH is ~0.15 s (docs/mavlink.md)."""
+    tau = 1.0 / 6.5
+    rms0, _ = _fly_circle_through_the_inner_loop(0.0)
+    rms_tau, max_tau = _fly_circle_through_the_inner_loop(tau)
+    rms_short, _ = _fly_circle_through_the_inner_loop(0.1)
+    rms_long, _ = _fly_circle_through_the_inner_loop(0.2)
+    assert 0.03 < rms0 < 0.08                      # the lag is real and of this size
+    assert rms_tau < 0.15 * rms0 and max_tau < 0.01
+    assert rms_tau < rms_short < rms0 and rms_tau < rms_long < rms0
