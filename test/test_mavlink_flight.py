@@ -98,18 +98,24 @@ def read(path) -> str:
         return ''
 
 
-@pytest.mark.parametrize('mode', ['attitude', 'body_rates'])
-def test_waypoint_flight_through_bridge_to_the_test_vehicle(tmp_path, mode):
+@pytest.mark.parametrize('mode, compose', [('attitude', False), ('body_rates', False),
+                                           ('attitude', True)],
+                         ids=['attitude', 'body_rates', 'attitude-composed'])
+def test_waypoint_flight_through_bridge_to_the_test_vehicle(tmp_path, mode, compose):
+    """Composed (``--compose``): guidance, position_control and the bridge in one process
+    (ros/control_chain.py), one log; the flight, the recording and the analysis the same."""
     domain, port = fresh_domain_id(), free_udp_port()
     out = tmp_path / 'run'
     cmd = [sys.executable, '-m', 'quad_geometric_control.tools.bringup', str(SCENARIO),
            '--out', str(out), '--plant', 'mavlink', '--bridge-mode', mode,
            '--mavlink-port', str(port), '--duration', str(FLIGHT_S),
-           '--domain-id', str(domain), '--timeout', '90']
+           '--domain-id', str(domain), '--timeout', '90'] + (['--compose'] if compose else [])
     follower = Follower(domain)
     bringup = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                env=graph_env(domain), start_new_session=True, text=True)
-    bridge_log, guidance_log = out / 'logs' / 'mavlink_bridge.log', out / 'logs' / 'guidance.log'
+    logs = out / 'logs'
+    bridge_log, guidance_log = ((logs / 'control_chain.log',) * 2 if compose
+                                else (logs / 'mavlink_bridge.log', logs / 'guidance.log'))
     try:
         assert follower.spin_until(lambda: '-> active' in read(bridge_log), 40.0), \
             read(bridge_log)

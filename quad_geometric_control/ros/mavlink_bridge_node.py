@@ -35,6 +35,7 @@ import sys
 import time
 
 from rclpy.clock import Clock, ClockType
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
@@ -71,10 +72,14 @@ class MavlinkBridgeNode(SchemaNode):
         self.world_frame = self.get_parameter('world_frame').value    # validated (build)
         self._tf = OdomTf(self, self.get_parameter('publish_tf').value)
         self._on_state(self.run.ctl.state)
-        if self.config.mode == 'position':       # the comparison: PX4 flies the reference
-            T.subscription(self, T.REFERENCE, self._on_reference)
+        # composed (ros/control_chain.py): the chain's messages arrive as raw CDR by a call
+        topic, on_msg = ((T.REFERENCE, self._on_reference) if self.config.mode == 'position'
+                         else (T.ATTITUDE_TARGET, self._on_target))
+        if self.bus is not None:
+            T.subscription(self, topic, lambda raw, t=topic, cb=on_msg: cb(
+                deserialize_message(bytes(raw), t.msg_type)), raw=True)
         else:
-            T.subscription(self, T.ATTITUDE_TARGET, self._on_target)
+            T.subscription(self, topic, on_msg)
         for what in ('start', 'resume', 'stop'):
             self.create_service(Trigger, f'~/{what}',
                                 lambda _req, resp, what=what: self._request(resp, what))
@@ -125,9 +130,11 @@ class MavlinkBridgeNode(SchemaNode):
     def _on_telemetry(self, sample: TelemetrySample) -> None:
         stamp = self.run.odom_stamp(sample, self.get_clock().now().nanoseconds)
         odom = cv.odom_from_state(self.run.odom_state(sample), stamp, self.world_frame)
+        # noted first: composed, the publish runs guidance and position_control and hands
+        # their target back to this node before it returns
+        self.run.note_odom(stamp, sample.t_received)
         self.pub_odom.publish(odom)
         self._tf.publish(odom)
-        self.run.note_odom(stamp, sample.t_received)
 
     def _on_target(self, msg) -> None:
         t_in = time.monotonic()

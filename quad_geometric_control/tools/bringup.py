@@ -494,7 +494,7 @@ def main(argv=None) -> int:
         end_node = 'simulator'
     else:
         names = ['guidance', 'position_control', 'mavlink_bridge']
-        end_node = 'mavlink_bridge'
+        end_node = 'control_chain' if args.compose else 'mavlink_bridge'
     if not args.no_record:
         names.insert(0, 'recorder')
     from ..ros.entry import OPTIONAL, missing_dependency
@@ -526,7 +526,9 @@ def main(argv=None) -> int:
             if n == 'mavlink_bridge':
                 params.update(mavlink_bridge_params(args, sc, out))
             by_node[n] = params
-        chain = [n for n in names if n in CHAIN_NODES] if args.compose else []
+        # composed: the chain's stages, and with a MAVLink plant the bridge, in one process
+        chain = ([n for n in names if n in CHAIN_NODES or n == 'mavlink_bridge']
+                 if args.compose else [])
         for n in names:
             if n == 'simulator' and any(p.name == 'simulator' for p in procs):
                 continue    # a fleet's one simulator

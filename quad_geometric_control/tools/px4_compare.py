@@ -121,10 +121,12 @@ def fly(mode: str, out: Path, args, domain: int, log=print) -> dict:
            '--out', str(out), '--plant', 'mavlink', '--external-vehicle',
            '--mavlink-port', str(args.mavlink_port), '--bridge-mode', mode,
            '--duration', str(args.duration), '--domain-id', str(domain),
-           '--timeout', str(args.duration + 120.0)]
+           '--timeout', str(args.duration + 120.0)] + (['--compose'] if args.compose else [])
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE=os.environ.get(
         'ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST'), PYTHONUNBUFFERED='1')
-    glog, blog = out / 'logs' / 'guidance.log', out / 'logs' / 'mavlink_bridge.log'
+    logs = out / 'logs'     # composed: guidance and the bridge log into one file
+    glog, blog = ((logs / 'control_chain.log',) * 2 if args.compose
+                  else (logs / 'guidance.log', logs / 'mavlink_bridge.log'))
     log(f'[{mode}] qgc-bringup ... --bridge-mode {mode} (logs in {out / "logs"})')
     with open(out / 'bringup.log', 'w') as bl:
         proc = subprocess.Popen(cmd, stdout=bl, stderr=subprocess.STDOUT, env=env)
@@ -216,6 +218,10 @@ def main(argv=None) -> int:
     ap.add_argument('--point', nargs=3, type=float, action='append', metavar=('N', 'E', 'D'),
                     help='a waypoint, NED m (repeat; default the 1.5 m square, 1 m up)')
     ap.add_argument('--hover-s', type=float, default=3.0, help='hover before the waypoints [s]')
+    ap.add_argument('--compose', action='store_true',
+                    help='guidance, position_control and the bridge in one process '
+                         '(qgc-bringup --compose): the telemetry-to-setpoint latency without '
+                         'process hops')
     ap.add_argument('--duration', type=float, default=30.0,
                     help='seconds of OFFBOARD flight per run (takeoff, hover, plan) [s]')
     ap.add_argument('--start-timeout', type=float, default=90.0,
