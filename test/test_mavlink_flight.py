@@ -38,9 +38,10 @@ HOVER_NED = np.array([0.0, 0.0, -1.0])            # the scenario's hover plan
 SQUARE_NED = np.array([[1.5, 0.0, -1.0], [1.5, 1.5, -1.0], [0.0, 1.5, -1.0],
                        [0.0, 0.0, -1.0]])
 FLIGHT_S = 30.0                                     # bridge duration, ACTIVE time
-# Tolerances. Measured here: max tracking error ‖b − b_d‖ over the square 3.4 cm in
-# attitude mode (the test vehicle's attitude loop, like PX4's, lags R_d) and 0.5 cm in
-# body_rates mode; final error at the last waypoint 0.3 / 0.05 mm. A wrong frame, sign or
+# Tolerances. Measured here: max tracking error ‖b − b_d‖ over the square 8.0–8.6 cm in
+# attitude mode (the test vehicle's attitude loop, like PX4's, lags R_d by 0.15 s; no
+# attitude_lead_s in this scenario) and 0.6 cm in body_rates mode; final error at the
+# last waypoint 0.2 mm. A wrong frame, sign or
 # thrust map (the vehicle would not follow the square, or not hold altitude) fails by
 # metres. The flight is real time on a shared 2-core machine, and what the machine's
 # load does to it is of the order v·Δt for a delay Δt between telemetry and setpoint:
