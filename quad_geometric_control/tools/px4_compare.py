@@ -49,6 +49,11 @@ def _read(path: Path) -> str:
         return ''
 
 
+def _waypoint_plans(guidance_log: str, n: int) -> list:
+    """guidance's 'new plan' lines (matches of _PLAN_RE) for a plan of ``n`` waypoints."""
+    return [m for m in _PLAN_RE.finditer(guidance_log) if int(m.group(1)) == n]
+
+
 def _publish_waypoints(domain: int, namespace: str, points_ned, planned, wait_s: float = 10.0
                        ) -> None:
     """Publish a latched Path on ``waypoints`` (as qgc-waypoints does) and keep it up
@@ -139,14 +144,14 @@ def fly(mode: str, out: Path, args, domain: int, log=print) -> dict:
                 time.sleep(0.2)
             log(f'[{mode}] hovering; waypoints in {args.hover_s:g} s')
             time.sleep(args.hover_s)
-            _publish_waypoints(domain, '', args.points, lambda: any(
-                int(m.group(1)) == len(args.points) for m in _PLAN_RE.finditer(_read(glog))))
+            _publish_waypoints(domain, '', args.points,
+                               lambda: _waypoint_plans(_read(glog), len(args.points)))
             rc = proc.wait(timeout=args.duration + 120.0)
         finally:
             if proc.poll() is None:
                 proc.terminate()
                 proc.wait(timeout=30)
-    plans = [m for m in _PLAN_RE.finditer(_read(glog)) if int(m.group(1)) == len(args.points)]
+    plans = _waypoint_plans(_read(glog), len(args.points))
     if not plans:
         raise CompareError(f'[{mode}] guidance never planned the waypoints; its log ends:\n'
                            + _read(glog)[-2000:])

@@ -49,7 +49,7 @@ from ..soa import Scratch
 from ..types import RigidBodyState
 from . import disturbances as dist
 from .lgvi import LGVI
-from .rotors import RotorModel
+from .rotors import RotorModel, _nonneg_finite
 
 __all__ = ['ACTUATORS', 'Plant', 'BatchPlant', 'plant_rotor_params']
 
@@ -76,12 +76,6 @@ def _scenario_plant_args(sc, world_cfg: dist.DisturbanceConfig) -> dict:
                 motor_time_constant=veh.motor_time_constant,
                 rotor_accel_max=veh.rotor_accel_max, linear_drag=veh.linear_drag)
 
-
-def _check_drag(linear_drag) -> float:
-    D = float(linear_drag)
-    if not (math.isfinite(D) and D >= 0.0):
-        raise ValueError(f'vehicle.linear_drag must be >= 0 and finite (N s/m), got {D}')
-    return D
 
 
 def _check_actuators(actuators: str) -> str:
@@ -121,7 +115,7 @@ class Plant:
         self.actuators = _check_actuators(actuators)
         self.rotors = (RotorModel(rotor, self.h, motor_time_constant, rotor_accel_max)
                        if actuators == 'rotors' else None)
-        self.linear_drag = _check_drag(linear_drag)
+        self.linear_drag = _nonneg_finite(linear_drag, 'vehicle.linear_drag', 'N s/m')
         self.world = world if world is not None else dist.SimulatedWorld.from_config(
             dist.DisturbanceConfig())
         self.k = 0
@@ -258,7 +252,7 @@ class BatchPlant:
         self.actuators = _check_actuators(actuators)
         self.rotors = (RotorModel(rotor, self.h, motor_time_constant, rotor_accel_max)
                        if actuators == 'rotors' else None)
-        self.linear_drag = _check_drag(linear_drag)
+        self.linear_drag = _nonneg_finite(linear_drag, 'vehicle.linear_drag', 'N s/m')
         cfg = world_cfg if world_cfg is not None else dist.DisturbanceConfig()
         if cfg.has_odometry_error:
             raise ValueError('odom_noise.*: the batch fleet has no odometry model (noise and '
