@@ -52,9 +52,11 @@ def ctx():
 
 
 class Probe:
-    """Publishes attitude_target at 50 Hz (altitude PD on the latest odom), records odom."""
+    """Publishes attitude_target at 50 Hz (altitude PD on the latest odom, gains kp s⁻²,
+    kd s⁻¹), records odom."""
 
-    def __init__(self, ctx):
+    def __init__(self, ctx, kp=3.0, kd=3.0):
+        self.kp, self.kd = kp, kd
         self.node = rclpy.create_node('probe', context=ctx)
         self.pub = self.node.create_publisher(MultiDOFJointTrajectory, 'attitude_target',
                                               qos.STATE)
@@ -67,7 +69,7 @@ class Probe:
         az = 0.0
         if self.odom:
             s = cv.state_from_odom(self.odom[-1])         # NED/FRD
-            az = -3.0 * (s.b[2] + Z_UP) - 3.0 * s.v[2]    # z_d NED = -Z_UP
+            az = -self.kp * (s.b[2] + Z_UP) - self.kd * s.v[2]    # z_d NED = -Z_UP
         # φ̄_c = m(g e3 - a) NED, so that f = e3ᵀRᵀφ̄_c = m g at level hover
         phi_c = np.array([0.0, 0.0, MASS * (G - az)])
         tgt = AttitudeTarget(R_d=np.eye(3), Omega_d=np.zeros(3), dOmega_d=np.zeros(3),
@@ -94,14 +96,15 @@ def tear_down(ex, veh, bridge, probe) -> None:
     ex.shutdown()
 
 
-def _bridge_and_vehicle(ctx, vehicle=None, **params):
+def _bridge_and_vehicle(ctx, vehicle=None, probe_gains=(3.0, 3.0), **params):
     port = free_udp_port()
-    veh = VehicleEndpoint(VehicleConfig(url=f'udpout:127.0.0.1:{port}', hover_thrust=0.5,
-                                        **(vehicle or {})))
+    veh = VehicleEndpoint(VehicleConfig(url=f'udpout:127.0.0.1:{port}',
+                                        **{'hover_thrust': 0.5, **(vehicle or {})}))
+    params = {'hover_thrust': 0.5, **params}
     bridge = MavlinkBridgeNode(context=ctx, parameter_overrides=[
-        Parameter('url', value=f'udpin:127.0.0.1:{port}'), Parameter('hover_thrust', value=0.5)]
+        Parameter('url', value=f'udpin:127.0.0.1:{port}')]
         + [Parameter(k, value=v) for k, v in params.items()])
-    probe = Probe(ctx)
+    probe = Probe(ctx, *probe_gains)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(bridge)
     ex.add_node(probe.node)
@@ -183,6 +186,42 @@ def test_velocity_filter_removes_an_estimators_velocity_bias_from_odom(ctx):
         assert np.linalg.norm(v_odom - np.mean(v_true, axis=0)) < 0.02
         corr = bridge.run.stats()['velocity_filter']['correction_ned_m_s']
         np.testing.assert_allclose(corr, dv, atol=0.01)
+    finally:
+        tear_down(ex, veh, bridge, probe)
+
+
+def test_hover_thrust_estimate_holds_altitude_on_gz_x500_like_motors(ctx):
+    """The test vehicle with gz_x500-like motors (thrust ∝ ω², ω = 150 + 850 u rad/s:
+    hovering at u = 0.60) and a bridge that knows the curve but starts from PX4's default
+    MPC_THR_HOVER 0.5: c(0.5)/c(0.6) = 0.759, 24 % of the force missing, so a PD with the
+    position loop's gains per unit mass (P/m = 8.76 s⁻², L_v/m = 5.76 s⁻¹; no integral
+    action, as eq. 17) would hold g (1/0.759 − 1)/8.76 = 0.36 m low. With
+    ``hover_thrust_estimate`` the bridge learns u_h in flight (PX4's hover-thrust EKF,
+    core/thrust.py) and holds the altitude within 2 cm (the issue's target): an estimate
+    within 0.005 of 0.60 leaves g·|Δc/c|/8.76 ≤ 1.5 cm (c'/c = 2.58 per unit u there)."""
+    from quad_geometric_control.core.thrust import ThrustCurve
+    ex, veh, bridge, probe = _bridge_and_vehicle(
+        ctx, vehicle={'hover_thrust': 0.60, 'thrust_curve': ThrustCurve.rotor_speed(150.0, 1000.0)},
+        probe_gains=(8.76, 5.76), thrust_model='hover', thrust_curve='rotor_speed',
+        thrust_curve_omega=[150.0, 1000.0], hover_thrust_estimate=True)
+    veh.start()
+    try:
+        assert spin_for(ex, lambda: bridge.run.ctl.state == OffboardState.ACTIVE,
+                        ACTIVE_WAIT_S), (bridge.run.ctl.state, bridge.run.ctl.reason)
+        cal = bridge.run.thrust_cal
+        t0 = time.monotonic()
+        assert spin_for(ex, lambda: abs(cal.hover_thrust - 0.60) < 0.005, 40.0), cal.summary()
+        t_learn = time.monotonic() - t0
+        spin_for(ex, lambda: False, 2.0)              # the altitude follows the estimate
+        z = []
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.005)
+            z.append(-veh.state.b[2])
+        err = max(abs(zz - Z_UP) for zz in z)
+        print(f'\nhover thrust {cal.hover_thrust:.4f} (true 0.60) after {t_learn:.1f} s; '
+              f'hold max|z-{Z_UP}| {err:.4f} m')
+        assert err < 0.02
     finally:
         tear_down(ex, veh, bridge, probe)
 

@@ -21,8 +21,10 @@ class FakeLink:
     ``confirm`` is False.
     """
 
-    def __init__(self, results=None, confirm=True, mode=px4.HOLD):
+    def __init__(self, results=None, confirm=True, mode=px4.HOLD, said=None):
         self.results = {'offboard': [0], 'arm': [0]} if results is None else results
+        self.said = said or {}          # step -> the STATUSTEXT PX4 sends with a refusal
+        self.statustexts = [(-1.0, 2, 'an older text')]
         self.confirm = confirm
         self.true_mode, self.true_armed = mode, False
         self.vehicle = None
@@ -71,6 +73,8 @@ class FakeLink:
                 seq = self.results[step]
                 res = CommandResult(seq.pop(0) if len(seq) > 1 else seq[0])
                 h.result = res
+                if res != CommandResult.ACCEPTED and step in self.said:
+                    self.statustexts.append((now, 2, self.said[step]))
                 if res == CommandResult.ACCEPTED and self.confirm:
                     if step == 'offboard':
                         self.true_mode = px4.OFFBOARD
@@ -187,10 +191,14 @@ def test_temporarily_rejected_is_retried():
 
 
 def test_denied_fails_at_once_and_stops_streaming():
-    link = FakeLink(results={'offboard': [2], 'arm': [0]})
+    link = FakeLink(results={'offboard': [2], 'arm': [0]},
+                    said={'offboard': 'Offboard mode not available'})
     ctl, _ = started(link)
     run(ctl, link, 0.0, 3.0)
     assert ctl.state == OffboardState.FAILED and 'DENIED' in ctl.reason
+    # the reason PX4 gives in STATUSTEXT since the command, not an older text
+    assert '(vehicle: Offboard mode not available)' in ctl.reason
+    assert 'older' not in ctl.reason
     n = len(link.setpoints)
     run(ctl, link, 3.0, 5.0)
     assert len(link.setpoints) == n and len(link.commands) == 1

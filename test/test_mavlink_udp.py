@@ -199,7 +199,7 @@ def test_malformed_bytes_and_foreign_systems_are_ignored(rig_factory):
     r = rig_factory()
     r.fly_to_active()
     r.run(4.0)
-    vehicle_port = r.veh._conn.port.getsockname()[1]
+    vehicle_port = r.veh._conn.address[1]
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     foreign = common2.MAVLink(None, srcSystem=42, srcComponent=1)
     try:
@@ -345,3 +345,44 @@ def test_realtime_setpoint_rate():
     # not asserted
     assert rate > 2.0, rate
     assert ctl.measured_rate_hz() > 2.0
+
+
+def test_the_vehicle_locks_onto_whoever_talks_first_as_px4_does(caplog):
+    """PX4's UDP link sends to 127.0.0.1:<remote port> until the first datagram arrives,
+    then to that datagram's source for good (sim/px4_udp.py). Our link talks only after
+    the vehicle's HEARTBEAT, so it is that first sender; a stray program that talks first
+    takes the telemetry instead: our link hears nothing and says what to check."""
+    def fly(stray=None):
+        port = free_udp_port()
+        veh = VehicleEndpoint(VehicleConfig(url=f'udpout:127.0.0.1:{port}')).open()
+        link = MavlinkLink(f'udpin:127.0.0.1:{port}', clock=lambda: veh.t).open(now=0.0)
+        ctl = OffboardController(link, TM)
+        try:
+            if stray is not None:
+                stray.sendto(M.heartbeat_onboard().pack(
+                    common2.MAVLink(None, srcSystem=7, srcComponent=191)), veh._conn.address)
+            ctl.start(0.0)
+            for _ in range(int(6.0 * veh.config.rate_hz)):
+                veh.step()
+                link.poll(veh.t)
+                ctl.update(veh.t)
+            return port, veh._conn.partner, veh._conn.locked, link.target_system, link.stats
+        finally:
+            link.close()
+            veh.close()
+
+    port, partner, locked, target, _ = fly()
+    assert locked and partner == ('127.0.0.1', port) and target == 1
+    stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    stray.bind(('127.0.0.1', 0))
+    stray.setblocking(False)
+    try:
+        with caplog.at_level(logging.INFO, logger='quad_geometric_control.mavlink.offboard'):
+            port, partner, locked, target, stats = fly(stray)
+        assert locked and partner == stray.getsockname()
+        assert target is None and stats.rx_bytes == 0
+        assert len(stray.recv(65535)) > 0                  # the stray gets the telemetry
+    finally:
+        stray.close()
+    assert f'nothing received on udpin:127.0.0.1:{port}' in caplog.text
+    assert 'first address that talked to its port' in caplog.text

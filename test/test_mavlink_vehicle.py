@@ -48,6 +48,31 @@ def make(**cfg):
     return veh, Companion(far)
 
 
+def test_statustext_goes_only_to_a_link_with_a_fresh_gcs_heartbeat():
+    """PX4 (streams/STATUSTEXT.hpp) sends STATUSTEXT while the link's last MAV_TYPE_GCS
+    HEARTBEAT is at most 2.5 s old; an onboard controller's heartbeat does not count."""
+    veh, comp = make()
+    comp.send(M.heartbeat_onboard())
+    veh.step()
+    assert not veh.gcs_connected
+    comp.send(M.heartbeat_gcs())
+    veh.step()
+    t_hb = veh.t
+    while veh.t - t_hb < 2.5 - 1.5 / veh.config.rate_hz:
+        veh.step()
+    assert veh.gcs_connected
+    comp.received()
+    comp.send(M.do_set_mode(1, 1, px4.MAIN_MODE_OFFBOARD))   # refused: no setpoints
+    veh.step()
+    assert [m for m in comp.received('STATUSTEXT')]
+    veh.step()
+    veh.step()
+    assert not veh.gcs_connected
+    comp.send(M.do_set_mode(1, 1, px4.MAIN_MODE_OFFBOARD))
+    veh.step()
+    assert not comp.received('STATUSTEXT') and veh.stats.statustext_dropped == 1
+
+
 def sp_attitude(veh, R=np.eye(3), f=MASS * G, target=1):
     return attitude_thrust_setpoint(R, f, veh.thrust_model, target_system=target,
                                     target_component=1, time_boot_ms=0).message
@@ -70,6 +95,14 @@ def test_offboard_refused_without_setpoints_then_accepted():
     assert [(m.command, m.result) for m in msgs if m.get_type() == 'COMMAND_ACK'] == \
         [(176, common2.MAV_RESULT_TEMPORARILY_REJECTED)]
     assert veh.mode == px4.HOLD
+    # no GCS on the link: PX4 keeps its STATUSTEXT to itself
+    assert not [m for m in msgs if m.get_type() == 'STATUSTEXT']
+    assert veh.stats.statustext_dropped == 1 and not veh.gcs_connected
+    comp.send(M.heartbeat_gcs())
+    comp.send(M.do_set_mode(1, 1, px4.MAIN_MODE_OFFBOARD))
+    veh.step()
+    msgs = comp.received()
+    assert veh.gcs_connected
     assert any('no offboard signal' in m.text for m in msgs if m.get_type() == 'STATUSTEXT')
     stream(veh, comp, 0.5, lambda: sp_attitude(veh))
     comp.received()

@@ -206,6 +206,29 @@ def test_is_rotation_and_projection():
     np.testing.assert_allclose(g[:3, :3], R)
 
 
+def test_is_rotation_agrees_with_its_definition_on_the_matrix():
+    """is_rotation works on the nine floats; the definition with arrays is
+    max|RᵀR − I| ≤ tol and det R > 0 for finite R. Near the boundary they may differ by
+    round-off only: a perturbation 10x inside or outside tol decides the same."""
+    rng = np.random.default_rng(11)
+    for k in range(2000):
+        R = Rotation.random(random_state=rng).as_matrix()
+        tol = 10.0 ** rng.uniform(-12, -3)
+        scale = tol * (10.0 if k % 2 else 0.1) / 3.0
+        M = R + scale * rng.normal(size=(3, 3))
+        if k % 7 == 0:
+            M = -M                                   # reflections
+        ref = (np.max(np.abs(M.T @ M - np.eye(3))) <= tol) and np.linalg.det(M) > 0.0
+        far = abs(np.max(np.abs(M.T @ M - np.eye(3))) - tol) > 1e-3 * tol
+        if far:
+            assert is_rotation(M, tol) == ref, (M, tol)
+    for bad in (np.inf, -np.inf, np.nan):
+        M = np.eye(3)
+        M[1, 2] = bad
+        assert not is_rotation(M)
+    assert not is_rotation(np.eye(2)) and not is_rotation(np.zeros((3, 3)))
+
+
 def test_unit_quat_rule_normalises_within_tolerance_and_rejects_beyond():
     from quad_geometric_control.core.so3 import QUAT_NORM_TOL, unit_quat_wxyz
     q = np.array([0.3, -0.2, 0.5, 0.7])

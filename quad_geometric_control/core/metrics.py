@@ -32,6 +32,7 @@ mixer's feasibility:
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -147,3 +148,36 @@ def latency_stats(samples_ms) -> dict:
     return {'latency_median_ms': float(np.median(a)),
             'latency_p99_ms': float(np.percentile(a, 99)),
             'latency_max_ms': float(a.max())}
+
+
+class StepLatency:
+    """Latency of a stepped loop's answers: the wall time from the first publication of
+    the state of step k to the arrival of the command stamped k (the simulator's
+    odom → command latency). The publish times of the last ``window`` steps are kept, so
+    an answer several steps late still counts; ``samples`` holds the newest ``keep``
+    latencies, s (an endless run does not grow without bound)."""
+
+    def __init__(self, window: int = 200, keep: int = 100_000):
+        self.window = int(window)
+        self._published: dict[int, float] = {}
+        self.samples: deque = deque(maxlen=int(keep))
+
+    def published(self, k: int, now: float) -> None:
+        """State k went out at ``now`` (a re-publication keeps the first time)."""
+        self._published.setdefault(k, now)
+        self._published.pop(k - self.window, None)
+
+    def published_at(self, k: int) -> float | None:
+        return self._published.get(k)
+
+    def answered(self, k: int, now: float) -> None:
+        """The command for step k arrived at ``now``; step 0 is not counted (its wait is
+        discovery and the start gate, not the loop)."""
+        t = self._published.get(k)
+        if t is not None and k > 0:
+            self.samples.append(now - t)
+
+    def stats(self) -> dict:
+        """``latency_samples`` and :func:`latency_stats` of the samples, in ms."""
+        return {'latency_samples': len(self.samples),
+                **latency_stats([x * 1e3 for x in self.samples])}

@@ -315,6 +315,9 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
            True, 1e-6),
         _S('hover_thrust', 0.5, 'hover thrust model: normalised thrust at hover, in (0, 1)',
            '', True, 1e-3, 0.999),
+        _S('gcs_heartbeat', True, 'also send a MAV_TYPE_GCS HEARTBEAT: PX4 sends STATUSTEXT '
+           '(why it refused to arm, failsafes) only to a link with a GCS, and counts this link '
+           'for its data-link-loss failsafe (NAV_DLL_ACT)', read_only=True),
         _S('signing_key_file', '', 'file with the 32-byte MAVLink 2 signing key (empty: off)',
            read_only=True),
         _S('autostart', True, 'run the start sequence (pre-stream, OFFBOARD, arm)',

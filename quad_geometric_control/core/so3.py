@@ -206,11 +206,21 @@ def matrix_from_quat_xyzw(q) -> np.ndarray:
 
 
 def is_rotation(R, tol: float = 1e-9) -> bool:
-    """True if R is finite, ``‖RᵀR − I‖_max ≤ tol`` and ``det R > 0``."""
+    """True if R is finite, ``‖RᵀR − I‖_max ≤ tol`` and ``det R > 0``.
+
+    On the nine floats (no array temporaries: it checks every setpoint the bridge sends)."""
     R = np.asarray(R, dtype=float)
-    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+    if R.shape != (3, 3):
         return False
-    return bool(np.max(np.abs(R.T @ R - np.eye(3))) <= tol and np.linalg.det(R) > 0.0)
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    if not math.isfinite(a + b + c + d + e + f + g + h + i):
+        return False          # a NaN, or an inf (inf − inf is NaN too)
+    # the entries of RᵀR − I: column dot products
+    dev = max(abs(a * a + d * d + g * g - 1.0), abs(b * b + e * e + h * h - 1.0),
+              abs(c * c + f * f + i * i - 1.0), abs(a * b + d * e + g * h),
+              abs(a * c + d * f + g * i), abs(b * c + e * f + h * i))
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    return dev <= tol and det > 0.0
 
 
 def project_to_so3(M) -> np.ndarray:

@@ -79,6 +79,7 @@ class BridgeConfig:
     velocity_filter_hz: float = 0.0
     attitude_lead_s: float = 0.0
     velocity_filter_max_accel: float = 8.0
+    gcs_heartbeat: bool = True
 
     @classmethod
     def from_values(cls, v: dict) -> 'BridgeConfig':
@@ -110,7 +111,8 @@ class BridgeConfig:
                    wait_for_health=v['wait_for_health'], settle_s=v['settle_s'],
                    odom_clock=v['odom_clock'], velocity_filter_hz=v['velocity_filter_hz'],
                    attitude_lead_s=v['attitude_lead_s'],
-                   velocity_filter_max_accel=v['velocity_filter_max_accel'])
+                   velocity_filter_max_accel=v['velocity_filter_max_accel'],
+                   gcs_heartbeat=v['gcs_heartbeat'])
 
 
 def setpoint_of_target(target, R, mode: str, gains: AttitudeGains, lead_s: float = 0.0):
@@ -217,7 +219,8 @@ class BridgeRun:
         self._on_state = on_state
         self.exit_status = 0
         self.link = MavlinkLink(config.url, signing_key_file=config.signing_key_file,
-                                clock=time.monotonic, logger=self.log)
+                                gcs_heartbeat=config.gcs_heartbeat, clock=time.monotonic,
+                                logger=self.log)
         self.health = (VehicleHealth(HealthConfig(settle_s=config.settle_s)).attach(self.link)
                        if config.wait_for_health else None)
         self.ctl = OffboardController(self.link, config.thrust_model,

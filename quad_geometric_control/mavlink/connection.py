@@ -208,6 +208,11 @@ class MavlinkLink(TransportOwner):
     target_system, target_component : the vehicle; None = discover from the first
         autopilot HEARTBEAT (with ``target_system`` set, other systems are ignored).
     heartbeat_period_s : our HEARTBEAT period (MAVLink: 1 Hz).
+    gcs_heartbeat : also send a MAV_TYPE_GCS HEARTBEAT (from component
+        MAV_COMP_ID_MISSIONPLANNER) every period: PX4 sends its STATUSTEXT (why it refused
+        to arm, failsafes) only to a link with a GCS, and this link then is one for its
+        data-link-loss failsafe (``NAV_DLL_ACT``). The texts are logged and kept
+        (:attr:`statustexts`).
     timesync_period_s : TIMESYNC request period (0 disables requests; we always answer).
     command_timeout_s, command_retries : ACK wait per transmission, and re-sends.
     command_in_progress_timeout_s : after an IN_PROGRESS ack, wait this long for the final
@@ -235,7 +240,8 @@ class MavlinkLink(TransportOwner):
                  connection_factory: Callable | None = None, source_system: int = 1,
                  source_component: int = messages.COMP_ID_ONBOARD_COMPUTER,
                  target_system: int | None = None, target_component: int | None = None,
-                 heartbeat_period_s: float = 1.0, timesync_period_s: float = 1.0,
+                 heartbeat_period_s: float = 1.0, gcs_heartbeat: bool = False,
+                 timesync_period_s: float = 1.0,
                  command_timeout_s: float = 0.5, command_retries: int = 3,
                  command_in_progress_timeout_s: float = 5.0,
                  vehicle_timeout_s: float = 3.0,
@@ -285,6 +291,10 @@ class MavlinkLink(TransportOwner):
         self.target_system: int | None = None
         self.target_component: int | None = None
         self.heartbeat_period_s = float(heartbeat_period_s)
+        self.gcs_heartbeat = bool(gcs_heartbeat)
+        self._gcs_mav = None
+        #: the vehicle's last STATUSTEXTs: (link time, severity, text), oldest first
+        self.statustexts: deque = deque(maxlen=16)
         self.timesync_period_s = float(timesync_period_s)
         self.command_timeout_s = float(command_timeout_s)
         self.command_retries = command_retries
@@ -356,6 +366,12 @@ class MavlinkLink(TransportOwner):
         if key is not None:
             apply_signing(mav, key, link_id=self._signing_link_id)
         self._mav = mav
+        if self.gcs_heartbeat:
+            gcs = mavlink2.MAVLink(_Writer(self), srcSystem=self.source_system,
+                                   srcComponent=messages.COMP_ID_GCS)
+            if key is not None:
+                apply_signing(gcs, key, link_id=self._signing_link_id)
+            self._gcs_mav = gcs
         self._now = self._clock() if now is None else float(now)
         self._opened_at = self._now
         self._log.info('MAVLink link open on %s as system %d component %d%s',
@@ -511,8 +527,10 @@ class MavlinkLink(TransportOwner):
             self._on_param_value(msg)
         elif mtype == 'STATUSTEXT':
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode('utf-8', 'replace')
+            text = text.rstrip('\x00')
             level = logging.WARNING if msg.severity <= mavlink2.MAV_SEVERITY_WARNING else logging.INFO
-            self._log.log(level, 'vehicle: %s', text.rstrip('\x00'))
+            self._log.log(level, 'vehicle: %s', text)
+            self.statustexts.append((now, int(msg.severity), text))
         for cb in self._listeners.get(mtype, []) + self._listeners.get('*', []):
             cb(msg)
         return True
@@ -592,6 +610,8 @@ class MavlinkLink(TransportOwner):
         now = self._now
         if now >= self._next_heartbeat:
             self.send(messages.heartbeat_onboard())
+            if self._gcs_mav is not None:
+                self._gcs_mav.send(messages.heartbeat_gcs())
             self._next_heartbeat = now + self.heartbeat_period_s
         if (self.target_system is not None and self.timesync_period_s > 0.0
                 and now >= self._next_timesync):

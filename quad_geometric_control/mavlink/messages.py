@@ -25,6 +25,8 @@ __all__ = [
 
 #: MAV_COMP_ID_ONBOARD_COMPUTER: the component id a companion computer uses.
 COMP_ID_ONBOARD_COMPUTER = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
+#: MAV_COMP_ID_MISSIONPLANNER: the component our GCS HEARTBEAT comes from.
+COMP_ID_GCS = mavlink2.MAV_COMP_ID_MISSIONPLANNER
 
 
 def message_id(name: str) -> int:
@@ -45,6 +47,18 @@ def heartbeat_onboard(system_status: int = mavlink2.MAV_STATE_ACTIVE):
         type=mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
         autopilot=mavlink2.MAV_AUTOPILOT_INVALID,
         base_mode=0, custom_mode=0, system_status=int(system_status), mavlink_version=3)
+
+
+def heartbeat_gcs():
+    """HEARTBEAT of a ground station: MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID.
+
+    PX4 sends STATUSTEXT on a link only while a GCS HEARTBEAT arrived there within 2.5 s
+    (``streams/STATUSTEXT.hpp``: ``is_gcs_connected()``), and counts the link as the
+    ground-station link of its data-link-loss failsafe (``NAV_DLL_ACT``).
+    """
+    return mavlink2.MAVLink_heartbeat_message(
+        type=mavlink2.MAV_TYPE_GCS, autopilot=mavlink2.MAV_AUTOPILOT_INVALID,
+        base_mode=0, custom_mode=0, system_status=mavlink2.MAV_STATE_ACTIVE, mavlink_version=3)
 
 
 def command_long(target_system: int, target_component: int, command: int,

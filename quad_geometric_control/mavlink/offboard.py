@@ -353,6 +353,12 @@ class OffboardController:
                 self._wait_logged = now
                 why = ('no vehicle heartbeat' if not (link_ok and link.vehicle_connected)
                        else 'no fresh setpoint')
+                stats = getattr(link, 'stats', None)
+                if why == 'no vehicle heartbeat' and stats is not None and stats.rx_bytes == 0:
+                    why = (f'nothing received on {link.url}: is the vehicle running and '
+                           'sending here? PX4 sends to the first address that talked to its '
+                           'port (14580 + instance) and keeps it: if another program did, '
+                           'restart PX4 or give that program other ports')
                 self._log.info('offboard: waiting (%s)', why)
             if self.state != OffboardState.PRESTREAM:
                 return self.state
@@ -429,6 +435,10 @@ class OffboardController:
         failure = None
         if h is not None and h.done and not h.accepted:
             failure = f'{h.name} answered {h.result.name}'
+            said = [text for t, _, text in getattr(self.link, 'statustexts', ())
+                    if t >= h.created]
+            if said:                   # PX4 says why only in STATUSTEXT (gcs_heartbeat)
+                failure += f" (vehicle: {'; '.join(said)})"
             if h.result not in _RETRYABLE:
                 self._fail(step, failure)
                 return

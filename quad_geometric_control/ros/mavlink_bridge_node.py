@@ -35,7 +35,6 @@ import sys
 import time
 
 from rclpy.clock import Clock, ClockType
-from rclpy.serialization import deserialize_message
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
@@ -44,6 +43,7 @@ from ..mavlink.connection import TelemetrySample
 from .odom_tf import OdomTf
 from .params import SchemaNode
 from .runtime import run_node
+from .wire import cdr
 from .wire import conversions as cv
 from .wire import topics as T
 
@@ -72,14 +72,20 @@ class MavlinkBridgeNode(SchemaNode):
         self.world_frame = self.get_parameter('world_frame').value    # validated (build)
         self._tf = OdomTf(self, self.get_parameter('publish_tf').value)
         self._on_state(self.run.ctl.state)
-        # composed (ros/control_chain.py): the chain's messages arrive as raw CDR by a call
+        # the chain's messages as CDR (composed, ros/control_chain.py: by a call), read by
+        # wire/cdr.py; a malformed one is rejected with the reason like an invalid one
         topic, on_msg = ((T.REFERENCE, self._on_reference) if self.config.mode == 'position'
                          else (T.ATTITUDE_TARGET, self._on_target))
-        if self.bus is not None:
-            T.subscription(self, topic, lambda raw, t=topic, cb=on_msg: cb(
-                deserialize_message(bytes(raw), t.msg_type)), raw=True)
-        else:
-            T.subscription(self, topic, on_msg)
+        decode = topic.decode
+
+        def on_raw(raw, on_msg=on_msg, decode=decode, what=topic.name):
+            try:
+                msg = decode(raw)
+            except cv.MessageError as exc:
+                self.get_logger().warning(f'{what} rejected: {exc}', throttle_duration_sec=2.0)
+                return
+            on_msg(msg)
+        T.subscription(self, topic, on_raw, raw=True)
         for what in ('start', 'resume', 'stop'):
             self.create_service(Trigger, f'~/{what}',
                                 lambda _req, resp, what=what: self._request(resp, what))
@@ -99,9 +105,11 @@ class MavlinkBridgeNode(SchemaNode):
         self.destroy_timer(self._open_timer)
         if not self.run.open(time.monotonic()):
             return
-        # send_on_update: a finer tick, so that the keep-alive re-send is on time
-        period = 1.0 / self.config.setpoint_rate_hz
-        self.create_timer(period / 4.0 if self.config.send_on_update else period,
+        # one tick per setpoint period: with send_on_update the targets drive the stream and
+        # the tick only re-sends when they stall (then every 1-2 periods, far above PX4's
+        # 2 Hz); a finer tick would wake the executor more often than the telemetry does,
+        # and telemetry arriving during a wake-up waits for it
+        self.create_timer(1.0 / self.config.setpoint_rate_hz,
                           lambda: self.run.service(time.monotonic()), clock=self._steady)
         fd = self.run.link.fileno()   # an injected transport without one: the timer only
         if fd is not None:
@@ -129,12 +137,12 @@ class MavlinkBridgeNode(SchemaNode):
 
     def _on_telemetry(self, sample: TelemetrySample) -> None:
         stamp = self.run.odom_stamp(sample, self.get_clock().now().nanoseconds)
-        odom = cv.odom_from_state(self.run.odom_state(sample), stamp, self.world_frame)
+        odom = cdr.odom(self.run.odom_state(sample), stamp, self.world_frame)
         # noted first: composed, the publish runs guidance and position_control and hands
         # their target back to this node before it returns
         self.run.note_odom(stamp, sample.t_received)
         self.pub_odom.publish(odom)
-        self._tf.publish(odom)
+        self._tf.publish(cdr.odometry(odom))          # the view odom was packed from
 
     def _on_target(self, msg) -> None:
         t_in = time.monotonic()
@@ -175,7 +183,9 @@ class MavlinkBridgeNode(SchemaNode):
 
 def main(args=None):
     # SingleThreadedExecutor: rclpy's EventsExecutor does not support guard conditions
-    # ("Guard conditions not supported"), which wake us when the socket is readable.
+    # ("Guard conditions not supported"), which wake us when the socket is readable. (Its
+    # create_task from the reader thread works, but was not faster here, and a task that
+    # raises crashes the process.)
     return run_node(MavlinkBridgeNode, args, executor_kind='single')
 
 

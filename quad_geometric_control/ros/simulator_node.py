@@ -55,7 +55,6 @@ from __future__ import annotations
 
 import json
 import sys
-from collections import deque
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -65,8 +64,9 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from ..core.closed_loop import initial_state
 from ..core.failsafe import plant_divergence
 from ..core.plant.vehicle import Plant
-from ..core.metrics import latency_stats
+from ..core.metrics import StepLatency
 from ..core.params import fleet_starts
+from .clock_authority import ClockAuthority
 from .odom_tf import OdomTf
 from .params import QgcNode
 from .runtime import run_node, wall_now
@@ -76,17 +76,8 @@ from .wire import cdr
 from .wire import conversions as cv
 from .wire import topics as T
 
-LATENCY_WINDOW_STEPS = 200  # odom publish times kept for matching rotor_cmd answers
-LATENCY_SAMPLES = 100_000   # statistics window (newest samples)
 EXIT_DIVERGED = 3           # the vehicle left the divergence envelope, or a step failed
 EXIT_CLOCK_CONFLICT = 4     # another /clock publisher on the domain before the run started
-CLOCK_CHECK_PERIOD_S = 1.0  # wall time between two looks for another /clock publisher
-#: looks (one per CLOCK_CHECK_PERIOD_S) that a refusal at t_0 waits for discovery to name
-#: every /clock publisher: a writer is discovered before its node's name (rmw's
-#: placeholder until then, seen on Jazzy), and the error should say whose clock it is
-CLOCK_NAME_WAIT_CHECKS = 5
-#: the node name rmw reports for a writer whose participant's node info has not arrived
-_UNKNOWN_NODE = '_NODE_NAME_UNKNOWN_'
 
 
 @dataclass
@@ -131,15 +122,10 @@ class SimulatorNode(QgcNode):
         self.exit_status = 0
         self.diverged: str | None = None
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._published_wall = {}   # k -> wall time odom k was first published
-        # the newest latency samples only: an endless run must not grow without bound
-        self.latencies_s = deque(maxlen=LATENCY_SAMPLES)
+        self.latency = StepLatency()    # odom k published → its command received (wall)
         self._late_warned = False
         self._t_start_wall = None
         self._t_end_wall = None
-
-        self._clock_conflict_logged = False
-        self._clock_unnamed_looks = 0       # looks at a t_0 conflict with an unnamed writer
 
         self.pub_clock = T.publisher(self, T.CLOCK)
         self._world_frame = sc.flat['shared']['world_frame']
@@ -171,7 +157,8 @@ class SimulatorNode(QgcNode):
             self.create_timer(sm['step_period_s'] or sc.sim.h, self._free_tick,
                               clock=self._steady)
             start_watchdog(self, [v.watch for v in self.vehicles])
-        self.create_timer(CLOCK_CHECK_PERIOD_S, self._check_clock, clock=self._steady)
+        self.clock_authority = ClockAuthority(self, self._steady, lambda: self.k > 0,
+                                              lambda: self.done, self._refuse_clock)
         fleet = (f', fleet of {len(self.vehicles)}: '
                  f'{", ".join(v.namespace for v in self.vehicles)}'
                  if self.vehicles[0].namespace else '')
@@ -194,7 +181,7 @@ class SimulatorNode(QgcNode):
                 # the view odom was packed from; a fleet vehicle's child is uav1/base_link
                 self._tf.publish(cdr.odometry(odom), v.namespace)
         now = wall_now()
-        self._published_wall.setdefault(self.k, now)
+        self.latency.published(self.k, now)
         if self._t_start_wall is None:
             self._t_start_wall = now
 
@@ -215,9 +202,6 @@ class SimulatorNode(QgcNode):
             if why is not None:
                 return self._diverge(who + why)
         self.k += 1
-        # Keep a window of publish times: in free-running mode an answer more than two
-        # steps late must still count in the latency statistics, not vanish from them.
-        self._published_wall.pop(self.k - LATENCY_WINDOW_STEPS, None)
         return True
 
     def _diverge(self, why: str) -> bool:
@@ -251,39 +235,16 @@ class SimulatorNode(QgcNode):
         self.context.try_shutdown()
 
     def _gates_open(self) -> bool:
-        if self._clock_unnamed_looks:       # a second clock at t_0, its name not known yet
+        if self.clock_authority.holding:    # a second clock at t_0, its name not known yet
             return False
         return all([v.gate.is_open() for v in self.vehicles])   # each logs its opening
 
-    # -- one clock authority ------------------------------------------------------------
-    def _check_clock(self) -> None:
-        if self.done or self.count_publishers(T.CLOCK.name) <= 1:
-            self._clock_unnamed_looks = 0   # a writer that went away holds nothing back
-            return
-        infos = self.get_publishers_info_by_topic(T.CLOCK.name)
-        unnamed = sum(i.node_name == _UNKNOWN_NODE for i in infos)
-        if self.k == 0 and unnamed and self._clock_unnamed_looks < CLOCK_NAME_WAIT_CHECKS:
-            self._clock_unnamed_looks += 1  # do not step meanwhile (_gates_open)
-            return
-        who = ', '.join(sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos
-                               if i.node_name != _UNKNOWN_NODE)
-                        + ['a node discovery has not named'] * unnamed)
-        what = (f'{T.CLOCK.name} has {len(infos)} publishers on this domain ({who}): one clock '
-                'authority per domain')
-        if self.k == 0:
-            self.get_logger().error(
-                f'{what}; refusing to start a second clock (every node with use_sim_time would '
-                'follow two interleaved clocks). Fly several vehicles with one simulator '
-                '(fleet.namespaces; qgc-bringup --vehicles N) or give each its own '
-                'ROS_DOMAIN_ID')
-            self.exit_status = EXIT_CLOCK_CONFLICT
-            self.done = True
-            self.write_stats()
-            self.context.try_shutdown()
-        elif not self._clock_conflict_logged:
-            self._clock_conflict_logged = True
-            self.get_logger().error(f'{what}: another clock appeared during the run; this '
-                                    'run goes on with its own')
+    def _refuse_clock(self) -> None:
+        """A second /clock at t_0 (ros/clock_authority.py has said whose): exit status 4."""
+        self.exit_status = EXIT_CLOCK_CONFLICT
+        self.done = True
+        self.write_stats()
+        self.context.try_shutdown()
 
     # -- lockstep -----------------------------------------------------------------------
     def _on_command(self, raw: bytes, v: _Vehicle) -> None:
@@ -294,11 +255,10 @@ class SimulatorNode(QgcNode):
             return
         t_ns, cmd = got
         k_msg, rem = divmod(t_ns, self.h_ns)
-        if rem == 0 and k_msg in self._published_wall:
+        if rem == 0 and self.latency.published_at(k_msg) is not None:
             if self.mode == 'lockstep' and k_msg != self.k:
                 return  # an answer to an older, re-published step
-            if k_msg > 0:  # t_0 waits for discovery and the start gate, not the chain
-                self.latencies_s.append(wall_now() - self._published_wall[k_msg])
+            self.latency.answered(k_msg, wall_now())
         if self.mode != 'lockstep':
             v.cmd = cmd
             v.watch.seen(wall_now())
@@ -327,7 +287,8 @@ class SimulatorNode(QgcNode):
     def _retry(self) -> None:
         if self.done:
             return
-        waited = wall_now() - self._published_wall.get(self.k, wall_now())
+        published = self.latency.published_at(self.k)
+        waited = 0.0 if published is None else wall_now() - published
         if waited >= self.retry_s:
             self._publish_state()   # the same stamp again (its first publish time is kept)
         if waited > self.warn_after_s and not self._late_warned:
@@ -359,15 +320,14 @@ class SimulatorNode(QgcNode):
         sim_t = cv.ns_to_s(self.t_ns(self.k))
         out = {'mode': self.mode, 'steps': self.k, 'h_s': self.scenario.sim.h,
                'sim_time_s': sim_t, 'wall_time_s': wall,
-               'realtime_factor': sim_t / wall if wall > 0 else None,
-               'latency_samples': len(self.latencies_s)}
+               'realtime_factor': sim_t / wall if wall > 0 else None}
         if self.vehicles[0].namespace:
             out['vehicles'] = [v.namespace for v in self.vehicles]
         if self.exit_status == EXIT_CLOCK_CONFLICT:
             out['refused'] = 'another /clock publisher on the domain'
         if self.diverged is not None:
             out['diverged'] = self.diverged
-        out.update(latency_stats([x * 1e3 for x in self.latencies_s]))
+        out.update(self.latency.stats())
         return out
 
     def stats_summary(self) -> str:

@@ -10,7 +10,12 @@ be exercised end to end without a PX4 build:
   ``main << 16 | sub << 24`` (``streams/HEARTBEAT.hpp``).
 * Link: by default ``udpout:127.0.0.1:14540`` — like PX4 SITL's offboard link, the
   vehicle sends to the companion's port, and the companion (``udpin:127.0.0.1:14540``)
-  answers to the address the packets came from. Loopback only.
+  answers to the address the packets came from. Loopback only. As in PX4
+  (:mod:`.px4_udp`), the first datagram the vehicle receives locks its partner: it sends
+  to that datagram's source from then on, whoever it was.
+* STATUSTEXT (``streams/STATUSTEXT.hpp``): sent only while a HEARTBEAT of MAV_TYPE_GCS
+  has arrived within the last 2.5 s (``telemetry_status.HEARTBEAT_TIMEOUT_US``); PX4
+  drops its messages on a link without a GCS.
 * Commands (COMMAND_LONG / COMMAND_INT, ``mavlink_receiver.cpp``, ``Commander.cpp``):
   a command not addressed to this system/component is acked FAILED; ARM_DISARM,
   DO_SET_MODE (param1 CUSTOM_MODE_ENABLED, param2 main mode, param3 sub mode, each cast to
@@ -76,12 +81,14 @@ from ..core.laws.mixer import Mixer, RotorParams
 from ..core.plant.disturbances import DisturbanceConfig, OdometryModel, make_generators
 from ..core.plant.vehicle import ACTUATORS, Plant
 from ..core.so3 import matrix_from_quat_wxyz, quat_wxyz_from_matrix
+from ..core.thrust import LINEAR, ThrustCurve
 from ..core.types import RigidBodyState
 from ..mavlink import px4
 from ..mavlink.messages import discard_partial_frame, mavlink2, message_id, rejection
 from ..mavlink.setpoints import ThrustModel
 from ..mavlink.signing import apply_signing, load_signing_key
 from ..mavlink.transport import TransportOwner, mavutil_connection
+from .px4_udp import Px4UdpLink
 
 __all__ = ['VehicleConfig', 'InnerLoopGains', 'AttitudeRateController', 'VehicleEndpoint',
            'main']
@@ -107,6 +114,10 @@ DEFAULT_STREAMS_HZ = {
 #: checks pass, ESTIMATOR_STATUS flags before GPS / settled.
 _SYS_HEALTH_EARLY, _SYS_HEALTH_READY = 0x2220803F, 0x3220803F
 _EST_FLAGS_EARLY, _EST_FLAGS_READY = 0x00A4, 0x033F
+
+#: PX4 counts a link as having a GCS while its last MAV_TYPE_GCS HEARTBEAT is younger than
+#: this (``telemetry_status.HEARTBEAT_TIMEOUT_US``), s.
+GCS_TIMEOUT_S = 2.5
 
 _MANUAL_MODES = frozenset({px4.MAIN_MODE_MANUAL, px4.MAIN_MODE_ALTCTL, px4.MAIN_MODE_POSCTL,
                            px4.MAIN_MODE_STABILIZED, px4.MAIN_MODE_ACRO,
@@ -193,12 +204,19 @@ class AttitudeRateController:
 class VehicleConfig:
     """Configuration of :class:`VehicleEndpoint` (SI units, NED/FRD).
 
-    url : mavutil connection string of the link (default ``udpout:127.0.0.1:14540``).
+    url : the link (default ``udpout:127.0.0.1:14540``): ``udpout:HOST:PORT`` is PX4's UDP
+        link (:class:`~.px4_udp.Px4UdpLink`: sends to PORT, partner locked by the first
+        datagram); anything else a mavutil connection string.
+    local_port : ``udpout`` only: the port the vehicle binds (PX4 SITL: 14580 + instance;
+        0 = any free port).
     system_id, component_id : our MAVLink ids (PX4: 1, 1).
     rate_hz : plant and inner-loop rate, Hz.
     mass : kg; J : (3,) principal inertia, kg m² (the paper's vehicle); g : m/s².
     hover_thrust : normalised hover thrust defining the thrust model
-        (u = hover_thrust · f / (m g)), used unless ``thrust_model`` is given.
+        (f = m g c(u) / c(hover_thrust)), used unless ``thrust_model`` is given.
+    thrust_curve : c(u), the motors' thrust curve (:class:`~..core.thrust.ThrustCurve`,
+        default linear as SIH; gz_x500: ``ThrustCurve.rotor_speed(150, 1000)``, hovering at
+        0.60), used with ``hover_thrust``.
     thrust_model : explicit :class:`ThrustModel` (overrides ``hover_thrust``).
     of_loss_timeout_s : COM_OF_LOSS_T, s.
     offboard_loss_action : ``'hold'`` or ``'land'``.
@@ -228,6 +246,7 @@ class VehicleConfig:
     """
 
     url: str = DEFAULT_VEHICLE_URL
+    local_port: int = 0
     system_id: int = 1
     component_id: int = 1
     rate_hz: float = 250.0
@@ -235,6 +254,7 @@ class VehicleConfig:
     J: tuple = (0.0820, 0.0845, 0.1377)
     g: float = 9.81
     hover_thrust: float = 0.5
+    thrust_curve: ThrustCurve = LINEAR
     thrust_model: ThrustModel | None = None
     of_loss_timeout_s: float = px4.COM_OF_LOSS_T_DEFAULT
     offboard_loss_action: str = 'hold'
@@ -265,6 +285,12 @@ class VehicleConfig:
                 raise ValueError(f'VehicleConfig.{name} must be finite and > 0, got {v!r}')
         if len(self.J) != 3 or not all(math.isfinite(x) and x > 0 for x in self.J):
             raise ValueError(f'VehicleConfig.J must be 3 positive inertias (kg m^2), got {self.J!r}')
+        if not (isinstance(self.local_port, int) and 0 <= self.local_port <= 65535):
+            raise ValueError(f'VehicleConfig.local_port must be a port in [0, 65535], '
+                             f'got {self.local_port!r}')
+        if not isinstance(self.thrust_curve, ThrustCurve):
+            raise ValueError(f'VehicleConfig.thrust_curve must be a ThrustCurve, '
+                             f'got {self.thrust_curve!r}')
         if self.actuators not in ACTUATORS:
             raise ValueError(f'VehicleConfig.actuators must be one of {list(ACTUATORS)}, '
                              f'got {self.actuators!r}')
@@ -291,7 +317,8 @@ class VehicleConfig:
     def make_thrust_model(self) -> ThrustModel:
         if self.thrust_model is not None:
             return self.thrust_model
-        return ThrustModel.from_hover_thrust(self.hover_thrust, self.mass, self.g)
+        return ThrustModel.from_hover_thrust(self.hover_thrust, self.mass, self.g,
+                                             self.thrust_curve)
 
 
 class _Writer:
@@ -313,6 +340,7 @@ class VehicleStats:
     setpoints_accepted: int = 0
     setpoints_ignored: int = 0    # addressed to another system
     tx_messages: int = 0
+    statustext_dropped: int = 0   # no GCS on the link (PX4 sends STATUSTEXT only to one)
 
 
 class VehicleEndpoint(TransportOwner):
@@ -367,6 +395,7 @@ class VehicleEndpoint(TransportOwner):
         self.last_setpoint_time = -math.inf
         #: Inject faults: while True, nothing is sent or received (a dead radio).
         self.link_down = False
+        self._gcs_heartbeat_t: float | None = None      # vehicle time of the last GCS HEARTBEAT
         self._f = 0.0
         self._tau = np.zeros(3)
         self._u = 0.0
@@ -393,6 +422,11 @@ class VehicleEndpoint(TransportOwner):
             key = load_signing_key(cfg.signing_key_file)
         if self._injected is not None:
             self._conn = self._injected
+        elif cfg.url.startswith('udpout:'):
+            host, _, port = cfg.url[len('udpout:'):].rpartition(':')
+            if not host or not port.isdigit():
+                raise ValueError(f'udpout URL must be udpout:HOST:PORT, got {cfg.url!r}')
+            self._conn = Px4UdpLink(host, int(port), cfg.local_port)
         else:
             self._conn = mavutil_connection(cfg.url, cfg.system_id, cfg.component_id)
         mav = mavlink2.MAVLink(_Writer(self), srcSystem=cfg.system_id, srcComponent=cfg.component_id)
@@ -902,7 +936,20 @@ class VehicleEndpoint(TransportOwner):
     def _statustext(self, severity: int, text: str) -> None:
         # STATUSTEXT.text is char[50]; keep messages within one chunk
         self._log.info('vehicle STATUSTEXT: %s', text)
-        self._send(mavlink2.MAVLink_statustext_message(severity, text.encode()[:50]))
+        if self.gcs_connected:
+            self._send(mavlink2.MAVLink_statustext_message(severity, text.encode()[:50]))
+        else:
+            self.stats.statustext_dropped += 1
+
+    @property
+    def gcs_connected(self) -> bool:
+        """A MAV_TYPE_GCS HEARTBEAT arrived within the last 2.5 s of vehicle time (PX4's
+        ``is_gcs_connected()``, which gates STATUSTEXT)."""
+        return self._gcs_heartbeat_t is not None and self.t - self._gcs_heartbeat_t <= GCS_TIMEOUT_S
+
+    def _on_heartbeat(self, msg) -> None:
+        if msg.type == mavlink2.MAV_TYPE_GCS:
+            self._gcs_heartbeat_t = self.t
 
     def _send(self, msg) -> None:
         if self._mav is None:
@@ -966,6 +1013,18 @@ def main(argv=None) -> int:
     p.add_argument('--mass', type=float, default=4.34, help='mass, kg (default 4.34)')
     p.add_argument('--hover-thrust', type=float, default=0.5,
                    help='normalised hover thrust of the thrust model (default 0.5)')
+    p.add_argument('--thrust-curve', choices=('linear', 'quadratic', 'rotor_speed'),
+                   default='linear', help="the motors' thrust curve c(u): linear (SIH, "
+                   "default), quadratic (PX4's THR_MDL_FAC model, --thrust-curve-k) or "
+                   'rotor_speed (thrust ∝ ω², ω linear in u: --thrust-curve-omega)')
+    p.add_argument('--thrust-curve-k', type=float, default=0.0,
+                   help='quadratic: THR_MDL_FAC in [0, 1] (default 0)')
+    p.add_argument('--thrust-curve-omega', type=float, nargs=2, default=(150.0, 1000.0),
+                   metavar=('W0', 'W1'), help='rotor_speed: rotor speed at u = 0 and u = 1, '
+                   'rad/s (default 150 1000: gz_x500, hovering at --hover-thrust 0.60)')
+    p.add_argument('--local-port', type=int, default=0,
+                   help='udpout: the port the vehicle binds (PX4 SITL: 14580 + instance; '
+                        'default 0: any)')
     p.add_argument('--of-loss-timeout', type=float, default=px4.COM_OF_LOSS_T_DEFAULT,
                    help='COM_OF_LOSS_T, s (default 1.0)')
     p.add_argument('--offboard-loss-action', choices=('hold', 'land'), default='hold')
@@ -1005,8 +1064,16 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(),
                         format='%(asctime)s %(levelname)s %(name)s: %(message)s')
-    cfg = VehicleConfig(url=args.url, system_id=args.sysid, component_id=args.compid,
+    try:
+        curve = ThrustCurve(args.thrust_curve, k=args.thrust_curve_k,
+                            omega_min=args.thrust_curve_omega[0],
+                            omega_max=args.thrust_curve_omega[1])
+    except ValueError as exc:
+        p.error(str(exc))
+    cfg = VehicleConfig(url=args.url, local_port=args.local_port, system_id=args.sysid,
+                        component_id=args.compid,
                         rate_hz=args.rate, mass=args.mass, hover_thrust=args.hover_thrust,
+                        thrust_curve=curve,
                         of_loss_timeout_s=args.of_loss_timeout,
                         offboard_loss_action=args.offboard_loss_action,
                         odometry_velocity_frame=args.odometry_velocity_frame,

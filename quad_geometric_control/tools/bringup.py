@@ -372,8 +372,9 @@ def mavlink_bridge_params(args, sc, out: Path) -> dict:
 def vehicle_command(port: int, sc, actuators: str = 'ideal',
                     signing_key_file: str | None = None) -> list:
     """The PX4-like test vehicle (sim/vehicle_endpoint.py) sending to our port, with
-    the mass, air drag and thrust model the scenario gives the bridge (so that the bridge's
-    normalised thrust means the same force to the vehicle). ``actuators``: ``'ideal'``
+    the mass, air drag and thrust model (hover thrust and curve) the scenario gives the
+    bridge (so that the bridge's normalised thrust means the same force to the vehicle).
+    ``actuators``: ``'ideal'``
     (the vehicle's default: its PX4-like inner loop's wrench is applied exactly) or
     ``'scenario'`` (the scenario's ``vehicle.actuators``, rotor constants and limits, motor
     time constant and rate limit: the core mixer and rotor model inside the vehicle).
@@ -384,6 +385,11 @@ def vehicle_command(port: int, sc, actuators: str = 'ideal',
              else m * g / float(bridge['thrust_max_N']))
     cmd = [sys.executable, '-m', VEHICLE_MODULE, '--url', f'udpout:127.0.0.1:{port}',
            '--mass', repr(m), '--hover-thrust', repr(hover)]
+    if bridge['thrust_curve'] != 'linear':
+        w0, w1 = bridge['thrust_curve_omega']
+        cmd += ['--thrust-curve', bridge['thrust_curve'],
+                '--thrust-curve-k', repr(float(bridge['thrust_curve_k'])),
+                '--thrust-curve-omega', repr(float(w0)), repr(float(w1))]
     if signing_key_file:
         cmd += ['--signing-key-file', str(Path(signing_key_file).resolve())]
     if sc.vehicle.linear_drag:   # the airframe's, whichever actuators fly it
