@@ -336,14 +336,20 @@ def start_gate(record: bool, compose: bool = False, extra_odom: int = 0,
     chain topic; composed: one odom reader for the process, the chain's own topics
     delivered inside it, ros/local_bus.py) and the simulator's own input (rotor_cmd, or
     wrench_cmd with ``ideal`` actuators, core/plant), then waits ``start_settle_s`` for
-    the rest of the discovery. Used by bring-up and launch/helix.launch.py."""
+    the rest of the discovery. Used by bring-up and launch/helix.launch.py.
+
+    The gate sees the recorder's subscriptions in the simulator's view of the graph; that
+    the chain's writers have matched them is each writer's own discovery, which the
+    settle time waits for: 1 s, and 2 s composed (one participant then discovers all
+    the recorder's readers; on a loaded 2-core machine it once took over 1 s, and the
+    bag missed the first steps of reference and attitude_target)."""
     rec = 1 if record else 0
     sim_in = 1 if ideal else 0
     odom, inner = (1, 0) if compose else (3, 1)
     gate = (f'odom:{odom + rec + extra_odom},reference:{inner + rec},'
             f'attitude_target:{inner + rec},wrench_cmd:{inner + rec + sim_in},'
             f'rotor_cmd:{rec + 1 - sim_in}')
-    return {'start_gate': gate, 'start_settle_s': 1.0 if rec else 0.0}
+    return {'start_gate': gate, 'start_settle_s': (2.0 if compose else 1.0) if rec else 0.0}
 
 
 def graph_env(domain_id: int | None = None) -> dict:
