@@ -125,10 +125,10 @@ def test_px4_flies_the_paper_helix_from_the_ground(px4, tmp_path):
     assert shift is not None and abs(float(shift.group(1)) - 1.0) < 0.15, guidance
     assert 'plan clock started' in guidance and 'on the plan' in guidance
     # tracking over the helix, from the end of the join segment to the helix's end, 20 s
-    # after the plan clock started. Measured here with px4_helix.yaml: RMS 0.153 and
-    # 0.192 m (max 0.45, 0.61 m); without attitude_lead_s 0.20-0.27 m. The bound is not the issue's target
-    # (0.15 m, met only at the edge): it catches a regression (a wrong frame or thrust map
-    # misses by metres, a lost lead by ~0.1 m)
+    # after the plan clock started. Measured here with px4_helix.yaml: RMS 0.153-0.225 m
+    # over five runs (max 0.45-0.73 m; docs/mavlink.md); without attitude_lead_s
+    # 0.20-0.27 m. The bound is not the issue's target (0.15 m, not met): it catches a
+    # regression of the kind that misses by metres (a wrong frame or thrust map)
     from quad_geometric_control.tools.bag_analysis import analyze_bag
     start = re.search(r'plan clock started at t = ([0-9.]+) s; joining it in ([0-9.]+) s',
                       guidance)

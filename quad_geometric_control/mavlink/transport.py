@@ -31,6 +31,21 @@ def mavutil_connection(url: str, source_system: int, source_component: int):
                                       source_component=source_component, autoreconnect=False)
 
 
+def bound_udp_socket(host: str, port: int, reuse_address: bool = False) -> socket.socket:
+    """A non-blocking UDP socket bound to (host, port) (port 0: any free one); closed
+    again if the bind fails (the OSError propagates)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        if reuse_address:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, int(port)))
+        sock.setblocking(False)
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
 class UdpPartnerServer:
     """A bound UDP socket that sends to one partner address only.
 
@@ -46,14 +61,7 @@ class UdpPartnerServer:
     """
 
     def __init__(self, host: str, port: int):
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            sock.bind((host, port))
-            sock.setblocking(False)
-        except OSError:
-            sock.close()
-            raise
+        sock = bound_udp_socket(host, port, reuse_address=True)
         self._sock = sock
         self.fd = sock.fileno()
         self.address = sock.getsockname()

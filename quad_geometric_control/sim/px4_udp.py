@@ -17,9 +17,8 @@ from __future__ import annotations
 
 import errno
 import logging
-import socket
 
-from ..mavlink.transport import UDP_MAX_DATAGRAM
+from ..mavlink.transport import UDP_MAX_DATAGRAM, bound_udp_socket
 
 __all__ = ['Px4UdpLink']
 
@@ -39,13 +38,7 @@ class Px4UdpLink:
     """
 
     def __init__(self, host: str, remote_port: int, local_port: int = 0):
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            sock.bind((host, int(local_port)))
-            sock.setblocking(False)
-        except OSError:
-            sock.close()
-            raise
+        sock = bound_udp_socket(host, local_port)
         self._sock = sock
         self.fd = sock.fileno()
         self.address = sock.getsockname()
