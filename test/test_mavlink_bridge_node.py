@@ -303,6 +303,19 @@ def test_run_ends_with_the_confirmed_end_action_after_its_active_time(ctx):
         tear_down(ex, veh, bridge, probe)
 
 
+def test_a_malformed_attitude_target_is_counted_and_dropped(ctx):
+    """The bridge reads attitude_target's CDR itself (wire/cdr.py): bytes that are not one
+    are rejected (counted, logged), nothing reaches the offboard controller."""
+    bridge = MavlinkBridgeNode(context=ctx, parameter_overrides=[
+        Parameter('url', value=f'udpin:127.0.0.1:{free_udp_port()}')])
+    try:
+        sub = next(s for s in bridge.subscriptions if s.topic_name.endswith('attitude_target'))
+        sub.callback(b'\x00\x01\x00\x00' + bytes(range(40)))      # a truncated message
+        assert bridge.run.targets_rejected == 1 and bridge.run.ctl.command is None
+    finally:
+        bridge.destroy_node()
+
+
 def test_a_link_that_cannot_open_is_exit_status_2(ctx):
     import socket
     busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -82,6 +82,7 @@ class MavlinkBridgeNode(SchemaNode):
             try:
                 msg = decode(raw)
             except cv.MessageError as exc:
+                self.run.targets_rejected += 1
                 self.get_logger().warning(f'{what} rejected: {exc}', throttle_duration_sec=2.0)
                 return
             on_msg(msg)
@@ -106,7 +107,7 @@ class MavlinkBridgeNode(SchemaNode):
         if not self.run.open(time.monotonic()):
             return
         # one tick per setpoint period: with send_on_update the targets drive the stream and
-        # the tick only re-sends when they stall (then every 1-2 periods, far above PX4's
+        # the tick only re-sends when they stall (then every second tick, far above PX4's
         # 2 Hz); a finer tick would wake the executor more often than the telemetry does,
         # and telemetry arriving during a wake-up waits for it
         self.create_timer(1.0 / self.config.setpoint_rate_hz,
