@@ -150,7 +150,7 @@ def test_start_gate_is_bringups():
         'odom:2,reference:1,attitude_target:1,wrench_cmd:1,rotor_cmd:2')
     # then the writers' own discovery of the recorder: longer for one composed participant
     assert start_gate(True)['start_settle_s'] == 1.0
-    assert start_gate(True, compose=True)['start_settle_s'] == 2.0
+    assert start_gate(True, compose=True)['start_settle_s'] == 4.0
 
 
 def test_the_end_of_the_run_shuts_the_launch_down():

@@ -339,17 +339,21 @@ def start_gate(record: bool, compose: bool = False, extra_odom: int = 0,
     the rest of the discovery. Used by bring-up and launch/helix.launch.py.
 
     The gate sees the recorder's subscriptions in the simulator's view of the graph; that
-    the chain's writers have matched them is each writer's own discovery, which the
-    settle time waits for: 1 s, and 2 s composed (one participant then discovers all
-    the recorder's readers; on a loaded 2-core machine it once took over 1 s, and the
-    bag missed the first steps of reference and attitude_target)."""
+    the chain's writers have matched them is the discovery between the chain's and the
+    recorder's participants, which the settle time waits for. Fast DDS announces a new
+    participant in a burst and then every 3 s (its default announcement period): when
+    the burst is missed, the pair finds each other up to 3 s later. Seen with the
+    composed chain on a loaded 2-core machine: the recorder matched reference and
+    attitude_target 3 s after the gate opened, and the 1 s run was over. So composed
+    (one participant holds all the chain's writers) the settle is 4 s, one announcement
+    period and a margin; with separate processes 1 s."""
     rec = 1 if record else 0
     sim_in = 1 if ideal else 0
     odom, inner = (1, 0) if compose else (3, 1)
     gate = (f'odom:{odom + rec + extra_odom},reference:{inner + rec},'
             f'attitude_target:{inner + rec},wrench_cmd:{inner + rec + sim_in},'
             f'rotor_cmd:{rec + 1 - sim_in}')
-    return {'start_gate': gate, 'start_settle_s': (2.0 if compose else 1.0) if rec else 0.0}
+    return {'start_gate': gate, 'start_settle_s': (4.0 if compose else 1.0) if rec else 0.0}
 
 
 def graph_env(domain_id: int | None = None) -> dict:
