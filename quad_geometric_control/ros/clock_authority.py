@@ -37,7 +37,6 @@ class ClockAuthority:
         self._on_refuse = on_refuse
         self._unnamed_looks = 0
         self._conflict_logged = False
-        self.refused = False
         node.create_timer(CHECK_PERIOD_S, self.check, clock=clock)
 
     @property
@@ -66,7 +65,6 @@ class ClockAuthority:
                 'follow two interleaved clocks). Fly several vehicles with one simulator '
                 '(fleet.namespaces; qgc-bringup --vehicles N) or give each its own '
                 'ROS_DOMAIN_ID')
-            self.refused = True
             self._on_refuse()
         elif not self._conflict_logged:
             self._conflict_logged = True
