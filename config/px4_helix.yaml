@@ -1,6 +1,6 @@
 # The paper's helix (radii 0.4 / 0.6 m, omega = pi rad/s, 0.4 m/s) flown on a PX4 vehicle from the ground:
 # guidance takes off to the helix start (trajectory.start: takeoff, set by qgc-bringup --plant mavlink),
-# joins it, flies 20 s climbing (climb_rate < 0: up in NED), then holds the end point.
+# joins it (its clock speeding up from rest over takeoff.join_s), flies 20 s climbing (climb_rate < 0: up in NED), then holds the end point.
 /**:
   ros__parameters:
     use_sim_time: true
@@ -28,7 +28,7 @@
       start: takeoff
     takeoff:
       min_height: 1.0
-      join_s: 3.0
+      join_s: 10.0         # the helix's clock ramps up over 10 s (5 periods): a 3 s ramp rang PX4's loop up to 1 m
       climb_speed: 1.0     # the climb within 1 m/s, 2 m/s^2 (the helix itself needs a_max 7: a
       climb_accel: 2.0     # 1 m climb at those flipped SIH in body-rates mode, Phi > 80 deg)
     v_max: 3.0

@@ -124,21 +124,21 @@ def test_px4_flies_the_paper_helix_from_the_ground(px4, tmp_path):
     shift = re.search(r'shifted up by ([0-9.]+) m', guidance)
     assert shift is not None and abs(float(shift.group(1)) - 1.0) < 0.15, guidance
     assert 'plan clock started' in guidance and 'on the plan' in guidance
-    # tracking over the helix, from the end of the join segment to the helix's end, 20 s
-    # after the plan clock started. Measured here with px4_helix.yaml: RMS 0.153-0.225 m
-    # over five runs (max 0.45-0.73 m; docs/mavlink.md); without attitude_lead_s
-    # 0.20-0.27 m. The bound is not the issue's target (0.15 m, not met): it catches a
-    # regression of the kind that misses by metres (a wrong frame or thrust map)
+    # tracking over the helix, from the end of the join (the plan's clock at full rate) to
+    # the helix's end, 20 s of plan time after the plan clock started, T/2 later on the wall
+    # clock. Measured here with px4_helix.yaml (10 s clock ramp): RMS 0.092 and 0.098 m
+    # (max 0.20 m; docs/mavlink.md). The bound is the issue's target, 0.15 m: a join that
+    # rings the loop (a 3 s ramp: 0.31 m) or a wrong frame or thrust map fails it
     from quad_geometric_control.tools.bag_analysis import analyze_bag
     start = re.search(r'plan clock started at t = ([0-9.]+) s; joining it in ([0-9.]+) s',
                       guidance)
     t_plan, join = float(start.group(1)), float(start.group(2))
     m = analyze_bag(out / 'bag', out / 'analysis', scenario=str(REPO / 'config' /
                                                                 'px4_helix.yaml'),
-                    window=(t_plan + join, t_plan + 20.0), plots=False)
+                    window=(t_plan + join, t_plan + 0.5 * join + 20.0), plots=False)
     print(f"\nhelix on PX4: RMS {m['rms_position_error_m']:.3f} m, max "
           f"{m['max_position_error_m']:.3f} m, lag {m['tracking_lag_s']:.3f} s")
-    assert m['rms_position_error_m'] < 0.25, m
+    assert m['rms_position_error_m'] < 0.15, m
 
 
 def test_px4_square_through_our_bridge_and_through_px4s_own_controller(px4, tmp_path):

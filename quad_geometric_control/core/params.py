@@ -166,8 +166,9 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
            min=0.0),
         _S('takeoff.horizon_s', 30.0, 'trajectory.start takeoff: how much of an endless plan '
            'is checked for ground clearance', 's', min=1e-3),
-        _S('takeoff.join_s', 3.0, 'trajectory.start takeoff: duration of the segment that '
-           'joins the plan from rest at its start', 's', min=1e-3),
+        _S('takeoff.join_s', 3.0, "trajectory.start takeoff: the plan's clock speeds up from "
+           'rest to full rate over this long (the plan then runs half of it behind)', 's',
+           min=1e-3),
         _S('takeoff.climb_speed', 0.0, 'trajectory.start takeoff: speed limit of the climb '
            'to the plan start (0: v_max)', 'm/s', min=0.0),
         _S('takeoff.climb_accel', 0.0, 'trajectory.start takeoff: acceleration limit of the '

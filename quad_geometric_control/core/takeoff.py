@@ -11,10 +11,17 @@ reference that jumps there. :class:`TakeoffJoin` is the plan guidance flies inst
    plan as hard as the helix needs limits a takeoff should not use);
 3. ``settle`` — hold H until the vehicle is within ``join_position`` of it and slower
    than ``join_speed`` for ``settle_s`` (the estimate and the thrust calibration settle);
-4. ``join`` — the plan's clock starts (τ = 0 now); a septic segment from rest at H to the
-   plan's state (position, velocity, acceleration, jerk) at τ = ``join_s``, so a plan that
-   starts moving (the helix starts at 1.3 m/s) is joined without a jump;
-5. ``plan`` — the plan itself, at τ = t − t_join.
+4. ``join`` — the plan's clock starts and speeds up from rest to full rate over
+   T = ``join_s``: the reference is the plan at its own time σ(τ), τ = t − t_join, with
+   σ̇ = r(τ/T), r the septic smoothstep (r(0) = 0, r(1) = 1, r′ = r″ = r‴ = 0 at both
+   ends). Its derivatives follow by the chain rule (Faà di Bruno, to the snap), so the
+   reference leaves H at rest (velocity to snap zero) and is the plan itself, exactly,
+   from τ = T on, where σ(T) = T/2. A plan that starts moving (the helix starts at
+   1.3 m/s, 5.9 m/s² round its circle) is joined as a slow helix whose speed and
+   acceleration grow smoothly to the plan's (σ̇ v, σ̇² a + σ̈ v), over ~1.5 of its
+   periods for T = 3 s, rather than by a segment that has to reach the plan's full
+   acceleration and jerk at its end;
+5. ``plan`` — the plan itself, at σ = t − t_join − T/2.
 
 A plan whose points over its first ``horizon_s`` (or to its end) come below
 ``min_height`` above the ground point is shifted up by the difference, with
@@ -31,7 +38,7 @@ import numpy as np
 
 from .types import FlatOutput
 
-__all__ = ['Septic', 'TakeoffJoin']
+__all__ = ['ClockRamp', 'Septic', 'TakeoffJoin']
 
 
 class Septic:
@@ -71,6 +78,57 @@ class Septic:
         v = max(np.linalg.norm(self.derivs(t, 2)[1]) for t in ts)
         a = max(np.linalg.norm(self.derivs(t, 2)[2]) for t in ts)
         return float(v), float(a)
+
+
+def _smoothstep7(u: float):
+    """r(u) = 35u⁴ − 84u⁵ + 70u⁶ − 20u⁷ on [0, 1] (clamped), with r′, r″, r‴ and its
+    integral R(u) = 7u⁵ − 14u⁶ + 10u⁷ − 2.5u⁸ (R(1) = 1/2): (R, r, r′, r″, r‴)."""
+    u = min(max(float(u), 0.0), 1.0)
+    u2, u3 = u * u, u * u * u
+    return (u2 * u3 * (7.0 - 14.0 * u + 10.0 * u2 - 2.5 * u3),
+            u2 * u2 * (35.0 - 84.0 * u + 70.0 * u2 - 20.0 * u3),
+            u3 * (140.0 - 420.0 * u + 420.0 * u2 - 140.0 * u3),
+            u2 * (420.0 - 1680.0 * u + 2100.0 * u2 - 840.0 * u3),
+            u * (840.0 - 5040.0 * u + 8400.0 * u2 - 4200.0 * u3))
+
+
+class ClockRamp:
+    """The plan flown on a clock that speeds up from rest: σ(τ) = T R(τ/T) for τ ≤ T,
+    σ = τ − T/2 beyond (see the module docstring, phase ``join``)."""
+
+    def __init__(self, T: float, plan):
+        if not (math.isfinite(T) and T > 0.0):
+            raise ValueError(f'join duration must be finite and > 0 s, got {T!r}')
+        self.T, self.plan = float(T), plan
+
+    def sigma(self, tau: float) -> float:
+        tau = max(float(tau), 0.0)
+        return self.T * _smoothstep7(tau / self.T)[0] if tau < self.T else tau - 0.5 * self.T
+
+    def sample(self, tau: float):
+        """(b, v, a, j, s, yaw, yaw_rate, yaw_acc) of the plan at σ(τ), differentiated in τ."""
+        tau = max(float(tau), 0.0)
+        T = self.T
+        R, d1, r1, r2, r3 = _smoothstep7(tau / T)
+        sig = T * R if tau < T else tau - 0.5 * T
+        if tau >= T:
+            d1, r1, r2, r3 = 1.0, 0.0, 0.0, 0.0
+        d2, d3, d4 = r1 / T, r2 / (T * T), r3 / (T * T * T)     # σ̈, σ⃛, σ⁽⁴⁾
+        p = self.plan(sig)
+        x1, x2, x3, x4 = p.v, p.a, p.j, p.s
+        v = d1 * x1
+        a = d2 * x1 + d1 * d1 * x2
+        j = d3 * x1 + 3.0 * d1 * d2 * x2 + d1 ** 3 * x3
+        s = (d4 * x1 + (4.0 * d1 * d3 + 3.0 * d2 * d2) * x2 + 6.0 * d1 * d1 * d2 * x3
+             + d1 ** 4 * x4)
+        yaw_rate = d1 * p.yaw_rate
+        yaw_acc = d2 * p.yaw_rate + d1 * d1 * p.yaw_acc
+        return p.b, v, a, j, s, p.yaw, yaw_rate, yaw_acc
+
+    def max_speed_accel(self, samples: int = 200) -> tuple[float, float]:
+        got = [self.sample(t) for t in np.linspace(0.0, self.T, samples)]
+        return (float(max(np.linalg.norm(g[1]) for g in got)),
+                float(max(np.linalg.norm(g[2]) for g in got)))
 
 
 def _rest_to_rest_time(distance: float, v_max: float, a_max: float) -> float:
@@ -127,7 +185,7 @@ class TakeoffJoin:
         self.t_join: float | None = None
         self._climb: Septic | None = None
         self._t_climb = 0.0
-        self._join: Septic | None = None
+        self._join: ClockRamp | None = None
         self._near_since: float | None = None
         self.events: list[tuple[float, str]] = []
 
@@ -187,20 +245,19 @@ class TakeoffJoin:
         return self.phase
 
     def _start_join(self, t: float) -> None:
-        z3 = np.zeros(3)
         T = self.join_s
         for _ in range(8):
-            end = self._plan(T)
-            seg = Septic(T, (self.start_point, z3, z3, z3), (end.b, end.v, end.a, end.j))
-            vm, am = seg.max_speed_accel()
+            ramp = ClockRamp(T, self._plan)
+            vm, am = ramp.max_speed_accel()
             if vm <= 1.05 * self.v_max and am <= 1.05 * self.a_max:
                 break
             T *= 1.5
-        self._join, self.t_join = seg, t
+        self._join, self.t_join = ramp, t
         self.t_start = t
         if math.isfinite(self.plan.t_end):
-            self.t_end = t + self.plan.t_end
-        self._to('join', t, f"plan clock started at t = {t:.3f} s; joining it in {T:.1f} s")
+            self.t_end = t + 0.5 * T + self.plan.t_end
+        self._to('join', t, f"plan clock started at t = {t:.3f} s; joining it in {T:.1f} s "
+                            f"(its clock speeds up to full rate, {0.5 * T:.1f} s behind)")
 
     def _to(self, phase: str, t: float, why: str) -> None:
         self.phase = phase
@@ -220,15 +277,9 @@ class TakeoffJoin:
                                   yaw=self._plan(0.0).yaw)
             b, v, a, j, s = self._climb.derivs(t - self._t_climb)
             return FlatOutput(t=t, b=b, v=v, a=a, j=j, s=s, yaw=self._plan(0.0).yaw)
-        tau = t - self.t_join
-        if self.phase == 'join' and tau < self._join.T:
-            b, v, a, j, s = self._join.derivs(tau)
-            ref = self._plan(tau)
-            return FlatOutput(t=t, b=b, v=v, a=a, j=j, s=s, yaw=ref.yaw,
-                              yaw_rate=ref.yaw_rate, yaw_acc=ref.yaw_acc)
-        ref = self._plan(tau)
-        return FlatOutput(t=t, b=ref.b, v=ref.v, a=ref.a, j=ref.j, s=ref.s, yaw=ref.yaw,
-                          yaw_rate=ref.yaw_rate, yaw_acc=ref.yaw_acc)
+        b, v, a, j, s, yaw, yaw_rate, yaw_acc = self._join.sample(t - self.t_join)
+        return FlatOutput(t=t, b=b, v=v, a=a, j=j, s=s, yaw=yaw, yaw_rate=yaw_rate,
+                          yaw_acc=yaw_acc)
 
     def sample_many(self, ts) -> dict:
         refs = [self.sample(t) for t in ts]
