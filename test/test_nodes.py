@@ -353,7 +353,7 @@ def test_simulator_publishes_odometry_in_the_world_frame_and_its_tf(ctx, capfd, 
             why = ('tf2_msgs is not importable' if publish_tf else 'publish_tf is false')
             lines = [ln for ln in err.splitlines() if 'TF off' in ln]
             assert len(lines) == 1 and why in lines[0] and '[INFO]' in lines[0], err
-            assert node.k == 1                              # it stepped all the same
+            assert node.run.k == 1                          # it stepped all the same
     finally:
         h.close()
 
