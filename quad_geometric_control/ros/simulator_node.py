@@ -92,8 +92,10 @@ class SimulatorNode(QgcNode):
         self.run.end()
         for w in self._watches:
             w.stop()                # no more commands are expected
-        log = self.get_logger()
-        (log.info if self.run.diverged is None else log.error)(self.run.end_line())
+        if self.run.diverged is None:
+            self.get_logger().info(self.run.end_line())
+        else:
+            self.get_logger().error(self.run.end_line())
         self.write_stats()
         if self._sm['exit_at_end']:
             # Exiting at once would drop samples still being (re)sent to slow reliable
