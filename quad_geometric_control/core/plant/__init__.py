@@ -10,8 +10,8 @@ lgvi           ``LGVI``: eq. (45), implicit Newton or the paper's explicit F_k; 
                step and the fleet's structure-of-arrays kernel side by side.
 disturbances   wind, gusts, disturbance torque, model error, odometry noise and delay.
 
-Users: core/closed_loop.py (offline), core/fleet.py (fleet), ros/simulator_node.py,
-sim/vehicle_endpoint.py (the PX4-like test vehicle).
+Users: core/closed_loop.py (offline), core/fleet.py (fleet), core/sim_loop.py (the
+simulator node's), sim/vehicle_endpoint.py (the PX4-like test vehicle).
 """
 from .vehicle import ACTUATORS, BatchPlant, Plant
 

@@ -1,9 +1,9 @@
 """The one vehicle model: actuators → wrench → disturbances → LGVI (eq. 45) → measurement.
 
 Every plant of the project is this code: the offline loop (``core/closed_loop.py``), the
-simulator node (``ros/simulator_node.py``) and the PX4-like test vehicle
-(``sim/vehicle_endpoint.py``) step a :class:`Plant`; the batch fleet (``core/fleet.py``)
-steps its batched twin :class:`BatchPlant`, block by block. "Lockstep equals offline"
+simulator node (``ros/simulator_node.py``, through ``core/sim_loop.py``) and the PX4-like
+test vehicle (``sim/vehicle_endpoint.py``) step a :class:`Plant`; the batch fleet
+(``core/fleet.py``) steps its batched twin :class:`BatchPlant`, block by block. "Lockstep equals offline"
 holds because it is the same code.
 
 One step, from t_k = k h to t_{k+1}:
