@@ -247,48 +247,6 @@ def test_attitude_lead_carries_the_target_ahead_along_its_own_rotation():
     np.testing.assert_array_equal(rates, setpoint_of_target(tgt, R, 'body_rates', gains)[1])
 
 
-def test_rate_lead_evaluates_the_kinematic_stage_ahead_on_both_sides():
-    """``rate_lead_s`` δ (body-rates mode): Ω = Q⁺ᵀΩ_d⁺ − κ z_K(Q⁺) with Q⁺ = R_d⁺ᵀR⁺,
-    R⁺ = R exp(δ Ω̂), R_d⁺ = R_d exp((δ Ω_d + ½ δ² Ω̇_d)^), Ω_d⁺ = Ω_d + δ Ω̇_d.
-    * A body on its target, turning with it at a constant rate (R = R_d, Ω = Ω_d,
-      Ω̇_d = 0), is asked for Ω_d with or without the lead: the lead adds no error.
-    * A body turning with its target but behind it by a constant rotation keeps the same
-      Q, hence the same command: the feedback part sees the error, not the lead.
-    * δ = 0, or no measured rate, is the command of now; attitude mode ignores δ."""
-    from quad_geometric_control.core.laws.attitude import AttitudeGains
-    from quad_geometric_control.core.so3 import exp_so3
-    from quad_geometric_control.core.types import AttitudeTarget
-    from quad_geometric_control.mavlink.bridge import setpoint_of_target
-    gains = AttitudeGains(K=(1.2, 1.1, 1.0), kappa=2.0, p=1.1)
-    R_d0 = exp_so3(np.array([0.3, -0.2, 0.5]))
-    W = np.array([0.4, -1.1, 0.7])
-    on = AttitudeTarget(R_d=R_d0, Omega_d=W, dOmega_d=np.zeros(3),
-                        phi_c=np.array([1.0, -2.0, 40.0]), f=0.0, t=0.0)
-    kind, rates, _ = setpoint_of_target(on, R_d0, 'body_rates', gains, Omega=W,
-                                        rate_lead_s=0.1)
-    assert kind == 'body_rates'
-    # Q⁺ = exp(−δW) exp(δW) = I to round-off: Ω = Ω_d (z_K(I) = 0)
-    np.testing.assert_allclose(rates, W, atol=1e-13)
-    # behind by E (R = R_d E, both turning at W about the body axes: R exp(δW) = R_d
-    # exp(δW) E only if E commutes with exp(δW): take E about W's axis)
-    E = exp_so3(0.2 * W / np.linalg.norm(W))
-    now = setpoint_of_target(on, R_d0 @ E, 'body_rates', gains)[1]
-    led = setpoint_of_target(on, R_d0 @ E, 'body_rates', gains, Omega=W, rate_lead_s=0.1)[1]
-    np.testing.assert_allclose(led, now, atol=1e-13)
-    # a target speeding up (Ω̇_d ≠ 0): the led command asks for the rate of δ from now
-    acc = AttitudeTarget(R_d=R_d0, Omega_d=W, dOmega_d=np.array([2.0, 0.0, -1.0]),
-                         phi_c=on.phi_c, f=0.0, t=0.0)
-    led = setpoint_of_target(acc, R_d0, 'body_rates', gains, Omega=W, rate_lead_s=0.1)[1]
-    plain = setpoint_of_target(acc, R_d0, 'body_rates', gains)[1]
-    assert np.linalg.norm(led - plain) > 0.1
-    R = exp_so3(np.array([0.1, 0.0, 0.2]))
-    for kw in (dict(Omega=W, rate_lead_s=0.0), dict(Omega=None, rate_lead_s=0.1)):
-        np.testing.assert_array_equal(setpoint_of_target(acc, R, 'body_rates', gains, **kw)[1],
-                                      setpoint_of_target(acc, R, 'body_rates', gains)[1])
-    np.testing.assert_array_equal(
-        setpoint_of_target(acc, R, 'attitude', gains, Omega=W, rate_lead_s=0.1)[1], R_d0)
-
-
 def _fly_circle_through_the_inner_loop(lead_s: float, T: float = 12.0):
     """RMS and max ‖b − b_d‖ over the last 4 s of a 1 m circle at 1.5 rad/s: eq. (17)–(21)
     at 50 Hz (the bridge's setpoint rate) → ``setpoint_of_target`` (attitude mode, lead

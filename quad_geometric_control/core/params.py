@@ -362,10 +362,6 @@ SCHEMA: dict[str, tuple[ParamSpec, ...]] = {
         _S('attitude_lead_s', 0.0, 'attitude mode: send R_d carried this far ahead along the '
            "target's Omega_d, dOmega_d: compensates the autopilot's attitude-loop lag (PX4 "
            'SIH: ~0.15 s); 0 = the target as computed', 's', True, 0.0, 0.5),
-        _S('rate_lead_s', 0.0, "body_rates mode: evaluate the kinematic stage this far "
-           'ahead, the attitude carried along its measured rate and the target along its '
-           "Omega_d, dOmega_d: compensates the autopilot's rate-loop lag; 0 = now", 's',
-           True, 0.0, 0.5),
         _S('velocity_filter_max_accel', 8.0, 'velocity_filter_hz: learn only while the '
            "estimate's acceleration (low-passed 0.2 s) is below this", 'm/s^2', True, 1e-3),
     ),

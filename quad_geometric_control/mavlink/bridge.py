@@ -78,7 +78,6 @@ class BridgeConfig:
     odom_clock: str
     velocity_filter_hz: float = 0.0
     attitude_lead_s: float = 0.0
-    rate_lead_s: float = 0.0
     velocity_filter_max_accel: float = 8.0
     gcs_heartbeat: bool = True
 
@@ -111,13 +110,12 @@ class BridgeConfig:
                    hover_thrust_estimate=v['hover_thrust_estimate'],
                    wait_for_health=v['wait_for_health'], settle_s=v['settle_s'],
                    odom_clock=v['odom_clock'], velocity_filter_hz=v['velocity_filter_hz'],
-                   attitude_lead_s=v['attitude_lead_s'], rate_lead_s=v['rate_lead_s'],
+                   attitude_lead_s=v['attitude_lead_s'],
                    velocity_filter_max_accel=v['velocity_filter_max_accel'],
                    gcs_heartbeat=v['gcs_heartbeat'])
 
 
-def setpoint_of_target(target, R, mode: str, gains: AttitudeGains, lead_s: float = 0.0,
-                       Omega=None, rate_lead_s: float = 0.0):
+def setpoint_of_target(target, R, mode: str, gains: AttitudeGains, lead_s: float = 0.0):
     """What PX4 gets for an attitude target and the latest attitude R (NED/FRD):
     ('attitude', R_d, f) or ('body_rates', Ω, f), f = e3ᵀRᵀφ̄_c (eq. 18, unclamped) and
     Ω = QᵀΩ_d − κ z_K(Q), Q = R_dᵀR (the kinematic stage of eq. 32).
@@ -126,14 +124,8 @@ def setpoint_of_target(target, R, mode: str, gains: AttitudeGains, lead_s: float
     carried τ ahead along the target's own derivatives, R_d exp((τ Ω_d + ½ τ² Ω̇_d)^), the
     attitude it asks for τ from now. PX4's attitude and rate loops (with SIH's 50 ms
     motors) follow a thrust axis ~0.15 s late; leading by that lag puts the thrust where
-    eq. (17) wants it now.
-
-    ``rate_lead_s`` δ > 0 (our addition; body-rates mode only, needs the measured body
-    rate ``Omega``): the kinematic stage is evaluated δ ahead on both sides — the attitude
-    carried along its measured rate, R exp(δ Ω̂), the target along its derivatives as
-    above, Ω_d + δ Ω̇_d — so the rate PX4 is asked for is the one eq. (32)'s kinematic stage
-    wants when PX4's rate loop has followed it. A body that tracks its target exactly
-    (R = R_d, Ω = Ω_d, Ω̇_d = 0) gets the same command with or without the lead."""
+    eq. (17) wants it now. Body rates are computed from the attitude measured now and
+    carry Ω_d themselves: no lead there."""
     f = thrust_magnitude(target.phi_c, R, 0.0, math.inf)
     if mode == 'attitude':
         R_d = target.R_d
@@ -141,14 +133,8 @@ def setpoint_of_target(target, R, mode: str, gains: AttitudeGains, lead_s: float
             R_d = R_d @ exp_so3(lead_s * np.asarray(target.Omega_d, float)
                                 + (0.5 * lead_s * lead_s) * np.asarray(target.dOmega_d, float))
         return 'attitude', R_d, f
-    R_d, Omega_d = target.R_d, np.asarray(target.Omega_d, float)
-    if rate_lead_s > 0.0 and Omega is not None:
-        d, dOmega_d = rate_lead_s, np.asarray(target.dOmega_d, float)
-        R = R @ exp_so3(d * np.asarray(Omega, float))
-        R_d = R_d @ exp_so3(d * Omega_d + (0.5 * d * d) * dOmega_d)
-        Omega_d = Omega_d + d * dOmega_d
-    Q = R_d.T @ R
-    return 'body_rates', kinematic_rate_command(Q, Omega_d, gains), f
+    Q = target.R_d.T @ R
+    return 'body_rates', kinematic_rate_command(Q, np.asarray(target.Omega_d, float), gains), f
 
 
 class SocketWatcher:
@@ -464,10 +450,8 @@ class BridgeRun:
         age, why = self._admit(target, stamp_ns, now_ns)
         if age is None:
             return why
-        state = self.link.latest.state
-        kind, value, f = setpoint_of_target(target, state.R, self.config.mode,
-                                            self.config.gains, self.config.attitude_lead_s,
-                                            state.Omega, self.config.rate_lead_s)
+        kind, value, f = setpoint_of_target(target, self.link.latest.state.R, self.config.mode,
+                                            self.config.gains, self.config.attitude_lead_s)
         now = time.monotonic()
         born = now - max(age, 0.0)      # the setpoint's age counts from its stamp
         (self.ctl.set_attitude if kind == 'attitude' else self.ctl.set_body_rates)(value, f, born)
