@@ -115,6 +115,20 @@ def test_motor_lag_sweep_row_and_table():
     assert '| a | tilted 30° | 1.10×, 0.5°, 0.0001 m | **fail** 1.10×, 3°, 0.0001 m |' in table
 
 
+@pytest.mark.parametrize('tilt', [30.0, 60.0])
+def test_the_lag_gain_set_meets_the_requirement_with_a_50_ms_motor_lag(tilt):
+    """config/waypoint_flight_lag.yaml with τ_m = 50 ms (the sweep's hardest column) from the
+    56 starts tilted 30° and 60°: no divergence, peak ≤ 1.5 × the initial 1 m, Φ < 1° from
+    3 s on (docs/plant.md: 1.09× / 0.044° and 1.35× / 0.54°). The runs are deterministic to
+    round-off (one batch, fixed starts); the margins to the requirement (0.15× and 0.46° at
+    60°) are orders above what a CPU's or numpy's round-off moves a converging run."""
+    sc = motor_lag.lag_scenario('waypoint_flight_lag.yaml', 0.05)
+    row = motor_lag.fly(sc, motor_lag.start_states(sc, tilt))
+    row['pass'] = motor_lag.passes(row)
+    assert row['pass'], row
+    assert row['final_m'] < 1e-3, row
+
+
 # ------------------------------------------------------------------ flip reach (120° starts)
 @pytest.mark.slow
 def test_a_flip_from_120_deg_within_the_bound_exists():

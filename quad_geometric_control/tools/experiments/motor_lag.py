@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 #: gain sets swept (package config/ names)
-CONFIGS = ('helix_tuned.yaml', 'waypoint_flight.yaml')
+CONFIGS = ('helix_tuned.yaml', 'waypoint_flight.yaml', 'waypoint_flight_lag.yaml')
 #: motor time constants, s
 TAUS_S = (0.0, 0.02, 0.05)
 #: start tilts, deg
