@@ -227,8 +227,10 @@ def main(argv=None) -> int:
                     help='guidance, position_control and the bridge in one process '
                          '(qgc-bringup --compose): the telemetry-to-setpoint latency without '
                          'process hops')
-    ap.add_argument('--duration', type=float, default=30.0,
-                    help='seconds of OFFBOARD flight per run (takeoff, hover, plan) [s]')
+    ap.add_argument('--duration', type=float, default=50.0,
+                    help='seconds of OFFBOARD flight per run (takeoff, settle, hover, plan; '
+                         "on SIH PX4's own controller once took 22 s to settle within 0.15 m "
+                         'and 0.2 m/s of the hover point) [s]')
     ap.add_argument('--start-timeout', type=float, default=90.0,
                     help='give up on a run not on its hover plan after this long [s]')
     ap.add_argument('--domain-id', type=int, default=int(os.environ.get('ROS_DOMAIN_ID', '0')))
