@@ -359,7 +359,9 @@ class LGVI:
             raise ValueError(f'newton_max_iter must be an integer >= 1, got {newton_max_iter!r}')
         self.newton_max_iter = int(newton_max_iter)
         J = self.J
-        self._j = (J[0, 0], J[0, 1], J[0, 2], J[1, 1], J[1, 2], J[2, 2])
+        # Python floats: the scalar kernels' arithmetic on numpy scalars costs ~5x more
+        # (the same IEEE operations, so the same bits)
+        self._j = tuple(float(J[i, j]) for i, j in ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)))
         self._2j = tuple(2.0 * x for x in self._j)
         self._ldl = _ldl_constants(J)
         # (3, 1) column of a diagonal J for the batch kernel, None otherwise
