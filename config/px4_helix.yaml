@@ -15,6 +15,7 @@
       rotor_speed_min: 100.0
       rotor_speed_max: 1000.0
       linear_drag: 4.34      # PX4 SIH: SIH_KDV 1 N s/m on 1 kg = 1/s on the model mass (px4_waypoints.yaml)
+      motor_time_constant: 0.05  # PX4 SIH's SIH_T_TAU (the default, written out): the lag of the vehicle this is for
 
 /**/guidance:
   ros__parameters:

@@ -128,7 +128,8 @@ def test_takeoff_starts_at_the_first_odometry_and_holds_paths_until_done(runs):
     lines, t0 = run.odometry(5_000_000_000, ground)
     assert t0 is None and run.takeoff is not None
     assert run.guidance.trajectory is run.takeoff and run.taking_off
-    assert all(text.startswith('takeoff: ') for _, text in lines)
+    # the hover point is min_height above the ground point: no shift, nothing to say
+    assert lines == []
     # the takeoff holds the vehicle's first position until the bridge says it follows
     np.testing.assert_allclose(run.reference(5_010_000_000)[0].b, ground.b, atol=1e-12)
     run.reference(5_020_000_000)
@@ -136,3 +137,12 @@ def test_takeoff_starts_at_the_first_odometry_and_holds_paths_until_done(runs):
     assert run.path(path, 2, None) == [('info', 'waypoints (2 poses) held until the '
                                                 'takeoff is done')]
     assert run.take_pending() is None and run.pending is path
+    # the bridge says the vehicle follows: climb, settle, join, on the plan, then the Path
+    run.vehicle_active = True
+    said, t_ns = [], 5_030_000_000
+    while run.taking_off and t_ns < 60_000_000_000:
+        said += run.odometry(t_ns, _at_rest(run.reference(t_ns)[0].b))[0]
+        t_ns += 10_000_000
+    assert [text.split(':')[1].strip() for _, text in said] == \
+        ['climb', 'settle', 'join', 'plan'], said
+    assert run.take_pending() is path and run.pending is None

@@ -138,6 +138,8 @@ def test_px4_flies_the_paper_helix_from_the_ground(px4, tmp_path):
                     window=(t_plan + join, t_plan + 0.5 * join + 20.0), plots=False)
     print(f"\nhelix on PX4: RMS {m['rms_position_error_m']:.3f} m, max "
           f"{m['max_position_error_m']:.3f} m, lag {m['tracking_lag_s']:.3f} s")
+    # the bag covers the window (analyze_bag cuts a window to the stamps it has)
+    assert m['T_s'] >= 0.95 * (20.0 - 0.5 * join), m
     assert m['rms_position_error_m'] < 0.15, m
 
 

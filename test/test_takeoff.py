@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from quad_geometric_control.core.takeoff import ClockRamp, TakeoffJoin
+from quad_geometric_control.core.takeoff import ClockRamp, TakeoffJoin, _smoothstep7
 from quad_geometric_control.core.trajectory import trajectory_from_config
 
 # the paper's helix (radii 0.4 / 0.6 m, π rad/s, climbing 0.4 m/s), 20 s
@@ -37,7 +37,13 @@ def test_clock_ramp_starts_at_rest_and_is_the_plan_shifted_by_half_its_duration_
     assert np.array_equal(b, plan.sample(0.0).b)
     for d in (v, a, j, s):                  # σ̇ = σ̈ = σ⃛ = σ⁽⁴⁾ = 0 at τ = 0: exactly zero
         assert np.all(d == 0.0)
-    assert ramp.sigma(3.0) == pytest.approx(1.5, abs=1e-15)   # T R(1) = T/2
+    assert _smoothstep7(1.0) == (0.5, 1.0, 0.0, 0.0, 0.0)   # R(1) = 1/2, r(1) = 1 exactly
+    # no jump at τ = T: across 2e-9 s each of b .. s moves by at most its next derivative
+    # (the crackle < 3e3 m/s⁵ bounds them all: test below) times 2e-9 s, plus rounding;
+    # a position R(1) ≠ 1/2 would jump by |v| |T R(1) − T/2| ≫ 1e-5 m
+    before, after = ramp.sample(3.0 - 1e-9), ramp.sample(3.0 + 1e-9)
+    for x, y in zip(before[:5], after[:5]):
+        assert np.max(np.abs(x - y)) < 1e-5
     for tau in (3.0, 3.7, 11.25):           # σ̇ = 1, higher derivatives 0: the plan itself
         ref = plan.sample(tau - 1.5)
         got = ramp.sample(tau)
@@ -103,3 +109,30 @@ def test_join_is_lengthened_until_within_the_limits():
     v, a = tj._join.max_speed_accel()
     assert a <= 1.05 * 5.7 and v <= 1.05 * 3.0
     assert 'joining it in' in tj.events[2][1]
+
+
+def test_a_plan_beyond_the_limits_is_joined_over_the_longest_ramp_with_a_warning():
+    """The helix needs 5.9 m/s² round its circle on its own: with a_max 3 no ramp brings
+    it within 1.05 × a_max. The join is 8 lengthenings long (0.5 · 1.5⁸ = 12.8 s), the log
+    line and the plan's end say the ramp flown, and a warning says why."""
+    tj = TakeoffJoin(_helix(), v_max=3.0, a_max=3.0, join_s=0.5)
+    _fly(tj)
+    T = 0.5 * 1.5 ** 8
+    assert tj._join.T == pytest.approx(T, rel=1e-12)
+    assert f'joining it in {T:.1f} s' in tj.events[2][1]
+    assert len(tj.warnings) == 1 and 'exceeds the limits on its own' in tj.warnings[0]
+    assert tj.t_end == pytest.approx(tj.t_join + 0.5 * T + 20.0, abs=1e-12)
+
+
+def test_a_plan_that_ends_inside_the_ramp_ends_where_its_clock_reads_its_end():
+    """A 20 s helix joined over a 100 s ramp reaches σ = 20 s well before the ramp ends
+    (σ(T) = T/2 = 50 s): t_end is where the ramped clock reads 20 s (τ ≈ 69.0 s), not
+    T/2 + 20 s = 70 s."""
+    ramp = ClockRamp(100.0, _helix().sample)
+    tau = ramp.tau_of(20.0)
+    assert 0.0 < tau < 69.5 and ramp.sigma(tau) == pytest.approx(20.0, abs=1e-9)
+    assert ramp.tau_of(60.0) == 110.0                   # beyond the ramp: σ + T/2
+    tj = TakeoffJoin(_helix(), v_max=3.0, a_max=7.0, join_s=100.0)
+    _fly(tj)
+    assert tj._join.T == 100.0
+    assert tj.t_end == pytest.approx(tj.t_join + tau, abs=1e-9)

@@ -72,6 +72,7 @@ class GuidanceRun:
         self.last_t_ns: int | None = None   # the newest stamp a reference was computed for
         self.pending = None             # a Path (opaque) held for a time to plan from
         self._events_logged = 0
+        self._warnings_logged = 0
 
     @property
     def takeoff_mode(self) -> bool:
@@ -135,6 +136,9 @@ class GuidanceRun:
             lines += [('info', f'takeoff: {what}')
                       for _, what in self.takeoff.events[self._events_logged:]]
             self._events_logged = len(self.takeoff.events)
+            lines += [('warning', f'takeoff: {what}')
+                      for what in self.takeoff.warnings[self._warnings_logged:]]
+            self._warnings_logged = len(self.takeoff.warnings)
         return lines
 
     def path(self, path, n: int, read: Callable[[], tuple]) -> Lines:

@@ -125,8 +125,25 @@ class ClockRamp:
         yaw_acc = d2 * p.yaw_rate + d1 * d1 * p.yaw_acc
         return p.b, v, a, j, s, p.yaw, yaw_rate, yaw_acc
 
-    def max_speed_accel(self, samples: int = 200) -> tuple[float, float]:
-        got = [self.sample(t) for t in np.linspace(0.0, self.T, samples)]
+    def tau_of(self, sigma: float) -> float:
+        """τ at which the ramped clock reads ``sigma`` (σ is increasing: σ̇ = r ≥ 0)."""
+        sigma = max(float(sigma), 0.0)
+        if sigma >= 0.5 * self.T:
+            return sigma + 0.5 * self.T
+        lo, hi = 0.0, self.T
+        for _ in range(60):                      # bisection to below 1e-15 T
+            mid = 0.5 * (lo + hi)
+            if self.sigma(mid) < sigma:
+                lo = mid
+            else:
+                hi = mid
+        return 0.5 * (lo + hi)
+
+    def max_speed_accel(self, samples: int | None = None) -> tuple[float, float]:
+        """Peak speed and acceleration over the ramp, sampled every 0.05 s at least (a
+        lengthened ramp spans many periods of a fast plan)."""
+        n = samples if samples is not None else max(200, math.ceil(20.0 * self.T) + 1)
+        got = [self.sample(t) for t in np.linspace(0.0, self.T, n)]
         return (float(max(np.linalg.norm(g[1]) for g in got)),
                 float(max(np.linalg.norm(g[2]) for g in got)))
 
@@ -149,7 +166,9 @@ class TakeoffJoin:
     min_height : the plan's lowest point over ``horizon_s`` stays this far above the
         ground point, m.
     horizon_s : how much of an endless plan is checked for ground clearance, s.
-    join_s : duration of the join segment, s (lengthened until within the limits).
+    join_s : duration T of the clock ramp, s (lengthened by 1.5× up to 8 times until the
+        ramp stays within 1.05 × v_max, a_max; a plan that exceeds them on its own is
+        joined over the longest, with a warning in :attr:`warnings`).
     join_position, join_speed, settle_s : the vehicle is "at the start" within these, for
         this long (m, m/s, s).
     """
@@ -188,6 +207,7 @@ class TakeoffJoin:
         self._join: ClockRamp | None = None
         self._near_since: float | None = None
         self.events: list[tuple[float, str]] = []
+        self.warnings: list[str] = []
 
     # ------------------------------------------------------------------ the plan
     def _plan(self, tau: float) -> FlatOutput:
@@ -246,16 +266,21 @@ class TakeoffJoin:
 
     def _start_join(self, t: float) -> None:
         T = self.join_s
-        for _ in range(8):
+        for attempt in range(9):
             ramp = ClockRamp(T, self._plan)
             vm, am = ramp.max_speed_accel()
-            if vm <= 1.05 * self.v_max and am <= 1.05 * self.a_max:
+            within = vm <= 1.05 * self.v_max and am <= 1.05 * self.a_max
+            if within or attempt == 8:
                 break
             T *= 1.5
+        if not within:
+            self.warnings.append(
+                f'the plan exceeds the limits on its own: joining over {T:.1f} s still asks '
+                f'{vm:.2f} m/s, {am:.2f} m/s^2 (v_max {self.v_max:g}, a_max {self.a_max:g})')
         self._join, self.t_join = ramp, t
         self.t_start = t
-        if math.isfinite(self.plan.t_end):
-            self.t_end = t + 0.5 * T + self.plan.t_end
+        if math.isfinite(self.plan.t_end):      # the plan's end may come inside the ramp
+            self.t_end = t + ramp.tau_of(self.plan.t_end)
         self._to('join', t, f"plan clock started at t = {t:.3f} s; joining it in {T:.1f} s "
                             f"(its clock speeds up to full rate, {0.5 * T:.1f} s behind)")
 
