@@ -50,8 +50,8 @@ class Probe:
         self.odom: dict[int, object] = {}
         self.ref: dict[int, object] = {}
         self.node.create_subscription(Odometry, 'odom', self._on_odom, qos.OBSERVER)
-        self.node.create_subscription(MultiDOFJointTrajectory, 'reference', self._on_ref,
-                                      qos.OBSERVER)
+        self.ref_sub = self.node.create_subscription(MultiDOFJointTrajectory, 'reference',
+                                                     self._on_ref, qos.OBSERVER)
         self.node.create_subscription(cv.Path, 'planned_path', lambda m: self.frames[
             'planned_path'].add(m.header.frame_id), qos.LATCHED)
         self.pub_wp = self.node.create_publisher(cv.Path, 'waypoints', qos.LATCHED)
@@ -70,6 +70,17 @@ class Probe:
     def spin_until(self, pred, timeout_s):
         return spin_until(self.ex, pred, timeout_s)
 
+    def wait_matched(self, timeout_s: float = 60.0) -> None:
+        """Spin until guidance's reference writer and waypoints reader are matched with the
+        probe's own endpoints (call it before the simulator starts). The simulator's start
+        gate counts the probe's readers in the simulator's view of the graph only; whether
+        guidance's participant has found the probe's is a separate, pairwise discovery."""
+        ok = self.spin_until(lambda: self.ref_sub.get_publisher_count() >= 1
+                             and self.pub_wp.get_subscription_count() >= 1, timeout_s)
+        assert ok, (f'guidance not matched with the probe in {timeout_s:g} s: reference '
+                    f'writers {self.ref_sub.get_publisher_count()}, waypoints readers '
+                    f'{self.pub_wp.get_subscription_count()}')
+
     def close(self):
         self.ex.shutdown()
         self.node.destroy_node()
@@ -80,7 +91,8 @@ class Probe:
 # (and position control and the probe to reference): discovery can take seconds here.
 PROBE_GATE = 'odom:4,reference:2'
 # ... and then waits this long: the writer may know the probe's reader before the reader
-# knows the writer, and samples sent in that window never reach it.
+# knows the writer, and samples sent in that window never reach it. Guidance's writer and
+# the probe's reader find each other on their own (Probe.wait_matched, before the start).
 PROBE_SETTLE_S = 2.0
 
 
@@ -122,6 +134,7 @@ def test_helix_lockstep_equals_offline(tmp_path, domain, case, composed):
     g = Graph(domain, scen, tmp_path)
     try:
         g.start_controllers(composed)
+        probe.wait_matched()
         # composed: one odom reader for the process, reference delivered inside it
         g.start('simulator', 'simulator_node', duration=duration,
                 start_gate='odom:2,reference:1' if composed else PROBE_GATE,
@@ -180,6 +193,7 @@ def test_waypoint_flight_replan_and_rejection(tmp_path, domain):
     g = Graph(domain, scen, tmp_path)
     try:
         g.start_controllers()
+        probe.wait_matched()
         g.start('simulator', 'simulator_node', duration=30.0, start_gate=PROBE_GATE,
                 start_settle_s=PROBE_SETTLE_S)
         assert probe.spin_until(lambda: probe.latest_t() >= 0.5, 60.0), g.log('simulator')
@@ -237,6 +251,7 @@ def test_stale_odometry_is_reported(tmp_path, domain):
     g = Graph(domain, scen, tmp_path)
     try:
         g.start_controllers()
+        probe.wait_matched()
         sim = g.start('simulator', 'simulator_node', duration=100.0, start_gate=PROBE_GATE,
                 start_settle_s=PROBE_SETTLE_S)
         assert probe.spin_until(lambda: probe.latest_t() >= 0.2, 60.0), g.log('simulator')

@@ -60,6 +60,7 @@ def test_hostile_paths_are_rejected_or_flown_within_the_bound(tmp_path, domain):
     far = HOVER_NED + [1.0, 0.0, 0.0]
     try:
         g.start_controllers()
+        probe.wait_matched()
         g.start('simulator', 'simulator_node', duration=25.0, start_gate=PROBE_GATE,
                 start_settle_s=PROBE_SETTLE_S)
         assert probe.spin_until(lambda: probe.latest_t() >= 0.5, 60.0), g.log('simulator')
@@ -130,6 +131,7 @@ def test_large_paths_never_stall_the_chain(tmp_path, domain):
     walk[:, 2] = np.clip(walk[:, 2], -3.0, -0.5)
     try:
         g.start_controllers()
+        probe.wait_matched()
         g.start('simulator', 'simulator_node', duration=40.0, mode='free_running',
                 start_gate=PROBE_GATE, start_settle_s=PROBE_SETTLE_S)
         assert probe.spin_until(lambda: probe.latest_t() >= 1.0, 60.0), g.log('simulator')
