@@ -129,6 +129,28 @@ def test_the_lag_gain_set_meets_the_requirement_with_a_50_ms_motor_lag(tilt):
     assert row['final_m'] < 1e-3, row
 
 
+def test_gain_search_flies_the_sets_it_reports_best_first():
+    """Two random sets from the 30° starts: each within SEARCH_SPACE, best (smallest peak)
+    first, the same sets for the same seed, and a reported row is what motor_lag.fly gives
+    for its gains (the search flies what it says)."""
+    rows = motor_lag.gain_search('waypoint_flight_lag.yaml', 0.0, 30.0, samples=2, seed=7)
+    assert len(rows) == 2 and rows[0]['peak_ratio'] <= rows[1]['peak_ratio']
+    for r in rows:
+        for name, (lo, hi, _) in motor_lag.SEARCH_SPACE.items():
+            assert lo <= r['gains'][name] <= hi
+    again = motor_lag.gain_search('waypoint_flight_lag.yaml', 0.0, 30.0, samples=2, seed=7)
+    assert [r['gains'] for r in again] == [r['gains'] for r in rows]
+    from quad_geometric_control.tools.experiments.robustness_report import case_scenario
+    from quad_geometric_control.configs import config_path
+    from quad_geometric_control.core.params import read_param_file, validated_groups
+    groups = validated_groups(read_param_file(config_path('waypoint_flight_lag.yaml')))
+    best = rows[0]
+    sc = case_scenario(groups, {'vehicle.actuators': 'rotors', 'vehicle.motor_time_constant':
+                                0.0, **motor_lag.search_overrides(best['gains'])})
+    assert sc.attitude.k_p == best['gains']['k_p']
+    assert motor_lag.fly(sc, motor_lag.start_states(sc, 30.0))['peak_ratio'] == best['peak_ratio']
+
+
 # ------------------------------------------------------------------ flip reach (120° starts)
 @pytest.mark.slow
 def test_a_flip_from_120_deg_within_the_bound_exists():

@@ -268,3 +268,20 @@ def test_report_quick_writes_the_table(tmp_path):
             0.2 * MASS * G / P_GAIN, rel=0.1)
     assert not any(r['diverged'] for r in ours.values())
     assert (tmp_path / 'rms_by_case.png').stat().st_size > 1000
+
+
+def test_gain_search_cli_writes_its_table_and_rejects_bad_arguments(tmp_path, capsys):
+    """``--motor-lag --search-tilt``: one set flown, its row in the table and the JSON;
+    ``--search-tilt`` without ``--motor-lag`` and ``--samples 0`` are usage errors."""
+    assert rr.main(['--out', str(tmp_path), '--motor-lag', '--search-tilt', '30',
+                    '--samples', '1', '--seed', '3']) == 0
+    doc = json.loads((tmp_path / 'gain_search.json').read_text())
+    assert doc['tilt_deg'] == 30.0 and doc['samples'] == 1 and len(doc['rows']) == 1
+    row = doc['rows'][0]
+    assert f"| {row['peak_ratio']:.3f} |" in (tmp_path / 'gain_search.md').read_text()
+    for bad in (['--search-tilt', '30'], ['--motor-lag', '--search-tilt', '30', '--samples', '0']):
+        with pytest.raises(SystemExit) as exc:
+            rr.main(['--out', str(tmp_path)] + bad)
+        assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert '--search-tilt goes with --motor-lag' in err and '--samples must be >= 1' in err

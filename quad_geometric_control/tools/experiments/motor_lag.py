@@ -13,6 +13,11 @@ initial value (the requirement: ≤ :data:`PEAK_RATIO_MAX` ×), max Φ for t ≥
 :data:`PHI_AFTER_S` (requirement: < :data:`PHI_MAX_DEG`), final ‖b − b_d‖, and whether a
 vehicle diverged (non-finite, or a failed LGVI solve). ``qgc-robustness --motor-lag``
 writes the table (:func:`markdown_table`) and the numbers.
+
+:func:`gain_search` (``qgc-robustness --motor-lag --search-tilt θ``) asks whether *any* gain
+set of the attitude law (eq. 32: κ, k_p, L_Ω) and the position loop (eq. 17: P, L_v) meets
+one cell: it flies :data:`SEARCH_SPACE`'s random sets (log-uniform where a range spans a
+decade or more) from that tilt's 56 starts with one τ_m, and returns them best first.
 """
 from __future__ import annotations
 
@@ -115,6 +120,58 @@ def sweep(configs=CONFIGS, taus=TAUS_S, tilts=TILTS_DEG, progress=None, cfg_dir=
     if progress is not None:
         progress(total, total, 'done')
     return rows
+
+
+#: gain_search's ranges: name -> (low, high, log-uniform?); L_Omega_xy / L_Omega_z are the
+#: roll/pitch and yaw entries of L_Ω, P and L_v are isotropic
+SEARCH_SPACE = {'kappa': (0.1, 3.0, True), 'k_p': (1.0, 60.0, True),
+                'L_Omega_xy': (0.5, 15.0, True), 'L_Omega_z': (1.0, 10.0, True),
+                'P': (5.0, 40.0, False), 'L_v': (5.0, 30.0, False)}
+
+
+def search_overrides(gains: dict) -> dict:
+    """Scenario overrides (dotted parameter names) of one :data:`SEARCH_SPACE` point."""
+    return {'kappa': gains['kappa'], 'k_p': gains['k_p'],
+            'L_Omega_diag': [gains['L_Omega_xy'], gains['L_Omega_xy'], gains['L_Omega_z']],
+            'P_diag': [gains['P']] * 3, 'L_v_diag': [gains['L_v']] * 3}
+
+
+def gain_search(config: str = 'waypoint_flight_lag.yaml', tau_m: float = 0.0,
+                tilt_deg: float = 120.0, samples: int = 100, seed: int = 1,
+                progress=None, cfg_dir=None) -> list[dict]:
+    """``samples`` random gain sets (:data:`SEARCH_SPACE`, ``numpy`` seed ``seed``) on
+    ``config``'s scenario with motor lag ``tau_m``, each flown from the ``tilt_deg`` starts:
+    rows of the gains and :func:`fly`'s metrics (plus 'pass'), best (smallest peak ratio)
+    first. A set whose run raises is a row with 'error' and an infinite peak ratio."""
+    from .robustness_report import case_scenario
+    from ...configs import config_path
+    from ...core.params import read_param_file, validated_groups
+    path = config_path(config) if cfg_dir is None else cfg_dir / config
+    groups = validated_groups(read_param_file(path))
+    rng = np.random.default_rng(seed)
+    rows = []
+    for k in range(samples):
+        gains = {}
+        for name, (lo, hi, log) in SEARCH_SPACE.items():
+            gains[name] = float(math.exp(rng.uniform(math.log(lo), math.log(hi))) if log
+                                else rng.uniform(lo, hi))
+        if progress is not None:
+            progress(k, samples, f'{config} tau {1e3 * tau_m:g} ms tilt {tilt_deg:g}')
+        row = {'config': config, 'tilt_deg': float(tilt_deg), 'tau_m_s': float(tau_m),
+               'gains': gains}
+        try:
+            sc = case_scenario(groups, {'vehicle.actuators': 'rotors',
+                                        'vehicle.motor_time_constant': float(tau_m),
+                                        **search_overrides(gains)}, name=f'search-{k}')
+            row.update(fly(sc, start_states(sc, tilt_deg)))
+            row['pass'] = passes(row)
+        except (ValueError, FloatingPointError, RuntimeError, np.linalg.LinAlgError) as exc:
+            row.update(peak_ratio=math.inf, error=f'{type(exc).__name__}: {exc}', diverged=-1)
+            row['pass'] = False
+        rows.append(row)
+    if progress is not None:
+        progress(samples, samples, 'done')
+    return sorted(rows, key=lambda r: r['peak_ratio'])
 
 
 def markdown_table(rows) -> str:

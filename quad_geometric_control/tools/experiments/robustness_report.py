@@ -270,9 +270,23 @@ def main(argv=None) -> int:
                     help='instead of the matrix: the motor-lag sweep (tools/experiments/'
                          'motor_lag.py: tuned gain sets x tau_m in {0, 20, 50} ms x starts '
                          '1 m off, tilted 30/60/120 deg) -> DIR/motor_lag.md, motor_lag.json')
+    ap.add_argument('--search-tilt', type=float, default=None, metavar='DEG',
+                    help='with --motor-lag: instead of the sweep, random gain sets of one '
+                         'cell (motor_lag.gain_search) -> DIR/gain_search.md, gain_search.json')
+    ap.add_argument('--search-config', default='waypoint_flight_lag.yaml',
+                    help='--search-tilt: the scenario whose vehicle and plan are flown')
+    ap.add_argument('--search-tau', type=float, default=0.0, help='--search-tilt: tau_m, s')
+    ap.add_argument('--samples', type=int, default=100, help='--search-tilt: gain sets')
+    ap.add_argument('--seed', type=int, default=1, help='--search-tilt: random seed')
     args = ap.parse_args(argv)
+    if args.search_tilt is not None and not args.motor_lag:
+        ap.error('--search-tilt goes with --motor-lag')
+    if args.samples < 1:
+        ap.error(f'--samples must be >= 1, got {args.samples}')
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.motor_lag and args.search_tilt is not None:
+        return gain_search_main(out, args, Path(args.config_dir) if args.config_dir else None)
     if args.motor_lag:
         return motor_lag_main(out, Path(args.config_dir) if args.config_dir else None)
     scenarios = (['paper_helix', 'waypoints'] if args.quick
@@ -330,6 +344,38 @@ def motor_lag_main(out: Path, cfg_dir: Path | None = None) -> int:
     n_fail = sum(not r['pass'] for r in rows)
     print(f'qgc-robustness --motor-lag: {len(rows)} rows, {n_fail} failing, {elapsed:.1f} s; '
           f'wrote {out}/motor_lag.md, motor_lag.json')
+    return 0
+
+
+def gain_search_main(out: Path, args, cfg_dir: Path | None = None) -> int:
+    """``qgc-robustness --motor-lag --search-tilt θ``: motor_lag.gain_search on one cell."""
+    from . import motor_lag as ml
+    t0 = time.perf_counter()
+    rows = ml.gain_search(args.search_config, args.search_tau, args.search_tilt,
+                          args.samples, args.seed, cfg_dir=cfg_dir,
+                          progress=lambda k, n, lab: _bar(k, n, lab, sys.stderr))
+    elapsed = time.perf_counter() - t0
+    doc = {'rows': rows, 'space': {k: list(v) for k, v in ml.SEARCH_SPACE.items()},
+           'config': args.search_config, 'tau_m_s': args.search_tau,
+           'tilt_deg': args.search_tilt, 'samples': args.samples, 'seed': args.seed,
+           'peak_ratio_max': ml.PEAK_RATIO_MAX, 'phi_after_s': ml.PHI_AFTER_S,
+           'phi_max_deg': ml.PHI_MAX_DEG, 'wall_time_s': elapsed}
+    (out / 'gain_search.json').write_text(json.dumps(doc, indent=2) + '\n')
+    n_pass = sum(r['pass'] for r in rows)
+    md = [f'# Gain search (qgc-robustness --motor-lag --search-tilt {args.search_tilt:g})\n',
+          f'{args.samples} random gain sets (seed {args.seed}) on {args.search_config}, '
+          f'τ_m = {1e3 * args.search_tau:g} ms, the {args.search_tilt:g}° starts; '
+          f'{n_pass} meet the requirement. Wall time {elapsed:.1f} s. Best first:\n',
+          '| peak × initial | Φ after 3 s | κ | k_p | L_Ω,xy | L_Ω,z | P | L_v |',
+          '|---|---|---|---|---|---|---|---|']
+    for r in rows[:20]:
+        gn = r['gains']
+        md.append(f"| {r['peak_ratio']:.3f} | {r.get('phi_after_deg', math.inf):.3g}° | "
+                  + ' | '.join(f'{gn[k]:.3g}' for k in ml.SEARCH_SPACE) + ' |')
+    (out / 'gain_search.md').write_text('\n'.join(md) + '\n')
+    print(f'qgc-robustness --motor-lag --search-tilt {args.search_tilt:g}: {len(rows)} sets, '
+          f'{n_pass} passing, best peak {rows[0]["peak_ratio"]:.3f}x, {elapsed:.1f} s; '
+          f'wrote {out}/gain_search.md, gain_search.json')
     return 0
 
 
