@@ -52,6 +52,7 @@ def test_disturbed_helix_graph_equals_offline(tmp_path):
     g = Graph(domain, scen, tmp_path)
     try:
         g.start_controllers()
+        probe.wait_matched()
         # leave t_0 only once every stage and the probe subscribe (discovery under load)
         g.start('simulator', 'simulator_node', duration=duration, start_gate=GATE,
                 start_settle_s=1.0, **DISTURBED)

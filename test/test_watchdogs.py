@@ -57,12 +57,13 @@ def graph(tmp_path):
     domain = fresh_domain_id()
     probe = Probe(domain)
     g = Graph(domain, SCEN, tmp_path)
-    g.start_controllers()
-    # the plant's clock runs on without the chain, at a fifth of real time: five Python
-    # processes on two loaded cores keep up with 20 Hz of wall time, not always with 100
-    g.start('simulator', 'simulator_node', mode='free_running', duration=60.0,
-            step_period_s=STEP_PERIOD_S, start_gate=GATE, start_settle_s=1.0)
     try:
+        g.start_controllers()
+        probe.wait_matched()
+        # the plant's clock runs on without the chain, at a fifth of real time: five Python
+        # processes on two loaded cores keep up with 20 Hz of wall time, not always with 100
+        g.start('simulator', 'simulator_node', mode='free_running', duration=60.0,
+                step_period_s=STEP_PERIOD_S, start_gate=GATE, start_settle_s=1.0)
         # on the helix: the initial 1.2 m offset has closed
         assert probe.spin_until(lambda: probe.latest_t() >= 4.0, 120.0), g.log('simulator')
         s = probe.odom[max(probe.odom)]
