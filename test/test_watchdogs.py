@@ -122,7 +122,10 @@ def test_missing_attitude_target_is_logged_and_level_attitude_held(graph):
     v_kill = np.linalg.norm(probe.odom[max(probe.odom)].v)
     assert probe.spin_until(lambda: probe.latest_t() >= t_kill + 4.0, 150.0)
     log = g.log('attitude_control')
-    assert _first_report(log, 'attitude_target') <= 0.5
+    # the first report is the wall-time watch (~input_timeout_s), or, when odometry itself
+    # came late in wall time (a loaded machine: the watch then stays quiet), the plant-time
+    # hold below, at 2 x input_timeout_s plus at most a step
+    assert _first_report(log, 'attitude_target') <= 0.5 + H + 1e-9
     age, what = _hold(log, 'attitude_target')
     # 2 x input_timeout_s (position control's hold comes first), plus at most a step
     assert age <= 0.5 + H + 1e-9 and what.startswith('holding level attitude')
