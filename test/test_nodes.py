@@ -59,17 +59,23 @@ class Harness:
         self.io = rclpy.create_node('io', context=ctx)
         self.ex.add_node(self.io)
         self.got = []
+        self.out_topic = out_topic
         self.io.create_subscription(out_type, out_topic, self.got.append, qos.STATE)
 
     def pub(self, topic, mtype):
         return self.io.create_publisher(mtype, topic, qos.STATE)
 
-    def wait_matched(self, pubs, n=1):
-        assert spin_until(self.ex, lambda: all(p.get_subscription_count() >= 1 for p in pubs)
-                          and self.io.count_publishers(self.out_topic_name()) >= 0, 10.0)
-
-    def out_topic_name(self):
-        return 'x'
+    def wait_matched(self, pubs):
+        """Spin until every writer of the test's messages has matched its reader: the io
+        node's writers the node's readers, and the node's output writer the io node's
+        reader. The topics are volatile: a sample written before its writer has matched a
+        reader is not delivered to it, and the test would wait for an output that never
+        comes."""
+        outs = [p for p in self.node.publishers
+                if p.topic_name.rsplit('/', 1)[-1] == self.out_topic]
+        assert outs, f'the node has no publisher on {self.out_topic!r}'
+        assert spin_until(self.ex, lambda: all(p.get_subscription_count() >= 1
+                                               for p in (*pubs, *outs)), 10.0)
 
     def spin_for_output(self, n=1):
         assert spin_until(self.ex, lambda: len(self.got) >= n, 10.0)
