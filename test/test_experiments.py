@@ -140,13 +140,9 @@ def test_gain_search_flies_the_sets_it_reports_best_first():
             assert lo <= r['gains'][name] <= hi
     again = motor_lag.gain_search('waypoint_flight_lag.yaml', 0.0, 30.0, samples=2, seed=7)
     assert [r['gains'] for r in again] == [r['gains'] for r in rows]
-    from quad_geometric_control.tools.experiments.robustness_report import case_scenario
-    from quad_geometric_control.configs import config_path
-    from quad_geometric_control.core.params import read_param_file, validated_groups
-    groups = validated_groups(read_param_file(config_path('waypoint_flight_lag.yaml')))
     best = rows[0]
-    sc = case_scenario(groups, {'vehicle.actuators': 'rotors', 'vehicle.motor_time_constant':
-                                0.0, **motor_lag.search_overrides(best['gains'])})
+    sc = motor_lag.lag_case(motor_lag.config_groups('waypoint_flight_lag.yaml'), 0.0,
+                            motor_lag.search_overrides(best['gains']))
     assert sc.attitude.k_p == best['gains']['k_p']
     assert motor_lag.fly(sc, motor_lag.start_states(sc, 30.0))['peak_ratio'] == best['peak_ratio']
 

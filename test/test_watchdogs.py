@@ -118,17 +118,20 @@ def test_missing_reference_is_logged_and_the_last_one_held(graph):
 
 def test_missing_attitude_target_is_logged_and_level_attitude_held(graph):
     g, probe = graph
+    timeout = load_scenario(SCEN).flat['shared']['input_timeout_s']
+    # attitude control's plant-time hold: 2 x input_timeout_s (position control's hold comes
+    # first), plus at most a step
+    hold_max = 2.0 * timeout + H + 1e-9
     t_kill = _kill(g, probe, 'position_control')
     v_kill = np.linalg.norm(probe.odom[max(probe.odom)].v)
     assert probe.spin_until(lambda: probe.latest_t() >= t_kill + 4.0, 150.0)
     log = g.log('attitude_control')
     # the first report is the wall-time watch (~input_timeout_s), or, when odometry itself
     # came late in wall time (a loaded machine: the watch then stays quiet), the plant-time
-    # hold below, at 2 x input_timeout_s plus at most a step
-    assert _first_report(log, 'attitude_target') <= 0.5 + H + 1e-9
+    # hold
+    assert _first_report(log, 'attitude_target') <= hold_max
     age, what = _hold(log, 'attitude_target')
-    # 2 x input_timeout_s (position control's hold comes first), plus at most a step
-    assert age <= 0.5 + H + 1e-9 and what.startswith('holding level attitude')
+    assert age <= hold_max and what.startswith('holding level attitude')
     t, states = _track(probe, t_kill)
     tilt = np.degrees([np.arccos(np.clip(s.R[2, 2], -1.0, 1.0)) for s in states])
     speed = np.array([np.linalg.norm(s.v) for s in states])

@@ -66,16 +66,27 @@ def start_states(sc, tilt_deg: float, offset_m: float = OFFSET_M):
                       Omega=np.zeros((n, 3)))
 
 
-def lag_scenario(config: str, tau_m: float, cfg_dir=None):
-    """``config`` (a package config name) on rotors with motor time constant ``tau_m`` s."""
+def config_groups(config: str, cfg_dir=None) -> dict:
+    """``config``'s validated parameter groups (a package config name, or a file in
+    ``cfg_dir``)."""
     from ...configs import config_path
     from ...core.params import read_param_file, validated_groups
-    from .robustness_report import case_scenario
     path = config_path(config) if cfg_dir is None else cfg_dir / config
-    groups = validated_groups(read_param_file(path))
+    return validated_groups(read_param_file(path))
+
+
+def lag_case(groups: dict, tau_m: float, overrides=None, name: str = 'case'):
+    """The scenario of ``groups`` on rotors with motor time constant ``tau_m`` s, and
+    ``overrides`` (dotted parameter names) on top."""
+    from .robustness_report import case_scenario
     return case_scenario(groups, {'vehicle.actuators': 'rotors',
-                                  'vehicle.motor_time_constant': float(tau_m)},
-                         name=f'{config}-tau{tau_m:g}')
+                                  'vehicle.motor_time_constant': float(tau_m),
+                                  **(overrides or {})}, name=name)
+
+
+def lag_scenario(config: str, tau_m: float, cfg_dir=None):
+    """``config`` (a package config name) on rotors with motor time constant ``tau_m`` s."""
+    return lag_case(config_groups(config, cfg_dir), tau_m, name=f'{config}-tau{tau_m:g}')
 
 
 def fly(sc, state0) -> dict:
@@ -143,11 +154,7 @@ def gain_search(config: str = 'waypoint_flight_lag.yaml', tau_m: float = 0.0,
     ``config``'s scenario with motor lag ``tau_m``, each flown from the ``tilt_deg`` starts:
     rows of the gains and :func:`fly`'s metrics (plus 'pass'), best (smallest peak ratio)
     first. A set whose run raises is a row with 'error' and an infinite peak ratio."""
-    from .robustness_report import case_scenario
-    from ...configs import config_path
-    from ...core.params import read_param_file, validated_groups
-    path = config_path(config) if cfg_dir is None else cfg_dir / config
-    groups = validated_groups(read_param_file(path))
+    groups = config_groups(config, cfg_dir)
     rng = np.random.default_rng(seed)
     rows = []
     for k in range(samples):
@@ -160,9 +167,7 @@ def gain_search(config: str = 'waypoint_flight_lag.yaml', tau_m: float = 0.0,
         row = {'config': config, 'tilt_deg': float(tilt_deg), 'tau_m_s': float(tau_m),
                'gains': gains}
         try:
-            sc = case_scenario(groups, {'vehicle.actuators': 'rotors',
-                                        'vehicle.motor_time_constant': float(tau_m),
-                                        **search_overrides(gains)}, name=f'search-{k}')
+            sc = lag_case(groups, tau_m, search_overrides(gains), name=f'search-{k}')
             row.update(fly(sc, start_states(sc, tilt_deg)))
             row['pass'] = passes(row)
         except (ValueError, FloatingPointError, RuntimeError, np.linalg.LinAlgError) as exc:
